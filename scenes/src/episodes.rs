@@ -1,0 +1,327 @@
+//! R2R-CE episode files (SPEC §2): `{split}/{split}.json.gz` and the dense ground truth
+//! `{split}/{split}_gt.json.gz`. The types follow the published R2R-CE schema field for field, so
+//! real R2R-CE files (the word-vocabulary release and the `_BERTidx` release) load unchanged:
+//! ids may be integers or strings, `instruction_vocab` is optional, unknown extra fields are
+//! ignored. Malformed files fail with the file and the JSON path of the field at fault.
+
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, SceneError};
+
+/// An episode id or trajectory id: R2R-CE uses integers, other datasets strings.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Id {
+    Int(i64),
+    Str(String),
+}
+
+impl std::fmt::Display for Id {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Id::Int(i) => write!(f, "{i}"),
+            Id::Str(s) => f.write_str(s),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeInfo {
+    pub geodesic_distance: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Goal {
+    pub position: [f64; 3],
+    #[serde(default)]
+    pub radius: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Instruction {
+    pub instruction_text: String,
+    /// Word-vocabulary ids (padded with 0 to 200 in R2R-CE) or BERT token ids (`_BERTidx`).
+    #[serde(default)]
+    pub instruction_tokens: Vec<i64>,
+}
+
+/// One R2R-CE episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    pub episode_id: Id,
+    pub trajectory_id: Id,
+    pub scene_id: String,
+    /// Habitat frame, metres.
+    pub start_position: [f64; 3],
+    /// Quaternion `[x, y, z, w]`.
+    pub start_rotation: [f64; 4],
+    pub info: EpisodeInfo,
+    pub goals: Vec<Goal>,
+    pub instruction: Instruction,
+    pub reference_path: Vec<[f64; 3]>,
+}
+
+/// R2R-CE's word vocabulary block.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Vocab {
+    pub word_list: Vec<String>,
+    pub word2idx_dict: BTreeMap<String, i64>,
+    pub itos: Vec<String>,
+    pub stoi: BTreeMap<String, i64>,
+    pub num_vocab: usize,
+    #[serde(rename = "UNK_INDEX")]
+    pub unk_index: i64,
+    #[serde(rename = "PAD_INDEX")]
+    pub pad_index: i64,
+}
+
+impl Vocab {
+    /// A vocabulary over `words` (sorted, deduplicated) after `<PAD>` = 0 and `<UNK>` = 1.
+    pub fn build<'a>(words: impl IntoIterator<Item = &'a str>) -> Vocab {
+        let mut set: Vec<String> = words.into_iter().map(str::to_string).collect();
+        set.sort();
+        set.dedup();
+        let mut itos = vec!["<PAD>".to_string(), "<UNK>".to_string()];
+        itos.extend(set);
+        let stoi: BTreeMap<String, i64> =
+            itos.iter().enumerate().map(|(i, w)| (w.clone(), i as i64)).collect();
+        Vocab {
+            word_list: itos.clone(),
+            word2idx_dict: stoi.clone(),
+            num_vocab: itos.len(),
+            itos,
+            stoi,
+            unk_index: 1,
+            pad_index: 0,
+        }
+    }
+
+    /// Token ids of `text`, padded with `<PAD>` to `len` (R2R-CE: 200).
+    pub fn encode(&self, text: &str, len: usize) -> Vec<i64> {
+        let mut ids: Vec<i64> = tokenize(text)
+            .map(|w| *self.stoi.get(w.as_str()).unwrap_or(&self.unk_index))
+            .collect();
+        ids.resize(len.max(ids.len()), self.pad_index);
+        ids
+    }
+}
+
+/// Lower-case word tokens (punctuation dropped), as R2R-CE's tokenizer.
+pub fn tokenize(text: &str) -> impl Iterator<Item = String> + '_ {
+    text.split(|c: char| !c.is_alphanumeric() && c != '\'')
+        .filter(|w| !w.is_empty())
+        .map(str::to_lowercase)
+}
+
+/// A whole `{split}.json.gz`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeFile {
+    pub episodes: Vec<Episode>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction_vocab: Option<Vocab>,
+}
+
+/// One entry of `{split}_gt.json.gz`, keyed by episode id.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundTruth {
+    pub locations: Vec<[f64; 3]>,
+    pub actions: Vec<i64>,
+    pub forward_steps: usize,
+}
+
+fn json_error(path: &Path, e: serde_path_to_error::Error<serde_json::Error>) -> SceneError {
+    let field = e.path().to_string();
+    SceneError::Json {
+        path: path.to_path_buf(),
+        field: if field == "." { "(root)".into() } else { field },
+        message: e.into_inner().to_string(),
+    }
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    let raw = std::fs::read(path).map_err(|e| SceneError::io(path, e))?;
+    if path.extension().is_some_and(|e| e == "gz") {
+        let mut out = vec![];
+        flate2::read::GzDecoder::new(&raw[..])
+            .read_to_end(&mut out)
+            .map_err(|e| SceneError::io(path, e))?;
+        Ok(out)
+    } else {
+        Ok(raw)
+    }
+}
+
+/// Reads JSON (gzipped when the name ends in `.gz`) into `T`, naming the failing field.
+pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    let bytes = read_bytes(path)?;
+    let de = &mut serde_json::Deserializer::from_slice(&bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| json_error(path, e))
+}
+
+/// Writes `value` as JSON (gzipped for `.gz`) atomically: a temporary file, then a rename.
+/// Gzip output carries no timestamp, so the same value gives the same bytes.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_vec(value).map_err(|e| SceneError::Json {
+        path: path.to_path_buf(),
+        field: "(root)".into(),
+        message: e.to_string(),
+    })?;
+    let bytes = if path.extension().is_some_and(|e| e == "gz") {
+        let mut enc = flate2::GzBuilder::new()
+            .mtime(0)
+            .write(Vec::new(), flate2::Compression::new(6));
+        enc.write_all(&text).map_err(|e| SceneError::io(path, e))?;
+        enc.finish().map_err(|e| SceneError::io(path, e))?
+    } else {
+        let mut t = text;
+        t.push(b'\n');
+        t
+    };
+    write_atomic(path, &bytes)
+}
+
+/// Writes bytes to `path` through a temporary file in the same directory and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(|e| SceneError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| SceneError::io(path, e))
+}
+
+/// Paths of a split's files under an episodes directory.
+pub fn split_paths(episodes_dir: &Path, split: &str) -> (PathBuf, PathBuf) {
+    let d = episodes_dir.join(split);
+    (
+        d.join(format!("{split}.json.gz")),
+        d.join(format!("{split}_gt.json.gz")),
+    )
+}
+
+/// Loads a split's episodes and checks what serde cannot: finite numbers, non-empty goals and
+/// reference paths.
+pub fn load_split(episodes_dir: &Path, split: &str) -> Result<EpisodeFile> {
+    let (path, _) = split_paths(episodes_dir, split);
+    let file: EpisodeFile = read_json(&path)?;
+    validate(&path, &file)?;
+    Ok(file)
+}
+
+/// Loads a split's dense ground truth.
+pub fn load_ground_truth(episodes_dir: &Path, split: &str) -> Result<BTreeMap<String, GroundTruth>> {
+    let (_, path) = split_paths(episodes_dir, split);
+    read_json(&path)
+}
+
+fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
+    for (i, ep) in file.episodes.iter().enumerate() {
+        let bad = |field: &str, value: String, message: &str| SceneError::Invalid {
+            path: path.to_path_buf(),
+            field: format!("episodes[{i}].{field}"),
+            value,
+            message: message.into(),
+        };
+        if ep.start_position.iter().any(|v| !v.is_finite()) {
+            return Err(bad("start_position", format!("{:?}", ep.start_position), "must be finite"));
+        }
+        let qn: f64 = ep.start_rotation.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(qn - 1.0).abs().lt(&1e-2) {
+            return Err(bad(
+                "start_rotation",
+                format!("{:?}", ep.start_rotation),
+                "must be a unit quaternion [x, y, z, w]",
+            ));
+        }
+        if ep.goals.is_empty() {
+            return Err(bad("goals", "[]".into(), "an episode needs at least one goal"));
+        }
+        if ep.reference_path.is_empty() {
+            return Err(bad("reference_path", "[]".into(), "must hold at least one point"));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An excerpt written by hand in exactly the R2R-CE v1-3 schema (integer ids, vocabulary
+    /// block, tokens padded to 200 in the real files).
+    const R2R_CE: &str = r#"{"episodes": [{"episode_id": 1, "trajectory_id": 4, "scene_id": "mp3d/7y3sRwLe3Va/7y3sRwLe3Va.glb", "start_position": [-16.267200469970703, 0.1518409252166748, 0.7131189703941345], "start_rotation": [0, 0.9996342451582179, 0, 0.027044334145706258], "info": {"geodesic_distance": 9.892542839050293}, "goals": [{"position": [-12.295299530029297, 0.1518409252166748, 3.5908100605010986], "radius": 3.0}], "instruction": {"instruction_text": "Walk past the dining table and stop at the stairs. ", "instruction_tokens": [2384, 1589, 2202, 672, 2202, 2100, 0, 0]}, "reference_path": [[-16.267200469970703, 0.1518409252166748, 0.7131189703941345], [-12.295299530029297, 0.1518409252166748, 3.5908100605010986]]}], "instruction_vocab": {"word_list": ["<PAD>", "<UNK>"], "word2idx_dict": {"<PAD>": 0, "<UNK>": 1}, "itos": ["<PAD>", "<UNK>"], "stoi": {"<PAD>": 0, "<UNK>": 1}, "num_vocab": 2, "UNK_INDEX": 1, "PAD_INDEX": 0}}"#;
+
+    /// The `_BERTidx` release: BERT ids as tokens, no vocabulary block, string ids.
+    const R2R_CE_BERT: &str = r#"{"episodes": [{"episode_id": "77", "trajectory_id": "19", "scene_id": "mp3d/zsNo4HB9uLZ/zsNo4HB9uLZ.glb", "start_position": [1.0, 0.17, -2.5], "start_rotation": [0.0, 0.38268343236, 0.0, 0.92387953251], "info": {"geodesic_distance": 7.25}, "goals": [{"position": [3.5, 0.17, 2.0], "radius": 3.0}], "instruction": {"instruction_text": "Turn left and go into the bedroom.", "instruction_tokens": [101, 2735, 2187, 1998, 2175, 2046, 1996, 5010, 1012, 102]}, "reference_path": [[1.0, 0.17, -2.5], [3.5, 0.17, 2.0]]}]}"#;
+
+    fn write(dir: &Path, split: &str, text: &str) {
+        let (p, _) = split_paths(dir, split);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        let mut enc = flate2::write::GzEncoder::new(std::fs::File::create(&p).unwrap(), flate2::Compression::default());
+        enc.write_all(text.as_bytes()).unwrap();
+        enc.finish().unwrap();
+    }
+
+    #[test]
+    fn loads_real_r2r_ce_files_unchanged() {
+        let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), "val_unseen", R2R_CE);
+        let f = load_split(dir.path(), "val_unseen").unwrap();
+        assert_eq!(f.episodes[0].episode_id, Id::Int(1));
+        assert_eq!(f.episodes[0].goals[0].radius, Some(3.0));
+        assert_eq!(f.instruction_vocab.as_ref().unwrap().num_vocab, 2);
+        assert_eq!(f.episodes[0].instruction.instruction_tokens[0], 2384);
+
+        write(dir.path(), "train", R2R_CE_BERT);
+        let b = load_split(dir.path(), "train").unwrap();
+        assert_eq!(b.episodes[0].episode_id, Id::Str("77".into()));
+        assert!(b.instruction_vocab.is_none());
+        assert_eq!(b.episodes[0].instruction.instruction_tokens[0], 101);
+    }
+
+    #[test]
+    fn malformed_episode_names_file_and_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let broken = R2R_CE.replace("\"start_position\": [-16.267200469970703, 0.1518409252166748, 0.7131189703941345]", "\"start_position\": [1.0, 2.0]");
+        write(dir.path(), "val_seen", &broken);
+        let err = load_split(dir.path(), "val_seen").unwrap_err().to_string();
+        assert!(err.contains("val_seen.json.gz"), "{err}");
+        assert!(err.contains("episodes[0].start_position"), "{err}");
+
+        let not_unit = R2R_CE.replace("[0, 0.9996342451582179, 0, 0.027044334145706258]", "[0, 2, 0, 0]");
+        write(dir.path(), "test", &not_unit);
+        let err = load_split(dir.path(), "test").unwrap_err().to_string();
+        assert!(err.contains("episodes[0].start_rotation"), "{err}");
+    }
+
+    #[test]
+    fn gzip_output_is_byte_stable() {
+        let dir = tempfile::tempdir().unwrap();
+        let f: EpisodeFile = serde_json::from_str(R2R_CE).unwrap();
+        let p = dir.path().join("a.json.gz");
+        write_json(&p, &f).unwrap();
+        let a = std::fs::read(&p).unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        write_json(&p, &f).unwrap();
+        assert_eq!(a, std::fs::read(&p).unwrap());
+        let back: EpisodeFile = read_json(&p).unwrap();
+        assert_eq!(back, f);
+    }
+
+    #[test]
+    fn vocab_encodes_and_pads() {
+        let v = Vocab::build(["walk", "past", "the", "sofa"]);
+        let ids = v.encode("Walk past the red sofa.", 8);
+        assert_eq!(ids.len(), 8);
+        assert_eq!(ids[3], v.unk_index);
+        assert_eq!(ids[7], 0);
+    }
+}
