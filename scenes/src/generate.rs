@@ -56,9 +56,9 @@ impl Default for GenerateOptions {
     fn default() -> Self {
         GenerateOptions {
             seed: 7,
-            train_houses: 44,
-            val_unseen_houses: 10,
-            test_houses: 10,
+            train_houses: 48,
+            val_unseen_houses: 12,
+            test_houses: 12,
             train_paths_per_house: 8,
             val_seen_paths_per_house: 1,
             eval_paths_per_house: 4,

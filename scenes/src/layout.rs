@@ -256,7 +256,7 @@ fn try_generate(scene_id: &str, seed: u64, rng: &mut ChaCha8Rng) -> Option<House
         RoomKind::Office,
         RoomKind::DiningRoom,
         RoomKind::Bedroom,
-        RoomKind::Kitchen,
+        RoomKind::Office,
     ];
     pool[1..].shuffle(rng);
     let mut next = pool.into_iter();

@@ -28,7 +28,7 @@ pub fn house_mjcf(house: &House) -> String {
     let _ = writeln!(s, "<mujoco model=\"{}\">", house.scene_id);
     s.push_str("  <compiler angle=\"radian\"/>\n");
     s.push_str("  <option gravity=\"0 0 0\"/>\n");
-    s.push_str("  <visual>\n    <headlight ambient=\"0.45 0.45 0.45\" diffuse=\"0.35 0.35 0.35\" specular=\"0 0 0\"/>\n    <quality shadowsize=\"0\"/>\n  </visual>\n");
+    s.push_str("  <visual>\n    <headlight ambient=\"0.45 0.45 0.45\" diffuse=\"0.35 0.35 0.35\" specular=\"0 0 0\"/>\n    <quality shadowsize=\"0\" numquads=\"1\" numslices=\"16\" numstacks=\"8\"/>\n  </visual>\n");
     s.push_str("  <asset>\n");
     let mut kinds: Vec<RoomKind> = house.rooms.iter().map(|r| r.kind).collect();
     kinds.sort();
@@ -46,7 +46,7 @@ pub fn house_mjcf(house: &House) -> String {
         );
         let _ = writeln!(
             s,
-            "    <material name=\"floor_{name}\" texture=\"floor_{name}\" texrepeat=\"1 1\" texuniform=\"true\"/>"
+            "    <material name=\"floor_{name}\" texture=\"floor_{name}\" texrepeat=\"2 2\" texuniform=\"true\"/>"
         );
         let w = k.wall_colour();
         let _ = writeln!(

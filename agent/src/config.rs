@@ -1,0 +1,162 @@
+//! Typed configuration (TOML). Every table rejects unknown keys, naming the key and the file;
+//! defaults live in one place ([`SimConfig::default`] and the presets in `configs/`).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use stbooster_simbridge::SimConfig;
+
+/// A whole run's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// A one-line description of the preset.
+    #[serde(default)]
+    pub description: String,
+    pub sim: SimConfig,
+}
+
+/// A configuration error, naming the file and what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Invalid {
+        path: PathBuf,
+        #[source]
+        source: stbooster_simbridge::SimError,
+    },
+}
+
+impl Config {
+    /// Reads and validates a config file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Config::parse(&text, path)
+    }
+
+    /// Parses and validates config text; `path` is used in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let de = toml::Deserializer::new(text);
+        let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let field = e.path().to_string();
+            let inner = e.into_inner();
+            let message = inner.message().to_string();
+            let at = inner
+                .span()
+                .map(|s| {
+                    let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+                    format!(" (line {line})")
+                })
+                .unwrap_or_default();
+            ConfigError::Parse {
+                path: path.to_path_buf(),
+                message: if field == "." {
+                    format!("{message}{at}")
+                } else {
+                    format!("field `{field}`: {message}{at}")
+                },
+            }
+        })?;
+        cfg.sim.validate().map_err(|source| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+description = "test"
+[sim]
+rgb_height = 64
+rgb_width = 64
+depth_height = 64
+depth_width = 64
+hfov_deg = 90.0
+camera_height_m = 1.25
+agent_radius_m = 0.1
+agent_height_m = 1.5
+forward_step_m = 0.25
+turn_angle_deg = 15.0
+depth_max_m = 10.0
+follower_goal_radius_m = 0.25
+"#;
+
+    #[test]
+    fn parses_a_good_config() {
+        let c = Config::parse(GOOD, Path::new("good.toml")).unwrap();
+        assert_eq!(c.sim.rgb_height, 64);
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let bad = GOOD.replace("rgb_width = 64", "rgb_width = 64\nrgb_hieght = 3");
+        let err = Config::parse(&bad, Path::new("configs/bad.toml")).unwrap_err().to_string();
+        assert!(err.contains("configs/bad.toml"), "{err}");
+        assert!(err.contains("rgb_hieght"), "{err}");
+        let top = format!("{GOOD}\n[modle]\nx = 1\n");
+        let err = Config::parse(&top, Path::new("t.toml")).unwrap_err().to_string();
+        assert!(err.contains("modle"), "{err}");
+    }
+
+    #[test]
+    fn bad_value_is_named() {
+        let bad = GOOD.replace("hfov_deg = 90.0", "hfov_deg = -3.0");
+        let err = Config::parse(&bad, Path::new("c.toml")).unwrap_err().to_string();
+        assert!(err.contains("sim.hfov_deg") && err.contains("-3"), "{err}");
+        let bad = GOOD.replace("rgb_height = 64", "rgb_height = \"big\"");
+        let err = Config::parse(&bad, Path::new("c.toml")).unwrap_err().to_string();
+        assert!(err.contains("sim.rgb_height"), "{err}");
+    }
+}
+
+/// The CPU default preset, compiled in so that it is found from any working directory.
+pub const CPU_DEFAULT_TOML: &str = include_str!("../../configs/cpu.toml");
+
+impl Config {
+    /// The CPU default (`configs/cpu.toml`).
+    pub fn cpu_default() -> Config {
+        Config::parse(CPU_DEFAULT_TOML, Path::new("configs/cpu.toml"))
+            .expect("configs/cpu.toml is validated by the test suite")
+    }
+}
+
+/// The default data directory: `$STBOOSTER_DATA`, else `./data` when it holds a generated set,
+/// else the `data/` of the repository the binary was built in or sits in.
+pub fn default_data_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("STBOOSTER_DATA") {
+        return PathBuf::from(d);
+    }
+    let has = |p: &Path| p.join("MANIFEST.json").is_file();
+    let cwd = PathBuf::from("data");
+    if has(&cwd) {
+        return cwd;
+    }
+    if let Ok(exe) = std::env::current_exe() {
+        for a in exe.ancestors().skip(1) {
+            if has(&a.join("data")) {
+                return a.join("data");
+            }
+        }
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("data");
+    if has(&repo) {
+        return repo;
+    }
+    cwd
+}

@@ -1,0 +1,6 @@
+//! ST-Booster for VLN-CE: the agent process. This crate holds the typed configuration, the
+//! command-line front end's building blocks and, as the model lands, the step loop; the
+//! simulator lives behind `stbooster_simbridge::Simulator` and the houses in `stbooster_scenes`.
+
+pub mod config;
+pub mod io;

@@ -1,0 +1,123 @@
+//! Fixtures shared by the integration tests.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use stbooster_scenes::episodes::{Episode, EpisodeInfo, Goal, Id, Instruction};
+use stbooster_scenes::generate::{generate, GenerateOptions};
+use stbooster_scenes::geometry::{heading_to_quat, Footprint, Rect};
+use stbooster_scenes::NavGrid;
+use stbooster_simbridge::SimConfig;
+
+/// The test simulator settings: `configs/tiny.toml`.
+pub fn tiny() -> SimConfig {
+    stbooster::config::Config::load(&repo().join("configs/tiny.toml"))
+        .expect("configs/tiny.toml")
+        .sim
+}
+
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Options of the small generated set the tests share.
+pub fn small_options(seed: u64) -> GenerateOptions {
+    GenerateOptions {
+        seed,
+        train_houses: 1,
+        val_unseen_houses: 2,
+        test_houses: 1,
+        train_paths_per_house: 2,
+        val_seen_paths_per_house: 1,
+        eval_paths_per_house: 2,
+        instructions_per_path: 2,
+        ..GenerateOptions::default()
+    }
+}
+
+/// A small generated data set, made once per test run.
+pub fn small_data() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tempdir").keep();
+        generate(&dir, &small_options(11), &|_, _| {}).expect("generate small set");
+        dir
+    })
+}
+
+/// The default data set that ./scripts/setup generates (the test command generates it first).
+pub fn default_data() -> PathBuf {
+    let d = repo().join("data");
+    assert!(
+        d.join("MANIFEST.json").is_file(),
+        "the default scene set is missing at {}: run ./scripts/test (or ./scripts/setup), which generates it",
+        d.display()
+    );
+    d
+}
+
+pub const ROOM_HALF_M: f64 = 2.0;
+
+/// A closed 4 m × 4 m room centred on the origin, one colour per wall: the wall at −z (straight
+/// ahead at heading 0) red, −x (to the left) green, +z blue, +x yellow. Written as a scene
+/// directory under `data/scenes/room` of a fresh data dir, with its navigation grid.
+pub fn room_data() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scene = dir.path().join("scenes").join("room");
+    std::fs::create_dir_all(&scene).expect("mkdir");
+    let h = ROOM_HALF_M;
+    let t = 0.05;
+    // MuJoCo frame: (x, −z, y)
+    let xml = format!(
+        r#"<mujoco model="room">
+  <worldbody>
+    <light directional="true" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <geom name="floor" type="box" pos="0 0 -0.005" size="{e} {e} 0.005" rgba="0.5 0.5 0.5 1" contype="0" conaffinity="0"/>
+    <geom name="north" type="box" pos="0 {n} 1.5" size="{e} {t} 1.5" rgba="0.9 0.05 0.05 1" contype="0" conaffinity="2"/>
+    <geom name="south" type="box" pos="0 -{n} 1.5" size="{e} {t} 1.5" rgba="0.05 0.05 0.9 1" contype="0" conaffinity="2"/>
+    <geom name="west" type="box" pos="-{n} 0 1.5" size="{t} {e} 1.5" rgba="0.05 0.9 0.05 1" contype="0" conaffinity="2"/>
+    <geom name="east" type="box" pos="{n} 0 1.5" size="{t} {e} 1.5" rgba="0.9 0.9 0.05 1" contype="0" conaffinity="2"/>
+  </worldbody>
+</mujoco>
+"#,
+        e = h + 2.0 * t,
+        n = h + t,
+        t = t
+    );
+    std::fs::write(scene.join("house.xml"), xml).expect("write xml");
+    let o = h + 2.0 * t;
+    let walls = [
+        Rect::new(-o, -o, o, -h),
+        Rect::new(-o, h, o, o),
+        Rect::new(-o, -o, -h, o),
+        Rect::new(h, -o, o, o),
+    ]
+    .map(|rect| Footprint::Rect { rect });
+    NavGrid::rasterize(Rect::new(-h, -h, h, h), &walls, 0.05, 0.1, 0.2)
+        .save(&scene)
+        .expect("save grid");
+    dir
+}
+
+/// An episode in the room fixture starting at `(x, z)` with `heading` (radians).
+pub fn room_episode(x: f64, z: f64, heading: f64) -> Episode {
+    Episode {
+        episode_id: Id::Str("room-1".into()),
+        trajectory_id: Id::Int(1),
+        scene_id: "room".into(),
+        start_position: [x, 0.0, z],
+        start_rotation: heading_to_quat(heading),
+        info: EpisodeInfo {
+            geodesic_distance: 1.0,
+        },
+        goals: vec![Goal {
+            position: [1.0, 0.0, 1.0],
+            radius: Some(3.0),
+        }],
+        instruction: Instruction {
+            instruction_text: "walk to the blue wall".into(),
+            instruction_tokens: vec![],
+        },
+        reference_path: vec![[x, 0.0, z], [1.0, 0.0, 1.0]],
+    }
+}

@@ -1,0 +1,101 @@
+//! The generated data set: determinism and structure.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use stbooster_scenes::episodes::{load_ground_truth, load_split};
+use stbooster_scenes::generate::{episodes_dir, generate, scene_dir, SPLITS};
+use stbooster_scenes::NavGrid;
+use stbooster_scenes::P2;
+
+use crate::common::{default_data, small_data, small_options};
+
+fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(p.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_same_seed_gives_byte_identical_files() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let c = tempfile::tempdir().unwrap();
+    generate(a.path(), &small_options(5), &|_, _| {}).unwrap();
+    let mut one_thread = small_options(5);
+    one_thread.threads = 1;
+    generate(b.path(), &one_thread, &|_, _| {}).unwrap();
+    generate(c.path(), &small_options(6), &|_, _| {}).unwrap();
+    let (fa, fb, fc) = (files(a.path()), files(b.path()), files(c.path()));
+    assert!(fa.len() > 10, "{:?}", fa.keys());
+    assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
+    for (k, v) in &fa {
+        assert!(fb[k] == *v, "{k} differs between two runs with the same seed");
+    }
+    assert!(fa.iter().any(|(k, v)| fc.get(k) != Some(v)), "another seed gives other files");
+}
+
+#[test]
+fn episodes_follow_the_spec() {
+    let data = small_data();
+    for split in SPLITS {
+        let file = load_split(&episodes_dir(data), split).unwrap();
+        let gt = load_ground_truth(&episodes_dir(data), split).unwrap();
+        assert!(!file.episodes.is_empty(), "{split} is empty");
+        for ep in &file.episodes {
+            let n = ep.reference_path.len();
+            assert!((4..=7).contains(&n), "{n} viewpoints");
+            assert!((5.0..=20.0).contains(&ep.info.geodesic_distance));
+            assert_eq!(ep.goals[0].radius, Some(3.0));
+            assert_eq!(ep.instruction.instruction_tokens.len(), 200);
+            assert!(ep.instruction.instruction_text.split_whitespace().count() >= 5);
+            let g = &gt[&ep.episode_id.to_string()];
+            assert_eq!(g.locations.len(), g.actions.len() + 1);
+            assert_eq!(*g.actions.last().unwrap(), 0);
+            assert_eq!(g.forward_steps, g.actions.iter().filter(|a| **a == 1).count());
+            let last = g.locations.last().unwrap();
+            let goal = ep.goals[0].position;
+            assert!(((last[0] - goal[0]).powi(2) + (last[2] - goal[2]).powi(2)).sqrt() < 0.5, "dense path ends near the goal");
+            let grid = NavGrid::load(&scene_dir(data, &ep.scene_id)).unwrap();
+            for p in &ep.reference_path {
+                assert!(grid.is_navigable(P2::new(p[0], p[2])));
+            }
+        }
+        // several phrasings per path
+        let mut by_traj: BTreeMap<String, Vec<&str>> = BTreeMap::new();
+        for ep in &file.episodes {
+            by_traj.entry(ep.trajectory_id.to_string()).or_default().push(&ep.instruction.instruction_text);
+        }
+        assert!(by_traj.values().all(|v| v.len() == 2 && v[0] != v[1]), "{split}: {by_traj:?}");
+    }
+    // unseen houses are not train houses
+    let train = load_split(&episodes_dir(data), "train").unwrap();
+    let unseen = load_split(&episodes_dir(data), "val_unseen").unwrap();
+    assert!(unseen.episodes.iter().all(|u| train.episodes.iter().all(|t| t.scene_id != u.scene_id)));
+}
+
+#[test]
+fn the_default_set_is_big_enough_to_train_on() {
+    let data = default_data();
+    let count = |split: &str| {
+        let f = load_split(&episodes_dir(&data), split).unwrap();
+        let mut houses: Vec<String> = f.episodes.iter().map(|e| e.scene_id.clone()).collect();
+        houses.sort();
+        houses.dedup();
+        (houses.len(), f.episodes.len())
+    };
+    let (th, te) = count("train");
+    let (uh, ue) = count("val_unseen");
+    assert!(th >= 40 && te >= 1000, "train: {th} houses, {te} episodes");
+    assert!(uh >= 8 && ue >= 100, "val_unseen: {uh} houses, {ue} episodes");
+}
