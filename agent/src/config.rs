@@ -31,7 +31,7 @@ pub enum ConfigError {
     Invalid {
         path: PathBuf,
         #[source]
-        source: stbooster_simbridge::SimError,
+        source: Box<stbooster_simbridge::SimError>,
     },
 }
 
@@ -68,60 +68,11 @@ impl Config {
                 },
             }
         })?;
-        cfg.sim.validate().map_err(|source| ConfigError::Invalid {
+        cfg.sim.validate().map_err(|e| ConfigError::Invalid {
             path: path.to_path_buf(),
-            source,
+            source: Box::new(e),
         })?;
         Ok(cfg)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    const GOOD: &str = r#"
-description = "test"
-[sim]
-rgb_height = 64
-rgb_width = 64
-depth_height = 64
-depth_width = 64
-hfov_deg = 90.0
-camera_height_m = 1.25
-agent_radius_m = 0.1
-agent_height_m = 1.5
-forward_step_m = 0.25
-turn_angle_deg = 15.0
-depth_max_m = 10.0
-follower_goal_radius_m = 0.25
-"#;
-
-    #[test]
-    fn parses_a_good_config() {
-        let c = Config::parse(GOOD, Path::new("good.toml")).unwrap();
-        assert_eq!(c.sim.rgb_height, 64);
-    }
-
-    #[test]
-    fn unknown_key_is_named() {
-        let bad = GOOD.replace("rgb_width = 64", "rgb_width = 64\nrgb_hieght = 3");
-        let err = Config::parse(&bad, Path::new("configs/bad.toml")).unwrap_err().to_string();
-        assert!(err.contains("configs/bad.toml"), "{err}");
-        assert!(err.contains("rgb_hieght"), "{err}");
-        let top = format!("{GOOD}\n[modle]\nx = 1\n");
-        let err = Config::parse(&top, Path::new("t.toml")).unwrap_err().to_string();
-        assert!(err.contains("modle"), "{err}");
-    }
-
-    #[test]
-    fn bad_value_is_named() {
-        let bad = GOOD.replace("hfov_deg = 90.0", "hfov_deg = -3.0");
-        let err = Config::parse(&bad, Path::new("c.toml")).unwrap_err().to_string();
-        assert!(err.contains("sim.hfov_deg") && err.contains("-3"), "{err}");
-        let bad = GOOD.replace("rgb_height = 64", "rgb_height = \"big\"");
-        let err = Config::parse(&bad, Path::new("c.toml")).unwrap_err().to_string();
-        assert!(err.contains("sim.rgb_height"), "{err}");
     }
 }
 
@@ -154,9 +105,68 @@ pub fn default_data_dir() -> PathBuf {
             }
         }
     }
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("data");
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("data");
     if has(&repo) {
         return repo;
     }
     cwd
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+description = "test"
+[sim]
+rgb_height = 64
+rgb_width = 64
+depth_height = 64
+depth_width = 64
+hfov_deg = 90.0
+camera_height_m = 1.25
+agent_radius_m = 0.1
+agent_height_m = 1.5
+forward_step_m = 0.25
+turn_angle_deg = 15.0
+depth_max_m = 10.0
+follower_goal_radius_m = 0.25
+"#;
+
+    #[test]
+    fn parses_a_good_config() {
+        let c = Config::parse(GOOD, Path::new("good.toml")).unwrap();
+        assert_eq!(c.sim.rgb_height, 64);
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let bad = GOOD.replace("rgb_width = 64", "rgb_width = 64\nrgb_hieght = 3");
+        let err = Config::parse(&bad, Path::new("configs/bad.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("configs/bad.toml"), "{err}");
+        assert!(err.contains("rgb_hieght"), "{err}");
+        let top = format!("{GOOD}\n[modle]\nx = 1\n");
+        let err = Config::parse(&top, Path::new("t.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("modle"), "{err}");
+    }
+
+    #[test]
+    fn bad_value_is_named() {
+        let bad = GOOD.replace("hfov_deg = 90.0", "hfov_deg = -3.0");
+        let err = Config::parse(&bad, Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("sim.hfov_deg") && err.contains("-3"), "{err}");
+        let bad = GOOD.replace("rgb_height = 64", "rgb_height = \"big\"");
+        let err = Config::parse(&bad, Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("sim.rgb_height"), "{err}");
+    }
 }

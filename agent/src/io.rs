@@ -15,8 +15,16 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
         path.display(),
         data.len()
     );
-    let dims = shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ");
-    let dims = if shape.len() == 1 { format!("{dims},") } else { dims };
+    let dims = shape
+        .iter()
+        .map(|d| d.to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
+    let dims = if shape.len() == 1 {
+        format!("{dims},")
+    } else {
+        dims
+    };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({dims}), }}");
     // magic (6) + version (2) + length (2) + header + '\n' is a multiple of 64
     let total = 10 + header.len() + 1;
@@ -45,7 +53,11 @@ pub fn view_image(p: &Panorama, i: usize) -> RgbImage {
     let (_, h, w, _) = p.rgb.dim();
     RgbImage::from_fn(w as u32, h as u32, |x, y| {
         let (x, y) = (x as usize, y as usize);
-        Rgb([p.rgb[[i, y, x, 0]], p.rgb[[i, y, x, 1]], p.rgb[[i, y, x, 2]]])
+        Rgb([
+            p.rgb[[i, y, x, 0]],
+            p.rgb[[i, y, x, 1]],
+            p.rgb[[i, y, x, 2]],
+        ])
     })
 }
 
@@ -62,7 +74,11 @@ pub fn stitched(p: &Panorama, depth_max_m: f32) -> RgbImage {
     for (slot, &v) in STITCH_ORDER.iter().enumerate() {
         for y in 0..h {
             for x in 0..w {
-                let px = Rgb([p.rgb[[v, y, x, 0]], p.rgb[[v, y, x, 1]], p.rgb[[v, y, x, 2]]]);
+                let px = Rgb([
+                    p.rgb[[v, y, x, 0]],
+                    p.rgb[[v, y, x, 1]],
+                    p.rgb[[v, y, x, 2]],
+                ]);
                 img.put_pixel((slot * w + x) as u32, y as u32, px);
                 let d = p.depth[[v, y * dh / h, x * dw / w]];
                 let g = (255.0 * (1.0 - (d / depth_max_m).clamp(0.0, 1.0))) as u8;
@@ -120,6 +136,9 @@ mod tests {
         let header = std::str::from_utf8(&b[10..10 + hl]).unwrap();
         assert!(header.contains("'shape': (2, 3)"), "{header}");
         assert_eq!(b.len(), 10 + hl + 24);
-        assert_eq!(f32::from_le_bytes(b[10 + hl + 20..].try_into().unwrap()), 5.0);
+        assert_eq!(
+            f32::from_le_bytes(b[10 + hl + 20..].try_into().unwrap()),
+            5.0
+        );
     }
 }

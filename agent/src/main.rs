@@ -11,12 +11,18 @@ use indicatif::{ProgressBar, ProgressStyle};
 use stbooster::config::{default_data_dir, Config};
 use stbooster::io;
 use stbooster_scenes::episodes::{load_split, EpisodeFile};
-use stbooster_scenes::generate::{self, episodes_dir, read_manifest, GenerateOptions, GENERATOR_VERSION};
+use stbooster_scenes::generate::{
+    self, episodes_dir, read_manifest, GenerateOptions, GENERATOR_VERSION,
+};
 use stbooster_scenes::Action;
 use stbooster_simbridge::{BridgeSimulator, Panorama, SimConfig, Simulator};
 
 #[derive(Parser, Debug)]
-#[command(name = "stbooster", version, about = "ST-Booster: vision-and-language navigation in continuous environments")]
+#[command(
+    name = "stbooster",
+    version,
+    about = "ST-Booster: vision-and-language navigation in continuous environments"
+)]
 struct Cli {
     /// Log filter (also RUST_LOG), e.g. `info`, `debug`, `stbooster=debug`.
     #[arg(long, global = true, default_value = "info")]
@@ -195,11 +201,20 @@ fn load_config(path: Option<&Path>) -> Result<Config> {
     }
 }
 
-fn find_episode<'a>(file: &'a EpisodeFile, split: &str, id: &str) -> Result<&'a stbooster_scenes::episodes::Episode> {
+fn find_episode<'a>(
+    file: &'a EpisodeFile,
+    split: &str,
+    id: &str,
+) -> Result<&'a stbooster_scenes::episodes::Episode> {
     file.episodes
         .iter()
         .find(|e| e.episode_id.to_string() == id)
-        .with_context(|| format!("split {split}: no episode with episode_id {id} ({} episodes)", file.episodes.len()))
+        .with_context(|| {
+            format!(
+                "split {split}: no episode with episode_id {id} ({} episodes)",
+                file.episodes.len()
+            )
+        })
 }
 
 fn panorama(a: PanoramaArgs) -> Result<ExitCode> {
@@ -213,15 +228,24 @@ fn panorama(a: PanoramaArgs) -> Result<ExitCode> {
     let mut pano = Panorama::new(&cfg.sim);
     let t = Instant::now();
     sim.panorama(&mut pano)?;
-    tracing::info!(ms = format!("{:.1}", t.elapsed().as_secs_f64() * 1e3), "panorama rendered");
+    tracing::info!(
+        ms = format!("{:.1}", t.elapsed().as_secs_f64() * 1e3),
+        "panorama rendered"
+    );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     for i in 0..stbooster_simbridge::VIEWS {
-        io::save_png(&a.out.join(format!("rgb_{i:02}.png")), &io::view_image(&pano, i))?;
+        io::save_png(
+            &a.out.join(format!("rgb_{i:02}.png")),
+            &io::view_image(&pano, i),
+        )?;
     }
     let (v, h, w) = pano.depth.dim();
     let depth: Vec<f32> = pano.depth.iter().copied().collect();
     io::write_npy_f32(&a.out.join("depth.npy"), &[v, h, w], &depth)?;
-    io::save_png(&a.out.join("panorama.png"), &io::stitched(&pano, cfg.sim.depth_max_m as f32))?;
+    io::save_png(
+        &a.out.join("panorama.png"),
+        &io::stitched(&pano, cfg.sim.depth_max_m as f32),
+    )?;
     // top-down: reference path (blue), start (green) with its heading, goal (red) and its 3 m radius
     let td = sim.topdown(600)?;
     let mut img = io::topdown_image(&td);
@@ -235,12 +259,24 @@ fn panorama(a: PanoramaArgs) -> Result<ExitCode> {
     let r = ep.goals[0].radius.unwrap_or(3.0) * scale;
     for k in 0..360 {
         let t = (k as f64).to_radians();
-        io::disc(&mut img, g.0 + r * t.cos(), g.1 + r * t.sin(), 1.0, Rgb([220, 40, 40]));
+        io::disc(
+            &mut img,
+            g.0 + r * t.cos(),
+            g.1 + r * t.sin(),
+            1.0,
+            Rgb([220, 40, 40]),
+        );
     }
     io::disc(&mut img, g.0, g.1, 6.0, Rgb([220, 40, 40]));
     let s = px(&pose.position);
     let f = pose.forward();
-    io::line(&mut img, s, (s.0 + f[0] * 0.6 * scale, s.1 + f[1] * 0.6 * scale), 2.0, Rgb([20, 160, 40]));
+    io::line(
+        &mut img,
+        s,
+        (s.0 + f[0] * 0.6 * scale, s.1 + f[1] * 0.6 * scale),
+        2.0,
+        Rgb([20, 160, 40]),
+    );
     io::disc(&mut img, s.0, s.1, 6.0, Rgb([20, 160, 40]));
     io::save_png(&a.out.join("topdown.png"), &img)?;
     println!(
@@ -277,9 +313,19 @@ fn ms(t: Instant, n: usize) -> f64 {
 fn bench(a: BenchArgs) -> Result<ExitCode> {
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let file = load_split(&episodes_dir(&data), "val_unseen")?;
-    let eps: Vec<_> = file.episodes.iter().step_by(12).take(a.episodes.max(1)).collect();
+    let eps: Vec<_> = file
+        .episodes
+        .iter()
+        .step_by(12)
+        .take(a.episodes.max(1))
+        .collect();
     println!("| measurement | value |\n| --- | --- |");
-    let sizes: [(&str, usize, usize); 4] = [("RGB 224², depth 256² (VLN-CE)", 224, 256), ("224²", 224, 224), ("128² (CPU default)", 128, 128), ("64²", 64, 64)];
+    let sizes: [(&str, usize, usize); 4] = [
+        ("RGB 224², depth 256² (VLN-CE)", 224, 256),
+        ("224²", 224, 224),
+        ("128² (CPU default)", 128, 128),
+        ("64²", 64, 64),
+    ];
     for (name, rgb, depth) in sizes {
         let cfg = SimConfig {
             rgb_height: rgb,
@@ -300,7 +346,10 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
             }
             total += ms(t, a.iters);
         }
-        println!("| panorama (12 views RGB-D) {name} | {:.1} ms |", total / eps.len() as f64);
+        println!(
+            "| panorama (12 views RGB-D) {name} | {:.1} ms |",
+            total / eps.len() as f64
+        );
     }
     let cfg = Config::cpu_default().sim;
     let mut sim = BridgeSimulator::new(&cfg, &data)?;
@@ -311,7 +360,10 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
     for _ in 0..n {
         sim.read_pose()?;
     }
-    println!("| Rust↔Python round trip (get_pose) | {:.1} µs |", ms(t, n) * 1e3);
+    println!(
+        "| Rust↔Python round trip (get_pose) | {:.1} µs |",
+        ms(t, n) * 1e3
+    );
     let mut steps = 0;
     let mut step_time = 0.0;
     let mut follow_time = 0.0;
@@ -331,8 +383,14 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
             steps += 1;
         }
     }
-    println!("| low-level action (step + pose read back) | {:.3} ms |", step_time * 1e3 / steps as f64);
-    println!("| shortest-path next action (Rust, grid) | {:.3} ms |", follow_time * 1e3 / steps as f64);
+    println!(
+        "| low-level action (step + pose read back) | {:.3} ms |",
+        step_time * 1e3 / steps as f64
+    );
+    println!(
+        "| shortest-path next action (Rust, grid) | {:.3} ms |",
+        follow_time * 1e3 / steps as f64
+    );
     // cold: a new goal each query (one Dijkstra field); warm: the same goal from new starts
     let (mut cold, mut warm, mut nc, mut nw) = (0.0, 0.0, 0, 0);
     for ep in &eps {
@@ -352,7 +410,13 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
             nw += 1;
         }
     }
-    println!("| geodesic distance, new goal (Rust, grid: Dijkstra + string pulling) | {:.3} ms |", cold * 1e3 / nc as f64);
-    println!("| geodesic distance, cached goal field | {:.3} ms |", warm * 1e3 / nw as f64);
+    println!(
+        "| geodesic distance, new goal (Rust, grid: Dijkstra + string pulling) | {:.3} ms |",
+        cold * 1e3 / nc as f64
+    );
+    println!(
+        "| geodesic distance, cached goal field | {:.3} ms |",
+        warm * 1e3 / nw as f64
+    );
     Ok(ExitCode::SUCCESS)
 }

@@ -333,7 +333,11 @@ impl FurnitureKind {
             ],
             Counter | Stove => vec![
                 bx([0.0, 0.43, 0.0], [hw, 0.43, hd], Tint::Main),
-                bx([0.0, 0.88, 0.0], [hw, 0.02, hd], if self == Stove { DARK } else { STEEL }),
+                bx(
+                    [0.0, 0.88, 0.0],
+                    [hw, 0.02, hd],
+                    if self == Stove { DARK } else { STEEL },
+                ),
             ],
             Toilet => vec![
                 Part::Cyl {

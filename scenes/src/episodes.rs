@@ -88,8 +88,11 @@ impl Vocab {
         set.dedup();
         let mut itos = vec!["<PAD>".to_string(), "<UNK>".to_string()];
         itos.extend(set);
-        let stoi: BTreeMap<String, i64> =
-            itos.iter().enumerate().map(|(i, w)| (w.clone(), i as i64)).collect();
+        let stoi: BTreeMap<String, i64> = itos
+            .iter()
+            .enumerate()
+            .map(|(i, w)| (w.clone(), i as i64))
+            .collect();
         Vocab {
             word_list: itos.clone(),
             word2idx_dict: stoi.clone(),
@@ -217,7 +220,10 @@ pub fn load_split(episodes_dir: &Path, split: &str) -> Result<EpisodeFile> {
 }
 
 /// Loads a split's dense ground truth.
-pub fn load_ground_truth(episodes_dir: &Path, split: &str) -> Result<BTreeMap<String, GroundTruth>> {
+pub fn load_ground_truth(
+    episodes_dir: &Path,
+    split: &str,
+) -> Result<BTreeMap<String, GroundTruth>> {
     let (_, path) = split_paths(episodes_dir, split);
     read_json(&path)
 }
@@ -231,7 +237,11 @@ fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
             message: message.into(),
         };
         if ep.start_position.iter().any(|v| !v.is_finite()) {
-            return Err(bad("start_position", format!("{:?}", ep.start_position), "must be finite"));
+            return Err(bad(
+                "start_position",
+                format!("{:?}", ep.start_position),
+                "must be finite",
+            ));
         }
         let qn: f64 = ep.start_rotation.iter().map(|v| v * v).sum::<f64>().sqrt();
         if !(qn - 1.0).abs().lt(&1e-2) {
@@ -242,10 +252,18 @@ fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
             ));
         }
         if ep.goals.is_empty() {
-            return Err(bad("goals", "[]".into(), "an episode needs at least one goal"));
+            return Err(bad(
+                "goals",
+                "[]".into(),
+                "an episode needs at least one goal",
+            ));
         }
         if ep.reference_path.is_empty() {
-            return Err(bad("reference_path", "[]".into(), "must hold at least one point"));
+            return Err(bad(
+                "reference_path",
+                "[]".into(),
+                "must hold at least one point",
+            ));
         }
     }
     Ok(())
@@ -265,7 +283,10 @@ mod tests {
     fn write(dir: &Path, split: &str, text: &str) {
         let (p, _) = split_paths(dir, split);
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-        let mut enc = flate2::write::GzEncoder::new(std::fs::File::create(&p).unwrap(), flate2::Compression::default());
+        let mut enc = flate2::write::GzEncoder::new(
+            std::fs::File::create(&p).unwrap(),
+            flate2::Compression::default(),
+        );
         enc.write_all(text.as_bytes()).unwrap();
         enc.finish().unwrap();
     }
@@ -290,13 +311,19 @@ mod tests {
     #[test]
     fn malformed_episode_names_file_and_field() {
         let dir = tempfile::tempdir().unwrap();
-        let broken = R2R_CE.replace("\"start_position\": [-16.267200469970703, 0.1518409252166748, 0.7131189703941345]", "\"start_position\": [1.0, 2.0]");
+        let broken = R2R_CE.replace(
+            "\"start_position\": [-16.267200469970703, 0.1518409252166748, 0.7131189703941345]",
+            "\"start_position\": [1.0, 2.0]",
+        );
         write(dir.path(), "val_seen", &broken);
         let err = load_split(dir.path(), "val_seen").unwrap_err().to_string();
         assert!(err.contains("val_seen.json.gz"), "{err}");
         assert!(err.contains("episodes[0].start_position"), "{err}");
 
-        let not_unit = R2R_CE.replace("[0, 0.9996342451582179, 0, 0.027044334145706258]", "[0, 2, 0, 0]");
+        let not_unit = R2R_CE.replace(
+            "[0, 0.9996342451582179, 0, 0.027044334145706258]",
+            "[0, 2, 0, 0]",
+        );
         write(dir.path(), "test", &not_unit);
         let err = load_split(dir.path(), "test").unwrap_err().to_string();
         assert!(err.contains("episodes[0].start_rotation"), "{err}");

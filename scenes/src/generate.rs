@@ -115,8 +115,16 @@ struct HouseOut {
     house: House,
     graph: ViewpointGraph,
     /// Paths per split name.
-    paths: Vec<(&'static str, Vec<PathSample>, Vec<Vec<String>>, Vec<GroundTruthDraft>)>,
+    paths: Vec<SplitPaths>,
 }
+
+/// One split's reference paths in a house: the samples, their phrasings and dense ground truth.
+type SplitPaths = (
+    &'static str,
+    Vec<PathSample>,
+    Vec<Vec<String>>,
+    Vec<GroundTruthDraft>,
+);
 
 struct GroundTruthDraft {
     locations: Vec<[f64; 3]>,
@@ -185,7 +193,11 @@ fn sample_paths(
 
 /// Dense low-level ground truth: the follower walks the reference path viewpoint by viewpoint
 /// on the grid, recording every position (start included) and action, STOP last.
-pub fn dense_ground_truth(grid: &mut NavGrid, points: &[P2], heading: f64) -> (Vec<[f64; 3]>, Vec<i64>) {
+pub fn dense_ground_truth(
+    grid: &mut NavGrid,
+    points: &[P2],
+    heading: f64,
+) -> (Vec<[f64; 3]>, Vec<i64>) {
     let turn = 15f64.to_radians();
     let mut p = points[0];
     let mut h = heading;
@@ -219,12 +231,21 @@ fn build_house(opts: &GenerateOptions, index: usize, split_of_house: &'static st
     let seed = house_seed(opts.seed, index);
     let scene_id = format!("house_{index:04}");
     let house = House::generate(&scene_id, seed);
-    let mut grid = NavGrid::rasterize(house.footprint, &house.obstacles(), opts.cell_size_m, opts.agent_radius_m, 0.25);
+    let mut grid = NavGrid::rasterize(
+        house.footprint,
+        &house.obstacles(),
+        opts.cell_size_m,
+        opts.agent_radius_m,
+        0.25,
+    );
     let graph = ViewpointGraph::build(&house, &grid, seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA11CE);
     let mut taken = vec![];
     let plan: Vec<(&'static str, usize)> = if split_of_house == "train" {
-        vec![("train", opts.train_paths_per_house), ("val_seen", opts.val_seen_paths_per_house)]
+        vec![
+            ("train", opts.train_paths_per_house),
+            ("val_seen", opts.val_seen_paths_per_house),
+        ]
     } else {
         vec![(split_of_house, opts.eval_paths_per_house)]
     };
@@ -235,7 +256,13 @@ fn build_house(opts: &GenerateOptions, index: usize, split_of_house: &'static st
         let mut gts = vec![];
         for s in &samples {
             let pts: Vec<P2> = s.vps.iter().map(|&v| graph.p2(v)).collect();
-            texts.push(instructions::generate(&house, &pts, s.heading, opts.instructions_per_path, &mut rng));
+            texts.push(instructions::generate(
+                &house,
+                &pts,
+                s.heading,
+                opts.instructions_per_path,
+                &mut rng,
+            ));
             let (locations, actions) = dense_ground_truth(&mut grid, &pts, s.heading);
             gts.push(GroundTruthDraft { locations, actions });
         }
@@ -255,12 +282,22 @@ fn write_scene(data: &Path, h: &HouseOut, opts: &GenerateOptions) -> Result<()> 
     write_atomic(&dir.join("house.xml"), house_mjcf(&h.house).as_bytes())?;
     write_json(&dir.join("house.json"), &h.house)?;
     write_json(&dir.join("viewpoints.json"), &h.graph)?;
-    let grid = NavGrid::rasterize(h.house.footprint, &h.house.obstacles(), opts.cell_size_m, opts.agent_radius_m, 0.25);
+    let grid = NavGrid::rasterize(
+        h.house.footprint,
+        &h.house.obstacles(),
+        opts.cell_size_m,
+        opts.agent_radius_m,
+        0.25,
+    );
     grid.save(&dir)
 }
 
 /// Generates the whole data set into `data`, returning its manifest.
-pub fn generate(data: &Path, opts: &GenerateOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Manifest> {
+pub fn generate(
+    data: &Path,
+    opts: &GenerateOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Manifest> {
     let total = opts.train_houses + opts.val_unseen_houses + opts.test_houses;
     if total == 0 {
         return Err(SceneError::Generation("no houses requested".into()));
@@ -298,7 +335,10 @@ pub fn generate(data: &Path, opts: &GenerateOptions, progress: &(dyn Fn(usize, u
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(SceneError::Generation("a worker panicked".into()))))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(SceneError::Generation("a worker panicked".into())))
+            })
             .collect()
     });
     for r in results {
@@ -334,8 +374,11 @@ pub fn generate(data: &Path, opts: &GenerateOptions, progress: &(dyn Fn(usize, u
                     used = true;
                     trajectory_id += 1;
                     trajectories += 1;
-                    let reference_path: Vec<[f64; 3]> =
-                        sample.vps.iter().map(|&v| h.graph.viewpoints[v].position).collect();
+                    let reference_path: Vec<[f64; 3]> = sample
+                        .vps
+                        .iter()
+                        .map(|&v| h.graph.viewpoints[v].position)
+                        .collect();
                     let goal = *reference_path.last().expect("paths have ≥ 4 viewpoints");
                     for text in phrasings {
                         let episode_id = episodes.len() as i64 + 1;
@@ -363,7 +406,11 @@ pub fn generate(data: &Path, opts: &GenerateOptions, progress: &(dyn Fn(usize, u
                             GroundTruth {
                                 locations: g.locations.clone(),
                                 actions: g.actions.clone(),
-                                forward_steps: g.actions.iter().filter(|&&a| a == Action::Forward.code() as i64).count(),
+                                forward_steps: g
+                                    .actions
+                                    .iter()
+                                    .filter(|&&a| a == Action::Forward.code() as i64)
+                                    .count(),
                             },
                         );
                     }
@@ -392,7 +439,8 @@ pub fn generate(data: &Path, opts: &GenerateOptions, progress: &(dyn Fn(usize, u
         options: opts.clone(),
         splits: counts,
     };
-    let text = serde_json::to_string_pretty(&manifest).map_err(|e| SceneError::Generation(e.to_string()))?;
+    let text = serde_json::to_string_pretty(&manifest)
+        .map_err(|e| SceneError::Generation(e.to_string()))?;
     write_atomic(&manifest_path(data), (text + "\n").as_bytes())?;
     Ok(manifest)
 }

@@ -38,7 +38,7 @@ pub fn heading_to_quat(heading: f64) -> [f64; 4] {
 /// vertical axis (non-yaw components above 1e-3 after normalisation).
 pub fn quat_to_heading(q: [f64; 4]) -> Option<f64> {
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if !(n > 1e-9) {
+    if n.is_nan() || n <= 1e-9 {
         return None;
     }
     let [x, y, z, w] = q.map(|v| v / n);

@@ -118,7 +118,9 @@ fn events(house: &House, path: &[P2], start_heading: f64) -> Vec<Event> {
     ev
 }
 
-const NUMBERS: [&str; 8] = ["one", "two", "three", "four", "five", "six", "seven", "eight"];
+const NUMBERS: [&str; 8] = [
+    "one", "two", "three", "four", "five", "six", "seven", "eight",
+];
 
 fn pick<'a, R: Rng>(rng: &mut R, xs: &[&'a str]) -> &'a str {
     xs.choose(rng).copied().unwrap_or("")
@@ -142,7 +144,9 @@ pub fn generate<R: Rng>(
     rng: &mut R,
 ) -> Vec<String> {
     let ev = events(house, path, start_heading);
-    (0..n).map(|variant| realise(house, &ev, variant, rng)).collect()
+    (0..n)
+        .map(|variant| realise(house, &ev, variant, rng))
+        .collect()
 }
 
 fn landmark<R: Rng>(house: &House, f: usize, rng: &mut R, colour: bool) -> String {
@@ -171,17 +175,37 @@ fn realise<R: Rng>(house: &House, ev: &[Event], variant: usize, rng: &mut R) -> 
         let colour = rng.gen_bool(0.8);
         let c = match e {
             Event::Orient(t) => match t {
-                Turn::Around => pick(rng, &["turn around", "turn around to face the other way", "spin around"]).to_string(),
+                Turn::Around => pick(
+                    rng,
+                    &[
+                        "turn around",
+                        "turn around to face the other way",
+                        "spin around",
+                    ],
+                )
+                .to_string(),
                 _ => format!("{} {}", pick(rng, &["turn", "face", "go"]), turn_word(*t)),
             },
             Event::Exit(r) => format!(
                 "{} the {}",
-                pick(rng, &["exit", "leave", "walk out of", "go out of", "step out of"]),
+                pick(
+                    rng,
+                    &["exit", "leave", "walk out of", "go out of", "step out of"]
+                ),
                 room_name(house, *r, rng)
             ),
             Event::Enter(r) => format!(
                 "{} the {}",
-                pick(rng, &["enter", "go into", "walk into", "head into", "continue into"]),
+                pick(
+                    rng,
+                    &[
+                        "enter",
+                        "go into",
+                        "walk into",
+                        "head into",
+                        "continue into"
+                    ]
+                ),
                 room_name(house, *r, rng)
             ),
             Event::Turn(t) => match t {
@@ -198,7 +222,10 @@ fn realise<R: Rng>(house: &House, ev: &[Event], variant: usize, rng: &mut R) -> 
             },
             Event::Pass(f) => format!(
                 "{} {}",
-                pick(rng, &["walk past", "go past", "pass", "walk by", "continue past"]),
+                pick(
+                    rng,
+                    &["walk past", "go past", "pass", "walk by", "continue past"]
+                ),
                 landmark(house, *f, rng, colour)
             ),
             Event::Walk(d) => {
@@ -210,16 +237,33 @@ fn realise<R: Rng>(house: &House, ev: &[Event], variant: usize, rng: &mut R) -> 
                         NUMBERS[m - 1]
                     )
                 } else {
-                    pick(rng, &["go straight", "walk straight ahead", "keep going forward", "continue straight"]).to_string()
+                    pick(
+                        rng,
+                        &[
+                            "go straight",
+                            "walk straight ahead",
+                            "keep going forward",
+                            "continue straight",
+                        ],
+                    )
+                    .to_string()
                 }
             }
             Event::Stop { room, landmark: lm } => {
                 let verb = pick(rng, &["stop", "wait", "come to a stop", "halt"]);
                 let prep = pick(rng, &["next to", "near", "beside", "in front of", "by"]);
                 match (lm, rng.gen_range(0..3)) {
-                    (Some(f), 0) => format!("{verb} in the {} {prep} {}", room_name(house, *room, rng), landmark(house, *f, rng, colour)),
+                    (Some(f), 0) => format!(
+                        "{verb} in the {} {prep} {}",
+                        room_name(house, *room, rng),
+                        landmark(house, *f, rng, colour)
+                    ),
                     (Some(f), _) => format!("{verb} {prep} {}", landmark(house, *f, rng, colour)),
-                    (None, _) => format!("{verb} {} the {}", pick(rng, &["in", "inside", "once you are in"]), room_name(house, *room, rng)),
+                    (None, _) => format!(
+                        "{verb} {} the {}",
+                        pick(rng, &["in", "inside", "once you are in"]),
+                        room_name(house, *room, rng)
+                    ),
                 }
             }
         };

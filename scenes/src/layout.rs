@@ -165,7 +165,8 @@ impl House {
     pub fn generate(scene_id: &str, seed: u64) -> House {
         // A layout whose rooms cannot all be joined by doorways is redrawn with the next sub-seed.
         for attempt in 0u64.. {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ attempt.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed ^ attempt.wrapping_mul(0x9E37_79B9_7F4A_7C15));
             if let Some(h) = try_generate(scene_id, seed, &mut rng) {
                 return h;
             }
@@ -343,11 +344,19 @@ fn shared_wall(a: &Rect, b: &Rect) -> Option<(bool, f64, f64, f64)> {
     let zs = (a.z0.max(b.z0), a.z1.min(b.z1));
     let xs = (a.x0.max(b.x0), a.x1.min(b.x1));
     if ((a.x1 - b.x0).abs() < eps || (b.x1 - a.x0).abs() < eps) && zs.1 > zs.0 {
-        let line = if (a.x1 - b.x0).abs() < eps { a.x1 } else { a.x0 };
+        let line = if (a.x1 - b.x0).abs() < eps {
+            a.x1
+        } else {
+            a.x0
+        };
         return Some((false, line, zs.0, zs.1));
     }
     if ((a.z1 - b.z0).abs() < eps || (b.z1 - a.z0).abs() < eps) && xs.1 > xs.0 {
-        let line = if (a.z1 - b.z0).abs() < eps { a.z1 } else { a.z0 };
+        let line = if (a.z1 - b.z0).abs() < eps {
+            a.z1
+        } else {
+            a.z0
+        };
         return Some((true, line, xs.0, xs.1));
     }
     None
@@ -483,14 +492,16 @@ fn place_furniture(house: &mut House, rng: &mut ChaCha8Rng) {
                 let Some(f) = propose(kind, &inner, index, ri, rng) else {
                     break;
                 };
-                let blocked_door = !kind.walkable()
-                    && keepouts.iter().any(|k| k.overlaps(&f.bounds.expand(0.05)));
+                let blocked_door =
+                    !kind.walkable() && keepouts.iter().any(|k| k.overlaps(&f.bounds.expand(0.05)));
                 let collides = placed.iter().any(|p| {
                     !(p.kind.walkable() || kind.walkable())
                         && p.bounds.expand(0.15).overlaps(&f.bounds)
                 });
                 let rug_clash = kind.walkable()
-                    && placed.iter().any(|p| p.kind.walkable() && p.bounds.overlaps(&f.bounds));
+                    && placed
+                        .iter()
+                        .any(|p| p.kind.walkable() && p.bounds.overlaps(&f.bounds));
                 if blocked_door || collides || rug_clash {
                     continue;
                 }
@@ -516,7 +527,12 @@ fn propose(
     rng: &mut ChaCha8Rng,
 ) -> Option<Furniture> {
     let (w, d) = kind.size();
-    let fronts = [P2::new(0.0, 1.0), P2::new(0.0, -1.0), P2::new(1.0, 0.0), P2::new(-1.0, 0.0)];
+    let fronts = [
+        P2::new(0.0, 1.0),
+        P2::new(0.0, -1.0),
+        P2::new(1.0, 0.0),
+        P2::new(-1.0, 0.0),
+    ];
     let front = fronts[rng.gen_range(0..4)];
     // extents along x and z once rotated
     let (ex, ez) = if front.x == 0.0 { (w, d) } else { (d, w) };
@@ -563,10 +579,7 @@ fn propose(
             let c = inner.centre();
             let jx = (inner.width() - ex).max(0.0) / 2.0 * 0.4;
             let jz = (inner.depth() - ez).max(0.0) / 2.0 * 0.4;
-            P2::new(
-                c.x + rng.gen_range(-jx..=jx),
-                c.y + rng.gen_range(-jz..=jz),
-            )
+            P2::new(c.x + rng.gen_range(-jx..=jx), c.y + rng.gen_range(-jz..=jz))
         }
     };
     let centre = P2::new(r4(centre.x), r4(centre.y));
@@ -583,7 +596,11 @@ fn propose(
         .map(|p| match p {
             Part::Box { c, h, tint } => {
                 let wc = to_world(c[0], c[2]);
-                let (hx, hz) = if front.x == 0.0 { (h[0], h[2]) } else { (h[2], h[0]) };
+                let (hx, hz) = if front.x == 0.0 {
+                    (h[0], h[2])
+                } else {
+                    (h[2], h[0])
+                };
                 Prim::Box {
                     c: [r4(wc.x), r4(c[1]), r4(wc.y)],
                     h: [r4(hx), r4(h[1]), r4(hz)],
@@ -628,8 +645,16 @@ fn room_connected(inner: &Rect, furniture: &[Furniture], door_pts: &[P2]) -> boo
     let clear = 0.15;
     let nx = (inner.width() / cell).floor() as usize;
     let nz = (inner.depth() / cell).floor() as usize;
-    let obstacles: Vec<Footprint> = furniture.iter().flat_map(|f| f.obstacle_footprints()).collect();
-    let centre = |i: usize, j: usize| P2::new(inner.x0 + (i as f64 + 0.5) * cell, inner.z0 + (j as f64 + 0.5) * cell);
+    let obstacles: Vec<Footprint> = furniture
+        .iter()
+        .flat_map(|f| f.obstacle_footprints())
+        .collect();
+    let centre = |i: usize, j: usize| {
+        P2::new(
+            inner.x0 + (i as f64 + 0.5) * cell,
+            inner.z0 + (j as f64 + 0.5) * cell,
+        )
+    };
     let mut free = vec![false; nx * nz];
     for j in 0..nz {
         for i in 0..nx {
@@ -662,7 +687,12 @@ fn room_connected(inner: &Rect, furniture: &[Furniture], door_pts: &[P2]) -> boo
     let mut count = 0;
     while let Some((i, j)) = stack.pop() {
         count += 1;
-        let nb = [(i.wrapping_sub(1), j), (i + 1, j), (i, j.wrapping_sub(1)), (i, j + 1)];
+        let nb = [
+            (i.wrapping_sub(1), j),
+            (i + 1, j),
+            (i, j.wrapping_sub(1)),
+            (i, j + 1),
+        ];
         for (a, b) in nb {
             if a < nx && b < nz && free[b * nx + a] && !seen[b * nx + a] {
                 seen[b * nx + a] = true;
@@ -686,7 +716,11 @@ mod tests {
                 serde_json::to_string(&a).unwrap(),
                 serde_json::to_string(&b).unwrap()
             );
-            assert!((3..=8).contains(&a.rooms.len()), "seed {seed}: {} rooms", a.rooms.len());
+            assert!(
+                (3..=8).contains(&a.rooms.len()),
+                "seed {seed}: {} rooms",
+                a.rooms.len()
+            );
             assert!(a.doors.len() >= a.rooms.len() - 1);
             assert!(a.wall_height_m >= 2.5 && a.wall_height_m <= 3.0);
             for d in &a.doors {

@@ -172,13 +172,14 @@ impl NavGrid {
     /// Writes `nav.png` (free = 255) and `nav_meta.json` into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         let png = dir.join("nav.png");
-        let img = image::GrayImage::from_fn(self.meta.width as u32, self.meta.height as u32, |c, r| {
-            image::Luma([if self.free[r as usize * self.meta.width + c as usize] {
-                255
-            } else {
-                0
-            }])
-        });
+        let img =
+            image::GrayImage::from_fn(self.meta.width as u32, self.meta.height as u32, |c, r| {
+                image::Luma([if self.free[r as usize * self.meta.width + c as usize] {
+                    255
+                } else {
+                    0
+                }])
+            });
         img.save(&png).map_err(|e| SceneError::Image {
             path: png.clone(),
             message: e.to_string(),
@@ -274,7 +275,8 @@ impl NavGrid {
         for dr in -k..=k {
             for dc in -k..=k {
                 let (r, c) = (r0 + dr, c0 + dc);
-                if r < 0 || c < 0 || r as usize >= self.meta.height || c as usize >= self.meta.width {
+                if r < 0 || c < 0 || r as usize >= self.meta.height || c as usize >= self.meta.width
+                {
                     continue;
                 }
                 if !self.free[r as usize * self.meta.width + c as usize] {
@@ -392,7 +394,8 @@ impl NavGrid {
                 let mut best = (f[cur], cur);
                 for &(dr, dc) in MOVES.iter() {
                     if let Some(j) = self.move_ok(r, c, dr, dc) {
-                        let step = ((dr * dr + dc * dc) as f32).sqrt() * self.meta.cell_size_m as f32;
+                        let step =
+                            ((dr * dr + dc * dc) as f32).sqrt() * self.meta.cell_size_m as f32;
                         let v = f[j] + step;
                         if (v - f[cur]).abs() < 1e-3 && f[j] < best.0 {
                             best = (f[j], j);
@@ -409,7 +412,13 @@ impl NavGrid {
         };
         let mut raw: Vec<P2> = Vec::with_capacity(cells.len() + 2);
         raw.push(from);
-        raw.extend(cells.iter().skip(1).take(cells.len().saturating_sub(2)).map(|&i| self.cell_centre(i / w, i % w)));
+        raw.extend(
+            cells
+                .iter()
+                .skip(1)
+                .take(cells.len().saturating_sub(2))
+                .map(|&i| self.cell_centre(i / w, i % w)),
+        );
         raw.push(to);
         Some(self.string_pull(&raw))
     }
@@ -581,7 +590,10 @@ mod tests {
         let expected = 2.0 * (dd * dd - rho * rho).sqrt() + rho * arc; // 7.2026 m
         assert!((expected - 7.2026).abs() < 1e-3, "{expected}");
         let d = g.geodesic_distance(a, b);
-        assert!((d - expected).abs() < 0.05, "geodesic {d} vs hand-computed {expected}");
+        assert!(
+            (d - expected).abs() < 0.05,
+            "geodesic {d} vs hand-computed {expected}"
+        );
         // Euclidean would be shorter
         assert!(d > (b - a).norm() + 0.3);
         // in a straight leg the geodesic is the Euclidean distance

@@ -56,7 +56,7 @@ impl ViewpointGraph {
 
     /// Builds the graph of a house on its navigation grid.
     pub fn build(house: &House, grid: &NavGrid, seed: u64) -> ViewpointGraph {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005E_ED0F_u64);
         let mut pts: Vec<(P2, usize, bool)> = vec![];
         for d in &house.doors {
             let c = P2::new(d.centre[0], d.centre[1]);
@@ -122,7 +122,9 @@ impl ViewpointGraph {
             }
             sizes.push(size);
         }
-        let best = (0..sizes.len()).max_by_key(|&i| (sizes[i], usize::MAX - i)).unwrap_or(0);
+        let best = (0..sizes.len())
+            .max_by_key(|&i| (sizes[i], usize::MAX - i))
+            .unwrap_or(0);
         let mut remap = vec![usize::MAX; n];
         let mut viewpoints = vec![];
         for (i, (p, room, door)) in pts.iter().enumerate() {

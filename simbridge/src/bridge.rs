@@ -45,7 +45,9 @@ impl BridgeSimulator {
         init()?;
         let backend = Python::attach(|py| -> Result<Py<PyAny>> {
             let call = "simbridge.make_backend";
-            let m = py.import("simbridge").map_err(|e| py_err(py, "import simbridge", e))?;
+            let m = py
+                .import("simbridge")
+                .map_err(|e| py_err(py, "import simbridge", e))?;
             let json = py.import("json").map_err(|e| py_err(py, call, e))?;
             let dict = json
                 .call_method1("loads", (cfg.bridge_json(),))
@@ -98,7 +100,11 @@ impl BridgeSimulator {
                 Ok(dir)
             }
             BackendKind::Habitat => {
-                let base = self.cfg.habitat_scenes_dir.clone().unwrap_or_else(|| self.data_dir.join("scene_datasets"));
+                let base = self
+                    .cfg
+                    .habitat_scenes_dir
+                    .clone()
+                    .unwrap_or_else(|| self.data_dir.join("scene_datasets"));
                 let p = base.join(scene_id);
                 if !p.is_file() {
                     return Err(SceneError::MissingScene {
@@ -123,7 +129,10 @@ impl BridgeSimulator {
             BackendKind::Mujoco => Some(NavGrid::load(&path)?),
             BackendKind::Habitat => None,
         };
-        Python::attach(|py| self.call(py, "load_scene", (path.to_string_lossy().to_string(),)).map(|_| ()))?;
+        Python::attach(|py| {
+            self.call(py, "load_scene", (path.to_string_lossy().to_string(),))
+                .map(|_| ())
+        })?;
         self.scene_id = Some(scene_id.to_string());
         Ok(())
     }
@@ -143,12 +152,19 @@ impl BridgeSimulator {
             }
         }
         let res = Python::attach(|py| -> Result<()> {
-            match self.backend.bind(py).call_method1("set_pose", (pose.position.to_vec(), pose.rotation().to_vec())) {
+            match self.backend.bind(py).call_method1(
+                "set_pose",
+                (pose.position.to_vec(), pose.rotation().to_vec()),
+            ) {
                 Ok(_) => Ok(()),
                 Err(e) => {
                     let err = py_err(py, "backend.set_pose", e);
                     match err {
-                        SimError::Python { ref kind, ref message, .. } if kind == "InvalidPose" => Err(SimError::InvalidStart {
+                        SimError::Python {
+                            ref kind,
+                            ref message,
+                            ..
+                        } if kind == "InvalidPose" => Err(SimError::InvalidStart {
                             episode: episode.to_string(),
                             scene_id: scene_id.clone(),
                             position: pose.position,
@@ -169,17 +185,24 @@ impl BridgeSimulator {
     pub fn read_pose(&self) -> Result<Pose> {
         Python::attach(|py| {
             let r = self.call(py, "get_pose", ())?;
-            let (position, rotation): (Vec<f64>, Vec<f64>) = r.extract().map_err(|e: PyErr| py_err(py, "backend.get_pose -> (position, rotation)", e))?;
+            let (position, rotation): (Vec<f64>, Vec<f64>) = r
+                .extract()
+                .map_err(|e: PyErr| py_err(py, "backend.get_pose -> (position, rotation)", e))?;
             let bad = || SimError::Python {
                 call: "backend.get_pose".into(),
                 kind: "ValueError".into(),
-                message: format!("expected ([x, y, z], [x, y, z, w]), got ({position:?}, {rotation:?})"),
+                message: format!(
+                    "expected ([x, y, z], [x, y, z, w]), got ({position:?}, {rotation:?})"
+                ),
                 traceback: String::new(),
             };
             let pos: [f64; 3] = position.clone().try_into().map_err(|_| bad())?;
             let rot: [f64; 4] = rotation.clone().try_into().map_err(|_| bad())?;
             let heading = quat_to_heading(rot).ok_or_else(bad)?;
-            Ok(Pose { position: pos, heading })
+            Ok(Pose {
+                position: pos,
+                heading,
+            })
         })
     }
 }
@@ -313,7 +336,9 @@ impl Simulator for BridgeSimulator {
             let rgb: Vec<u8> = view.iter().copied().collect();
             let meta = tuple.get_item(1).map_err(conv)?;
             let get = |k: &str| -> Result<f64> {
-                meta.get_item(k).and_then(|v| v.extract::<f64>().map_err(Into::into)).map_err(conv)
+                meta.get_item(k)
+                    .and_then(|v| v.extract::<f64>())
+                    .map_err(conv)
             };
             Ok(TopDown {
                 rgb,

@@ -70,7 +70,10 @@ fn init_inner() -> std::result::Result<PathBuf, String> {
         let sys = py.import("sys").map_err(|e| e.to_string())?;
         let vi: (u32, u32) = sys
             .getattr("version_info")
-            .and_then(|v| v.get_item(0).and_then(|a| Ok((a.extract::<u32>()?, v.get_item(1)?.extract::<u32>()?))))
+            .and_then(|v| {
+                v.get_item(0)
+                    .and_then(|a| Ok((a.extract::<u32>()?, v.get_item(1)?.extract::<u32>()?)))
+            })
             .map_err(|e| e.to_string())?;
         let linked = format!("{}.{}", vi.0, vi.1);
         let vv = venv_version(&venv).unwrap_or_default();
@@ -83,9 +86,14 @@ fn init_inner() -> std::result::Result<PathBuf, String> {
             }
             .to_string());
         }
-        let site_packages = venv.join("lib").join(format!("python{linked}")).join("site-packages");
+        let site_packages = venv
+            .join("lib")
+            .join(format!("python{linked}"))
+            .join("site-packages");
         py.import("site")
-            .and_then(|site| site.call_method1("addsitedir", (site_packages.to_string_lossy().to_string(),)))
+            .and_then(|site| {
+                site.call_method1("addsitedir", (site_packages.to_string_lossy().to_string(),))
+            })
             .map_err(|e| e.to_string())?;
         Ok(())
     })?;
@@ -95,12 +103,14 @@ fn init_inner() -> std::result::Result<PathBuf, String> {
 
 /// Starts the embedded interpreter once (later calls return the same result).
 pub fn init() -> Result<PathBuf> {
-    VENV.get_or_init(init_inner).clone().map_err(|message| SimError::Python {
-        call: "initialise the embedded Python".into(),
-        kind: "InitError".into(),
-        message,
-        traceback: String::new(),
-    })
+    VENV.get_or_init(init_inner)
+        .clone()
+        .map_err(|message| SimError::Python {
+            call: "initialise the embedded Python".into(),
+            kind: "InitError".into(),
+            message,
+            traceback: String::new(),
+        })
 }
 
 /// Converts a Python exception into a typed error carrying its traceback.

@@ -11,7 +11,11 @@ use crate::common::{default_data, room_data, room_episode, small_data, tiny, ROO
 fn centre_depth(p: &Panorama, view: usize) -> f32 {
     let (_, h, w) = p.depth.dim();
     let (r, c) = (h / 2, w / 2);
-    (p.depth[[view, r - 1, c - 1]] + p.depth[[view, r - 1, c]] + p.depth[[view, r, c - 1]] + p.depth[[view, r, c]]) / 4.0
+    (p.depth[[view, r - 1, c - 1]]
+        + p.depth[[view, r - 1, c]]
+        + p.depth[[view, r, c - 1]]
+        + p.depth[[view, r, c]])
+        / 4.0
 }
 
 fn centre_rgb(p: &Panorama, view: usize) -> [u8; 3] {
@@ -34,7 +38,11 @@ fn depth_at_view_centres_matches_the_walls_and_rgb_their_colours() {
     let mut pano = Panorama::new(&cfg);
     let buffer = pano.rgb.as_ptr();
     sim.panorama(&mut pano).unwrap();
-    assert_eq!(buffer, pano.rgb.as_ptr(), "the backend writes into the caller's buffer");
+    assert_eq!(
+        buffer,
+        pano.rgb.as_ptr(),
+        "the backend writes into the caller's buffer"
+    );
     for view in 0..12 {
         // View i looks 30°·i counter-clockwise; the nearest wall's normal is at a multiple of 90°,
         // so the ray meets it at 0° or 30° off the normal: z-depth = half / cos(angle).
@@ -42,7 +50,10 @@ fn depth_at_view_centres_matches_the_walls_and_rgb_their_colours() {
         let off = off.min(90.0 - off).to_radians();
         let expected = ROOM_HALF_M / off.cos();
         let got = centre_depth(&pano, view) as f64;
-        assert!((got - expected).abs() < 0.02, "view {view}: depth {got} vs {expected}");
+        assert!(
+            (got - expected).abs() < 0.02,
+            "view {view}: depth {got} vs {expected}"
+        );
     }
     // ahead −z red, left −x green, behind +z blue, right +x yellow
     let [r, g, b] = centre_rgb(&pano, 0);
@@ -74,9 +85,20 @@ fn a_full_turn_returns_the_same_panorama() {
     assert!(wrap_angle(end.heading - start.heading).abs() < 1e-9);
     let mut b = Panorama::new(&cfg);
     sim.panorama(&mut b).unwrap();
-    let max_diff = a.rgb.iter().zip(b.rgb.iter()).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
+    let max_diff = a
+        .rgb
+        .iter()
+        .zip(b.rgb.iter())
+        .map(|(x, y)| x.abs_diff(*y))
+        .max()
+        .unwrap();
     assert!(max_diff <= 1, "rgb differs by {max_diff}");
-    let dmax = a.depth.iter().zip(b.depth.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    let dmax = a
+        .depth
+        .iter()
+        .zip(b.depth.iter())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
     assert!(dmax < 1e-4, "depth differs by {dmax}");
 }
 
@@ -90,9 +112,16 @@ fn frames_round_trip_through_the_bridge() {
         let x = -1.5 + 0.12 * k as f64;
         let z = 1.4 - 0.11 * k as f64;
         let pose = sim.reset(&room_episode(x, z, heading)).unwrap();
-        assert!((pose.position[0] - x).abs() < 1e-9 && (pose.position[2] - z).abs() < 1e-9, "{pose:?}");
+        assert!(
+            (pose.position[0] - x).abs() < 1e-9 && (pose.position[2] - z).abs() < 1e-9,
+            "{pose:?}"
+        );
         assert!(pose.position[1].abs() < 1e-9);
-        assert!(wrap_angle(pose.heading - heading).abs() < 1e-9, "{} vs {heading}", pose.heading);
+        assert!(
+            wrap_angle(pose.heading - heading).abs() < 1e-9,
+            "{} vs {heading}",
+            pose.heading
+        );
         // a turn left is counter-clockwise: +15° in habitat's heading
         let out = sim.step(Action::TurnLeft).unwrap();
         assert!(wrap_angle(out.pose.heading - heading - 15f64.to_radians()).abs() < 1e-9);
@@ -102,7 +131,10 @@ fn frames_round_trip_through_the_bridge() {
         if !f.collided {
             let dx = f.pose.position[0] - out.pose.position[0];
             let dz = f.pose.position[2] - out.pose.position[2];
-            assert!((dx + 0.25 * h.sin()).abs() < 1e-6 && (dz + 0.25 * h.cos()).abs() < 1e-6, "{dx} {dz}");
+            assert!(
+                (dx + 0.25 * h.sin()).abs() < 1e-6 && (dz + 0.25 * h.cos()).abs() < 1e-6,
+                "{dx} {dz}"
+            );
         }
     }
 }
@@ -119,11 +151,20 @@ fn forward_into_a_wall_stops_and_slides_along_it() {
     }
     let p = sim.pose().unwrap().position;
     assert!(collided);
-    assert!(p[2] >= -ROOM_HALF_M + 0.1 - 1e-3, "went into the wall: z = {}", p[2]);
-    assert!(p[2] < -ROOM_HALF_M + 0.1 + 0.01, "stopped short: z = {}", p[2]);
+    assert!(
+        p[2] >= -ROOM_HALF_M + 0.1 - 1e-3,
+        "went into the wall: z = {}",
+        p[2]
+    );
+    assert!(
+        p[2] < -ROOM_HALF_M + 0.1 + 0.01,
+        "stopped short: z = {}",
+        p[2]
+    );
     assert!(p[0].abs() < 1e-6, "no sideways drift head-on: x = {}", p[0]);
     // at 30° to the wall's normal: it slides toward −x along the wall
-    sim.reset(&room_episode(0.0, 0.0, 30f64.to_radians())).unwrap();
+    sim.reset(&room_episode(0.0, 0.0, 30f64.to_radians()))
+        .unwrap();
     for _ in 0..8 {
         sim.step(Action::Forward).unwrap();
     }
@@ -132,7 +173,12 @@ fn forward_into_a_wall_stops_and_slides_along_it() {
     let after = out.pose.position;
     assert!(out.collided);
     assert!(after[2] >= -ROOM_HALF_M + 0.1 - 1e-3);
-    assert!(before[0] - after[0] > 0.05, "no slide: x {} -> {}", before[0], after[0]);
+    assert!(
+        before[0] - after[0] > 0.05,
+        "no slide: x {} -> {}",
+        before[0],
+        after[0]
+    );
 }
 
 #[test]
@@ -142,7 +188,10 @@ fn start_inside_a_wall_is_a_clear_error() {
     let err = sim.reset(&room_episode(0.0, -1.98, 0.0)).unwrap_err();
     assert!(matches!(err, SimError::InvalidStart { .. }), "{err}");
     let msg = err.to_string();
-    assert!(msg.contains("room-1") && msg.contains("-1.98") && msg.contains("not navigable"), "{msg}");
+    assert!(
+        msg.contains("room-1") && msg.contains("-1.98") && msg.contains("not navigable"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -152,21 +201,38 @@ fn missing_scene_is_a_clear_error() {
     let mut ep = room_episode(0.0, 0.0, 0.0);
     ep.scene_id = "house_9999".into();
     let msg = sim.reset(&ep).unwrap_err().to_string();
-    assert!(msg.contains("house_9999") && msg.contains("not found") && msg.contains("scenes/house_9999"), "{msg}");
+    assert!(
+        msg.contains("house_9999")
+            && msg.contains("not found")
+            && msg.contains("scenes/house_9999"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn a_python_exception_carries_its_traceback() {
     let data = room_data();
     let scene = data.path().join("scenes").join("room");
-    std::fs::write(scene.join("house.xml"), "<mujoco><worldbody><geom type=\"nonsense\"/></worldbody></mujoco>").unwrap();
+    std::fs::write(
+        scene.join("house.xml"),
+        "<mujoco><worldbody><geom type=\"nonsense\"/></worldbody></mujoco>",
+    )
+    .unwrap();
     let mut sim = BridgeSimulator::new(&tiny(), data.path()).unwrap();
     let err = sim.reset(&room_episode(0.0, 0.0, 0.0)).unwrap_err();
     match &err {
-        SimError::Python { kind, traceback, message, .. } => {
+        SimError::Python {
+            kind,
+            traceback,
+            message,
+            ..
+        } => {
             assert_eq!(kind, "SceneError", "{err}");
             assert!(message.contains("house.xml"), "{message}");
-            assert!(traceback.contains("Traceback") && traceback.contains("mujoco_backend.py"), "{traceback}");
+            assert!(
+                traceback.contains("Traceback") && traceback.contains("mujoco_backend.py"),
+                "{traceback}"
+            );
         }
         other => panic!("expected a Python error, got {other}"),
     }
@@ -215,9 +281,21 @@ fn follower_reaches_every_default_val_unseen_goal() {
         let ne = sim.geodesic_distance(pos, goal).unwrap();
         worst = worst.max(ne);
         if !stopped || ne >= 3.0 {
-            failures.push(format!("episode {}: stopped {stopped}, distance to goal {ne:.2} m", ep.episode_id));
+            failures.push(format!(
+                "episode {}: stopped {stopped}, distance to goal {ne:.2} m",
+                ep.episode_id
+            ));
         }
     }
-    assert!(failures.is_empty(), "{} of {} failed:\n{}", failures.len(), file.episodes.len(), failures.join("\n"));
-    eprintln!("follower: {} episodes, worst final distance {worst:.3} m", file.episodes.len());
+    assert!(
+        failures.is_empty(),
+        "{} of {} failed:\n{}",
+        failures.len(),
+        file.episodes.len(),
+        failures.join("\n")
+    );
+    eprintln!(
+        "follower: {} episodes, worst final distance {worst:.3} m",
+        file.episodes.len()
+    );
 }

@@ -19,7 +19,10 @@ fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                out.insert(p.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(dir).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -40,9 +43,15 @@ fn the_same_seed_gives_byte_identical_files() {
     assert!(fa.len() > 10, "{:?}", fa.keys());
     assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
     for (k, v) in &fa {
-        assert!(fb[k] == *v, "{k} differs between two runs with the same seed");
+        assert!(
+            fb[k] == *v,
+            "{k} differs between two runs with the same seed"
+        );
     }
-    assert!(fa.iter().any(|(k, v)| fc.get(k) != Some(v)), "another seed gives other files");
+    assert!(
+        fa.iter().any(|(k, v)| fc.get(k) != Some(v)),
+        "another seed gives other files"
+    );
 }
 
 #[test]
@@ -62,10 +71,16 @@ fn episodes_follow_the_spec() {
             let g = &gt[&ep.episode_id.to_string()];
             assert_eq!(g.locations.len(), g.actions.len() + 1);
             assert_eq!(*g.actions.last().unwrap(), 0);
-            assert_eq!(g.forward_steps, g.actions.iter().filter(|a| **a == 1).count());
+            assert_eq!(
+                g.forward_steps,
+                g.actions.iter().filter(|a| **a == 1).count()
+            );
             let last = g.locations.last().unwrap();
             let goal = ep.goals[0].position;
-            assert!(((last[0] - goal[0]).powi(2) + (last[2] - goal[2]).powi(2)).sqrt() < 0.5, "dense path ends near the goal");
+            assert!(
+                ((last[0] - goal[0]).powi(2) + (last[2] - goal[2]).powi(2)).sqrt() < 0.5,
+                "dense path ends near the goal"
+            );
             let grid = NavGrid::load(&scene_dir(data, &ep.scene_id)).unwrap();
             for p in &ep.reference_path {
                 assert!(grid.is_navigable(P2::new(p[0], p[2])));
@@ -74,14 +89,23 @@ fn episodes_follow_the_spec() {
         // several phrasings per path
         let mut by_traj: BTreeMap<String, Vec<&str>> = BTreeMap::new();
         for ep in &file.episodes {
-            by_traj.entry(ep.trajectory_id.to_string()).or_default().push(&ep.instruction.instruction_text);
+            by_traj
+                .entry(ep.trajectory_id.to_string())
+                .or_default()
+                .push(&ep.instruction.instruction_text);
         }
-        assert!(by_traj.values().all(|v| v.len() == 2 && v[0] != v[1]), "{split}: {by_traj:?}");
+        assert!(
+            by_traj.values().all(|v| v.len() == 2 && v[0] != v[1]),
+            "{split}: {by_traj:?}"
+        );
     }
     // unseen houses are not train houses
     let train = load_split(&episodes_dir(data), "train").unwrap();
     let unseen = load_split(&episodes_dir(data), "val_unseen").unwrap();
-    assert!(unseen.episodes.iter().all(|u| train.episodes.iter().all(|t| t.scene_id != u.scene_id)));
+    assert!(unseen
+        .episodes
+        .iter()
+        .all(|u| train.episodes.iter().all(|t| t.scene_id != u.scene_id)));
 }
 
 #[test]
@@ -97,5 +121,8 @@ fn the_default_set_is_big_enough_to_train_on() {
     let (th, te) = count("train");
     let (uh, ue) = count("val_unseen");
     assert!(th >= 40 && te >= 1000, "train: {th} houses, {te} episodes");
-    assert!(uh >= 8 && ue >= 100, "val_unseen: {uh} houses, {ue} episodes");
+    assert!(
+        uh >= 8 && ue >= 100,
+        "val_unseen: {uh} houses, {ue} episodes"
+    );
 }
