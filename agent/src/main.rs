@@ -164,7 +164,8 @@ fn scenes_generate(a: GenerateArgs) -> Result<ExitCode> {
         ..GenerateOptions::default()
     };
     if a.if_changed {
-        if let Some(m) = read_manifest(&a.out) {
+        if let Some(mut m) = read_manifest(&a.out) {
+            m.options.threads = opts.threads; // not part of what is generated
             if m.generator_version == GENERATOR_VERSION && m.options == opts {
                 tracing::info!(dir = %a.out.display(), "scene set is up to date; not regenerating");
                 return Ok(ExitCode::SUCCESS);
