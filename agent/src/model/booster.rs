@@ -1,0 +1,685 @@
+//! ST-Booster end to end (paper Algorithm 1, SPEC §3): the network [`StBooster`] and its step
+//! loop [`StBooster::decide`]. A decision takes one panorama's encoded observation and the
+//! episode's [`Memory`] (topological map, grid map) and returns a [`Decision`]; it does no I/O.
+//!
+//! Algorithm 1: encode → WP → candidates `w` → `Update(G_{t−1}, M_{t−1}, w)` → ST-Booster → GAH →
+//! `Ĥ = δ·H + P` → re-sampled candidates `ŵ` → `Update(G_{t−1}, M_{t−1}, ŵ)` (from the *previous*
+//! maps) → ST-Booster → action. With the GAH off, stage 1 is skipped and `ŵ = w`.
+
+use std::collections::HashMap;
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{linear, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+use stbooster_simbridge::Pose;
+
+use super::cell2node::CellSource;
+use super::gah::{fuse, polar_resample, GahGrid, Hffn};
+use super::grid_map::{ego_to_world, world_to_ego, GridMap};
+use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
+use super::nn::{additive_mask, softmax, LinearLn};
+use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
+use super::pano::PanoEncoder;
+use super::policy::{
+    decide as fuse_rule, ActionLayout, ActionLogits, NodeKind as TokenKind, Policy,
+};
+use super::topo_map::{NodeId, NodeKind, TopoMap, STOP};
+use super::waypoint::{heatmap_probs, nms, Candidate, WaypointPredictor};
+use super::ModelConfig;
+
+/// Where the GAH is used (SPEC §3 config switches).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GahUse {
+    /// Never: one ST-Booster pass on the predictor's candidates.
+    Off,
+    /// At evaluation only (the paper's best).
+    #[default]
+    EvalOnly,
+    /// Also during fine-tuning.
+    AlsoFinetune,
+}
+
+/// One panorama, encoded (the encoders run outside: they are frozen, or trained separately).
+#[derive(Debug, Clone)]
+pub struct Observation {
+    pub pose: Pose,
+    /// Global RGB feature per view `[12, Dg]`.
+    pub rgb_global: Tensor,
+    /// Patch RGB features `[12, P, P, Dp]`, row-major.
+    pub rgb_patches: Vec<f32>,
+    /// `P`.
+    pub patch_grid: usize,
+    /// Depth feature per view `[12, Dd]`.
+    pub depth: Tensor,
+    /// Depth average-pooled to the patch grid `[12, P, P]`, metres.
+    pub pooled_depth: Vec<f32>,
+}
+
+/// The instruction, encoded: `[1, L, text_dim]` and its 0/1 mask `[1, L]`.
+#[derive(Debug, Clone)]
+pub struct EncodedText {
+    pub tokens: Tensor,
+    pub mask: Tensor,
+}
+
+/// An episode's memory: the maps of Algorithm 1.
+#[derive(Debug, Clone)]
+pub struct Memory {
+    pub topo: TopoMap,
+    pub grid: GridMap,
+    /// Decisions taken so far.
+    pub step: usize,
+    /// Cell2Node's `n'` of each visited node, kept from the step it was made.
+    pub cell_features: HashMap<NodeId, Vec<f32>>,
+}
+
+/// What a decision chose.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Choice {
+    Stop,
+    /// Go to ghost `node` at `position` (habitat frame).
+    Ghost {
+        node: NodeId,
+        position: [f64; 3],
+    },
+}
+
+/// One decision, with what the records and pictures need.
+#[derive(Debug, Clone)]
+pub struct Decision {
+    pub step: usize,
+    /// The visited node the agent stood on.
+    pub node: NodeId,
+    /// The predictor's candidates `w` (before GAH fusion).
+    pub candidates: Vec<Candidate>,
+    /// The candidates `ŵ` after fusion (equal to `w` with the GAH off).
+    pub fused_candidates: Vec<Candidate>,
+    pub choice: Choice,
+    /// The gate γ.
+    pub gamma: f32,
+    /// Probability of stopping under the fused logits.
+    pub stop_prob: f32,
+    /// The predicted GAH `[55 · 55]` of stage 1, when it ran.
+    pub gah: Option<Vec<f32>>,
+}
+
+/// The tensors of one ST-Booster pass, kept for losses.
+#[derive(Debug, Clone)]
+pub struct PassOutput {
+    pub mgaf: MgafOutputs,
+    pub logits: ActionLogits,
+    pub layout: ActionLayout,
+    /// Node id of each token.
+    pub tokens: Vec<NodeId>,
+    /// The GAH predicted from this pass's grid, `[1, 55, 55]`.
+    pub gah: Tensor,
+}
+
+/// The ST-Booster network.
+#[derive(Debug, Clone)]
+pub struct StBooster {
+    pub pano: PanoEncoder,
+    pub waypoint: WaypointPredictor,
+    grid_in: LinearLn,
+    text_proj: Option<Linear>,
+    pub mgaf: Mgaf,
+    pub hffn: Hffn,
+    pub policy: Policy,
+    gah_grid: GahGrid,
+    cfg: ModelConfig,
+}
+
+impl StBooster {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        if cfg.waypoint.input_dim != cfg.depth_dim {
+            candle_core::bail!(
+                "model.waypoint.input_dim = {} must equal model.depth_dim = {}",
+                cfg.waypoint.input_dim,
+                cfg.depth_dim
+            );
+        }
+        let h = cfg.hidden;
+        Ok(StBooster {
+            pano: PanoEncoder::new(vb.pp("pano"), cfg)?,
+            waypoint: WaypointPredictor::new(vb.pp("waypoint"), &cfg.waypoint)?,
+            grid_in: LinearLn::new(vb.pp("grid_in"), cfg.rgb_patch_dim, h, cfg.layer_norm_eps)?,
+            text_proj: if cfg.text_dim != h {
+                Some(linear(cfg.text_dim, h, vb.pp("text_proj"))?)
+            } else {
+                None
+            },
+            mgaf: Mgaf::new(vb.pp("mgaf"), cfg)?,
+            hffn: Hffn::new(vb.pp("hffn"), h, &cfg.grid, &cfg.gah)?,
+            policy: Policy::new(vb.pp("policy"), cfg)?,
+            gah_grid: GahGrid::new(&cfg.grid, &cfg.gah),
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// A fresh episode memory.
+    pub fn memory(&self) -> Memory {
+        Memory {
+            topo: TopoMap::new(self.cfg.hidden),
+            grid: GridMap::new(self.cfg.grid.clone(), self.cfg.rgb_patch_dim),
+            step: 0,
+            cell_features: HashMap::new(),
+        }
+    }
+
+    /// Stage 0 of a decision: view embeddings `[12, h]` and the predictor's heatmap `P` (1440).
+    pub fn perceive(&self, obs: &Observation) -> Result<(Tensor, Tensor)> {
+        let views = self
+            .pano
+            .forward(&obs.rgb_global.unsqueeze(0)?, &obs.depth.unsqueeze(0)?)?
+            .squeeze(0)?;
+        let logits = self.waypoint.forward(&obs.depth.unsqueeze(0)?)?;
+        let p = heatmap_probs(&logits)?.flatten_all()?;
+        Ok((views, p))
+    }
+
+    /// `Update(G, M, w)`: a visited node at the agent, candidates as ghosts, the panorama into the
+    /// grid. Returns the current node and the ghosts the candidates made or merged into.
+    pub fn update(
+        &self,
+        topo: &mut TopoMap,
+        grid: &mut GridMap,
+        obs: &Observation,
+        views: &[f32],
+        candidates: &[Candidate],
+        step: usize,
+    ) -> (NodeId, Vec<NodeId>) {
+        let h = self.cfg.hidden;
+        let mut mean = vec![0f32; h];
+        for v in 0..12 {
+            for (m, x) in mean.iter_mut().zip(&views[v * h..(v + 1) * h]) {
+                *m += x / 12.0;
+            }
+        }
+        let cur = topo.add_visited(obs.pose.position, step, mean);
+        let mut current = vec![];
+        for c in candidates {
+            let (fwd, left) = c.ego();
+            let pos = ego_to_world(obs.pose.position, obs.pose.heading, fwd, left);
+            let view = view_of_angle(c.angle_rad);
+            let id = topo.add_candidate(cur, pos, &views[view * h..(view + 1) * h]);
+            if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) && !current.contains(&id) {
+                current.push(id);
+            }
+        }
+        grid.update(
+            &obs.pose,
+            &obs.rgb_patches,
+            &obs.pooled_depth,
+            obs.patch_grid,
+            step,
+        );
+        (cur, current)
+    }
+
+    fn encode_text(&self, text: &EncodedText) -> Result<(Tensor, Tensor)> {
+        let t = match &self.text_proj {
+            Some(p) => p.forward(&text.tokens)?,
+            None => text.tokens.clone(),
+        };
+        Ok((t, additive_mask(&text.mask)?))
+    }
+
+    /// One ST-Booster call on maps `(topo, grid)` seen from `pose`; `live` are this step's view
+    /// embeddings (`[12, h]`, with their graph) so that gradients reach the panorama encoder.
+    #[allow(clippy::too_many_arguments)] // the maps, the step's ids and the live features
+    pub fn pass(
+        &self,
+        topo: &TopoMap,
+        grid: &GridMap,
+        memory_cells: &HashMap<NodeId, Vec<f32>>,
+        cur: NodeId,
+        current: &[NodeId],
+        candidates: &[Candidate],
+        pose: &Pose,
+        live: &Tensor,
+        text: &EncodedText,
+    ) -> Result<PassOutput> {
+        let dev = live.device();
+        let h = self.cfg.hidden;
+        let g = &self.cfg.grid;
+        let n_cells = g.num_cells();
+        let tokens = topo.token_order();
+        let n = tokens.len();
+        // node features: stored values; this step's nodes carry the live embeddings' gradient
+        let stored = Tensor::from_vec(topo.token_features(), (n, h), dev)?;
+        let mut rows = Vec::with_capacity(n);
+        let live_mean = live.mean(0)?;
+        for (i, &id) in tokens.iter().enumerate() {
+            let row = stored.get(i)?;
+            let node = topo.node(id);
+            let row = if id == cur {
+                (&row + (&live_mean - live_mean.detach())?)?
+            } else if let Some(k) = current.iter().position(|&c| c == id) {
+                let view = view_of_angle(candidates.get(k).map_or(0.0, |c| c.angle_rad));
+                let merged = node.map_or(1, |n| n.positions.len().max(1)) as f64;
+                let l = live.get(view)?;
+                (&row + ((&l - l.detach())? / merged)?)?
+            } else {
+                row
+            };
+            rows.push(row);
+        }
+        let nodes = Tensor::stack(&rows, 0)?.unsqueeze(0)?;
+        let cell_of = |q: [f64; 3]| {
+            let (fwd, left) = world_to_ego(pose.position, pose.heading, q);
+            g.cell_of_ego(fwd, left).map(|(r, c)| r * g.cols + c)
+        };
+        let sources: Vec<CellSource> = tokens
+            .iter()
+            .map(|&id| match topo.node(id).map(|n| n.kind) {
+                Some(NodeKind::Stop) | None => CellSource::Stop,
+                Some(NodeKind::Visited) if id == cur => CellSource::CurrentVisited,
+                Some(NodeKind::Visited) => CellSource::Stored(
+                    memory_cells
+                        .get(&id)
+                        .cloned()
+                        .unwrap_or_else(|| vec![0.0; h]),
+                ),
+                Some(NodeKind::Ghost) => {
+                    CellSource::Ghost(topo.node(id).and_then(|n| cell_of(n.position)))
+                }
+            })
+            .collect();
+        let steps: Vec<u32> = topo.step_ids().into_iter().map(|s| s as u32).collect();
+        let pos: Vec<f32> = topo
+            .position_features(cur, pose)
+            .into_iter()
+            .flatten()
+            .collect();
+        let positions = Tensor::from_vec(pos, (1, n, 7), dev)?;
+        let distances = Tensor::from_vec(topo.pair_distances(), (1, n, n), dev)?;
+        let (cells, counts) = grid.cells(pose);
+        let cells = Tensor::from_vec(cells, (n_cells, self.cfg.rgb_patch_dim), dev)?;
+        let cells = self.grid_in.forward(&cells)?.unsqueeze(0)?;
+        let nonempty: Vec<bool> = counts.iter().map(|&c| c > 0).collect();
+        let cell_positions: Vec<f32> = g.cell_position_features().into_iter().flatten().collect();
+        let cell_positions = Tensor::from_vec(cell_positions, (n_cells, 3), dev)?;
+        let current_cells: Vec<(usize, usize)> = current
+            .iter()
+            .filter_map(|&id| {
+                let t = tokens.iter().position(|&x| x == id)?;
+                Some((t, cell_of(topo.node(id)?.position)?))
+            })
+            .collect();
+        let mut nav = vec![0u32; n_cells];
+        for &(_, c) in &current_cells {
+            nav[c] = 1;
+        }
+        // Node2Cell: visited nodes within U_b, their discount matrices as columns
+        let visited: Vec<(usize, [f64; 3])> = tokens
+            .iter()
+            .enumerate()
+            .filter(|(_, &id)| topo.node(id).is_some_and(|n| n.kind == NodeKind::Visited))
+            .filter_map(|(t, &id)| Some((t, topo.node(id)?.position)))
+            .collect();
+        let vpos: Vec<[f64; 3]> = visited.iter().map(|v| v.1).collect();
+        let in_range = nodes_in_range(&vpos, pose, g, NODE_RANGE_M);
+        let disc = discount_matrix(
+            &in_range.iter().map(|x| x.1).collect::<Vec<_>>(),
+            g.rows,
+            g.cols,
+        );
+        let mut w = vec![0f32; n_cells * n];
+        for ((i, _), d) in in_range.iter().zip(&disc) {
+            let t = visited[*i].0;
+            for (cell, v) in d.iter().enumerate() {
+                w[cell * n + t] = *v;
+            }
+        }
+        let node_to_cell = Tensor::from_vec(w, (n_cells, n), dev)?;
+        let (text_t, text_mask) = self.encode_text(text)?;
+        let mgaf = self.mgaf.forward(&MgafInputs {
+            nodes,
+            sources: &sources,
+            steps: &steps,
+            positions,
+            distances,
+            cells,
+            nonempty: &nonempty,
+            cell_positions,
+            nav: &nav,
+            node_to_cell,
+            text: text_t,
+            text_mask: Some(text_mask),
+        })?;
+        let centre = (g.rows / 2) * g.cols + g.cols / 2;
+        let visited_cells: Vec<usize> = visited
+            .iter()
+            .filter(|(t, _)| tokens[*t] != cur)
+            .filter_map(|(_, p)| cell_of(*p))
+            .filter(|&c| c != centre)
+            .collect();
+        let kinds: Vec<TokenKind> = tokens
+            .iter()
+            .map(|&id| match topo.node(id).map(|n| n.kind) {
+                Some(NodeKind::Visited) => TokenKind::Visited,
+                Some(NodeKind::Ghost) => TokenKind::Ghost,
+                _ => TokenKind::Stop,
+            })
+            .collect();
+        let layout = ActionLayout {
+            kinds,
+            current: current_cells,
+            visited_cells,
+            centre_cell: centre,
+        };
+        let logits = self.policy.forward(&mgaf.graph, &mgaf.grid, &layout)?;
+        let gah = self.hffn.forward(&mgaf.grid)?;
+        Ok(PassOutput {
+            mgaf,
+            logits,
+            layout,
+            tokens,
+            gah,
+        })
+    }
+
+    /// Algorithm 1 for one decision. `use_gah`: run stage 1 and fuse the GAH (evaluation with
+    /// [`GahUse::EvalOnly`] or [`GahUse::AlsoFinetune`]); `gah_only`: choose the top waypoint of
+    /// `Ĥ` instead of the policy (analysis).
+    pub fn decide(
+        &self,
+        mem: &mut Memory,
+        text: &EncodedText,
+        obs: &Observation,
+        use_gah: bool,
+        gah_only: bool,
+    ) -> Result<(Decision, PassOutput)> {
+        let (views, p) = self.perceive(obs)?;
+        let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
+        let p_v: Vec<f32> = p.to_vec1()?;
+        let w = nms(&p_v, &self.cfg.waypoint);
+        let step = mem.step;
+        let (fused, gah) = if use_gah || gah_only {
+            let (mut t1, mut g1) = (mem.topo.clone(), mem.grid.clone());
+            let (cur1, cands1) = self.update(&mut t1, &mut g1, obs, &views_v, &w, step);
+            let s1 = self.pass(
+                &t1,
+                &g1,
+                &mem.cell_features,
+                cur1,
+                &cands1,
+                &w,
+                &obs.pose,
+                &views,
+                text,
+            )?;
+            let h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
+            let polar = polar_resample(&h, &self.gah_grid, &self.cfg.waypoint);
+            let hat = fuse(&polar, &p_v, self.cfg.gah.delta);
+            (nms(&hat, &self.cfg.waypoint), Some(h))
+        } else {
+            (w.clone(), None)
+        };
+        let (cur, cands) = self.update(&mut mem.topo, &mut mem.grid, obs, &views_v, &fused, step);
+        let out = self.pass(
+            &mem.topo,
+            &mem.grid,
+            &mem.cell_features,
+            cur,
+            &cands,
+            &fused,
+            &obs.pose,
+            &views,
+            text,
+        )?;
+        if let Some(c) = &out.mgaf.current_cell_feature {
+            mem.cell_features.insert(cur, c.to_vec1()?);
+        }
+        mem.step += 1;
+        let chosen = if gah_only {
+            cands
+                .first()
+                .map(|&id| out.tokens.iter().position(|&t| t == id).unwrap_or(0))
+                .unwrap_or(0)
+        } else {
+            fuse_rule(&out.logits, &out.layout)?
+        };
+        let choice = match out.tokens[chosen] {
+            STOP => Choice::Stop,
+            id => Choice::Ghost {
+                node: id,
+                position: mem.topo.node(id).map_or(obs.pose.position, |n| n.position),
+            },
+        };
+        let stop_prob = softmax(&out.logits.fused, D::Minus1)?
+            .get(0)?
+            .to_scalar::<f32>()?;
+        let gamma = out.logits.gamma.get(0)?.to_scalar::<f32>()?;
+        Ok((
+            Decision {
+                step,
+                node: cur,
+                candidates: w,
+                fused_candidates: fused,
+                choice,
+                gamma,
+                stop_prob,
+                gah,
+            },
+            out,
+        ))
+    }
+}
+
+/// The panorama view facing an ego angle (radians, counter-clockwise).
+pub fn view_of_angle(angle: f64) -> usize {
+    ((angle.to_degrees() / 30.0).round() as i64).rem_euclid(12) as usize
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::gah::{gah_loss, gah_target};
+    use crate::model::grid_map::avg_pool_depth;
+    use crate::model::nn::log_softmax;
+    use crate::model::waypoint::{waypoint_loss, waypoint_targets};
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn obs(x: f64, z: f64, heading: f64, seed: u64, cfg: &ModelConfig) -> Observation {
+        let dev = Device::Cpu;
+        let p = 4;
+        // a room: every view sees a wall 2.5 m away (z-depth), a little noise per seed
+        let (h, w) = (16, 16);
+        let depth: Vec<f32> = (0..12 * h * w)
+            .map(|i| 2.5 + ((i as u64 * 7 + seed) % 5) as f32 * 0.01)
+            .collect();
+        let pooled = avg_pool_depth(&depth, h, w, p);
+        let r = |n: usize, salt: u64| -> Vec<f32> {
+            (0..n)
+                .map(|i| (((i as u64 * 2654435761 + salt * 97 + seed) % 1000) as f32 / 500.0) - 1.0)
+                .collect()
+        };
+        Observation {
+            pose: Pose {
+                position: [x, 0.0, z],
+                heading,
+            },
+            rgb_global: Tensor::from_vec(
+                r(12 * cfg.rgb_global_dim, 1),
+                (12, cfg.rgb_global_dim),
+                &dev,
+            )
+            .unwrap(),
+            rgb_patches: r(12 * p * p * cfg.rgb_patch_dim, 2),
+            patch_grid: p,
+            depth: Tensor::from_vec(r(12 * cfg.depth_dim, 3), (12, cfg.depth_dim), &dev).unwrap(),
+            pooled_depth: pooled,
+        }
+    }
+
+    fn text(cfg: &ModelConfig) -> EncodedText {
+        let dev = Device::Cpu;
+        EncodedText {
+            tokens: Tensor::randn(0f32, 1.0, (1, 5, cfg.text_dim), &dev).unwrap(),
+            mask: Tensor::new(&[[1f32, 1., 1., 1., 0.]], &dev).unwrap(),
+        }
+    }
+
+    #[test]
+    fn two_decisions_with_the_gah_run_through_every_module() {
+        let cfg = ModelConfig::tiny();
+        let vm = VarMap::new();
+        let net =
+            StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg).unwrap();
+        let mut mem = net.memory();
+        let t = text(&cfg);
+        let (d1, out1) = net
+            .decide(&mut mem, &t, &obs(0.0, 0.0, 0.0, 1, &cfg), true, false)
+            .unwrap();
+        assert_eq!(d1.step, 0);
+        assert!(!d1.candidates.is_empty() && d1.candidates.len() <= 5);
+        assert_eq!(d1.gah.as_ref().unwrap().len(), 55 * 55);
+        assert!((0.0..=1.0).contains(&d1.gamma) && (0.0..=1.0).contains(&d1.stop_prob));
+        let n = out1.tokens.len();
+        assert_eq!(out1.logits.fused.dims(), &[n]);
+        assert_eq!(out1.mgaf.grid.dims(), &[1, 121, cfg.hidden]);
+        assert_eq!(out1.gah.dims(), &[1, 55, 55]);
+        // only the stop node and ghosts are choosable
+        if let Choice::Ghost { node, .. } = d1.choice {
+            assert_eq!(mem.topo.node(node).unwrap().kind, NodeKind::Ghost);
+        }
+        let (d2, _) = net
+            .decide(&mut mem, &t, &obs(0.0, -1.5, 0.3, 2, &cfg), true, false)
+            .unwrap();
+        assert_eq!(d2.step, 1);
+        assert_eq!(mem.topo.visited().len(), 2);
+        assert!(mem.cell_features.len() == 2);
+        // δ = 0 reproduces the predictor's candidates
+        let mut c0 = cfg.clone();
+        c0.gah.delta = 0.0;
+        let net0 =
+            StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &c0).unwrap();
+        let mut m0 = net0.memory();
+        let (d, _) = net0
+            .decide(&mut m0, &t, &obs(0.0, 0.0, 0.0, 1, &c0), true, false)
+            .unwrap();
+        assert_eq!(d.candidates, d.fused_candidates);
+    }
+
+    #[test]
+    fn decisions_are_deterministic() {
+        let cfg = ModelConfig::tiny();
+        let run = || {
+            let vm = VarMap::new();
+            let net = StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg)
+                .unwrap();
+            // same weights: set every variable from a fixed pattern
+            for (name, var) in vm.data().lock().unwrap().iter() {
+                let n = var.elem_count();
+                let salt = name.bytes().map(|b| b as u64).sum::<u64>();
+                let v: Vec<f32> = (0..n)
+                    .map(|i| (((i as u64 * 31 + salt) % 17) as f32 - 8.0) / 40.0)
+                    .collect();
+                var.set(&Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap())
+                    .unwrap();
+            }
+            let t = EncodedText {
+                tokens: Tensor::ones((1, 5, cfg.text_dim), DType::F32, &Device::Cpu).unwrap(),
+                mask: Tensor::ones((1, 5), DType::F32, &Device::Cpu).unwrap(),
+            };
+            let mut mem = net.memory();
+            let (d, out) = net
+                .decide(&mut mem, &t, &obs(1.0, 2.0, 0.5, 3, &cfg), true, false)
+                .unwrap();
+            (
+                format!("{:?} {:?} {}", d.choice, d.fused_candidates, d.gamma),
+                out.logits.fused.to_vec1::<f32>().unwrap(),
+            )
+        };
+        assert_eq!(run(), run());
+    }
+
+    /// Every trainable variable of the network receives a non-zero gradient from the training
+    /// losses (HSAP on the fused logits, GAHP, the waypoint loss) over two steps.
+    #[test]
+    fn every_trainable_variable_receives_a_gradient() {
+        let cfg = ModelConfig::tiny();
+        let vm = VarMap::new();
+        let net =
+            StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg).unwrap();
+        let mut mem = net.memory();
+        let t = text(&cfg);
+        // step 1 far away so that step 1's ghosts are off the grid at step 2 (Cell2Node's flag)
+        net.decide(&mut mem, &t, &obs(0.0, 9.0, 0.0, 1, &cfg), false, false)
+            .unwrap();
+        let o = obs(0.0, 0.0, 0.0, 2, &cfg);
+        let (views, _) = net.perceive(&o).unwrap();
+        let views_v: Vec<f32> = views.flatten_all().unwrap().to_vec1().unwrap();
+        let logits = net
+            .waypoint
+            .forward(&o.depth.unsqueeze(0).unwrap())
+            .unwrap();
+        let p: Vec<f32> = heatmap_probs(&logits)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let w = nms(&p, &cfg.waypoint);
+        let (mut topo, mut grid) = (mem.topo.clone(), mem.grid.clone());
+        let (cur, cands) = net.update(&mut topo, &mut grid, &o, &views_v, &w, 1);
+        let out = net
+            .pass(
+                &topo,
+                &grid,
+                &mem.cell_features,
+                cur,
+                &cands,
+                &w,
+                &o.pose,
+                &views,
+                &t,
+            )
+            .unwrap();
+        // HSAP: cross-entropy toward the last ghost
+        let target = out.tokens.len() - 1;
+        let hsap = log_softmax(&out.logits.fused, D::Minus1)
+            .unwrap()
+            .get(target)
+            .unwrap()
+            .neg()
+            .unwrap();
+        // GAHP toward a point 2 m ahead; the predictor toward two neighbours
+        let gah_t = gah_target((2.0, 0.0), &GahGrid::new(&cfg.grid, &cfg.gah), &cfg.gah);
+        let gah_t = Tensor::from_vec(gah_t, (1, 55, 55), &Device::Cpu).unwrap();
+        let gahp = gah_loss(&out.gah, &gah_t).unwrap();
+        let wp_t = waypoint_targets(&[(0.5, 1.5), (3.0, 2.0)], &cfg.waypoint);
+        let wp_t = Tensor::from_vec(wp_t, (1, 120, 12), &Device::Cpu).unwrap();
+        let wpl = waypoint_loss(&logits, &wp_t).unwrap();
+        // the gate: its graph runs only through the fused logits
+        let loss = ((hsap + gahp).unwrap() + wpl).unwrap();
+        let grads = loss.backward().unwrap();
+        let mut zero = vec![];
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            let s = grads
+                .get(var.as_tensor())
+                .map(|g| {
+                    g.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                })
+                .unwrap_or(0.0);
+            if s.is_nan() || s <= 0.0 {
+                zero.push(name.clone());
+            }
+        }
+        zero.sort();
+        assert!(zero.is_empty(), "no gradient for: {zero:?}");
+    }
+}

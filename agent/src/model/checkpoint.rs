@@ -1,0 +1,266 @@
+//! Checkpoints: safetensors files whose metadata carries the config they were made with
+//! (`stbooster.config`, JSON; the only metadata entry, so that files are byte-stable: safetensors
+//! writes its metadata map in hash order). Loading checks the config against the one
+//! asked for, and every tensor's presence and shape, naming what is wrong. Writing is atomic.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use safetensors::tensor::{Dtype, TensorView};
+
+/// Metadata key holding the config JSON.
+pub const CONFIG_KEY: &str = "stbooster.config";
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a safetensors file: {message}")]
+    Format { path: PathBuf, message: String },
+    #[error("{path}: tensor `{tensor}` is missing")]
+    Missing { path: PathBuf, tensor: String },
+    #[error("{path}: tensor `{tensor}` has shape {got:?}, the model expects {expected:?}")]
+    Shape {
+        path: PathBuf,
+        tensor: String,
+        got: Vec<usize>,
+        expected: Vec<usize>,
+    },
+    #[error("{path}: tensor `{tensor}` has dtype {got}, expected F32")]
+    Dtype {
+        path: PathBuf,
+        tensor: String,
+        got: String,
+    },
+    #[error("{path}: made with another config (metadata `{CONFIG_KEY}` differs: {detail}); pass the config it was trained with, or a checkpoint of this one")]
+    ConfigMismatch { path: PathBuf, detail: String },
+    #[error("{path}: {message}")]
+    Tensor { path: PathBuf, message: String },
+}
+
+type Result<T> = std::result::Result<T, CheckpointError>;
+
+/// Saves every variable of `vars` with `config_json` in the metadata, atomically.
+pub fn save(vars: &VarMap, config_json: &str, path: &Path) -> Result<()> {
+    let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
+        path: path.to_path_buf(),
+        message: "variable map lock poisoned".into(),
+    })?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let terr = |e: candle_core::Error| CheckpointError::Tensor {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(names.len());
+    for name in names {
+        let t = data[name].as_tensor().to_dtype(DType::F32).map_err(terr)?;
+        let v: Vec<f32> = t.flatten_all().and_then(|f| f.to_vec1()).map_err(terr)?;
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        owned.push((name.clone(), t.dims().to_vec(), bytes));
+    }
+    let views: Vec<(String, TensorView)> = owned
+        .iter()
+        .map(|(n, s, b)| {
+            TensorView::new(Dtype::F32, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| CheckpointError::Tensor {
+                    path: path.to_path_buf(),
+                    message: e.to_string(),
+                })
+        })
+        .collect::<Result<_>>()?;
+    let meta: HashMap<String, String> = [(CONFIG_KEY.to_string(), config_json.to_string())].into();
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e.to_string()),
+    })
+}
+
+/// Reads the config JSON stored in a checkpoint.
+pub fn read_config(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    meta.metadata()
+        .as_ref()
+        .and_then(|m| m.get(CONFIG_KEY).cloned())
+        .ok_or_else(|| CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: format!("no `{CONFIG_KEY}` in the metadata"),
+        })
+}
+
+/// Loads a checkpoint into `vars` (which the model built): every variable must be in the file
+/// with its shape; when `expected_config` is given the stored config must equal it.
+pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result<()> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let fmt = |e: safetensors::SafeTensorError| CheckpointError::Format {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    if let Some(want) = expected_config {
+        let got = read_config(path)?;
+        let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s).ok();
+        if parse(&got) != parse(want) {
+            return Err(CheckpointError::ConfigMismatch {
+                path: path.to_path_buf(),
+                detail: first_difference(&got, want),
+            });
+        }
+    }
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(fmt)?;
+    let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
+        path: path.to_path_buf(),
+        message: "variable map lock poisoned".into(),
+    })?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let view = st.tensor(name).map_err(|_| CheckpointError::Missing {
+            path: path.to_path_buf(),
+            tensor: name.clone(),
+        })?;
+        if view.shape() != var.dims() {
+            return Err(CheckpointError::Shape {
+                path: path.to_path_buf(),
+                tensor: name.clone(),
+                got: view.shape().to_vec(),
+                expected: var.dims().to_vec(),
+            });
+        }
+        if view.dtype() != Dtype::F32 {
+            return Err(CheckpointError::Dtype {
+                path: path.to_path_buf(),
+                tensor: name.clone(),
+                got: format!("{:?}", view.dtype()),
+            });
+        }
+        let vals: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let t = Tensor::from_vec(vals, view.shape(), &Device::Cpu)
+            .and_then(|t| t.to_device(var.device()))
+            .map_err(|e| CheckpointError::Tensor {
+                path: path.to_path_buf(),
+                message: format!("{name}: {e}"),
+            })?;
+        var.set(&t).map_err(|e| CheckpointError::Tensor {
+            path: path.to_path_buf(),
+            message: format!("{name}: {e}"),
+        })?;
+    }
+    Ok(())
+}
+
+/// The first top-level config field whose value differs, for the mismatch message.
+fn first_difference(got: &str, want: &str) -> String {
+    let g: serde_json::Value = serde_json::from_str(got).unwrap_or_default();
+    let w: serde_json::Value = serde_json::from_str(want).unwrap_or_default();
+    fn walk(prefix: &str, g: &serde_json::Value, w: &serde_json::Value) -> Option<String> {
+        match (g, w) {
+            (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+                let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                keys.into_iter().find_map(|k| {
+                    let p = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    match (a.get(k), b.get(k)) {
+                        (Some(x), Some(y)) => walk(&p, x, y),
+                        (x, y) => Some(format!("`{p}`: checkpoint {x:?}, config {y:?}")),
+                    }
+                })
+            }
+            _ if g != w => Some(format!("`{prefix}`: checkpoint {g}, config {w}")),
+            _ => None,
+        }
+    }
+    walk("", &g, &w).unwrap_or_else(|| "unparsable config".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::{linear, VarBuilder};
+
+    fn model(vm: &VarMap, out: usize) -> candle_nn::Linear {
+        let vb = VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu);
+        linear(4, out, vb.pp("head")).unwrap()
+    }
+
+    #[test]
+    fn save_load_save_is_bit_identical() {
+        use candle_core::Module;
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (VarMap::new(), VarMap::new());
+        let (ma, mb) = (model(&a, 3), model(&b, 3));
+        let p1 = dir.path().join("a.safetensors");
+        save(&a, r#"{"hidden": 4}"#, &p1).unwrap();
+        load(&b, &p1, Some(r#"{ "hidden": 4 }"#)).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 4), &Device::Cpu).unwrap();
+        let (ya, yb) = (ma.forward(&x).unwrap(), mb.forward(&x).unwrap());
+        assert_eq!(ya.to_vec2::<f32>().unwrap(), yb.to_vec2::<f32>().unwrap());
+        let p2 = dir.path().join("b.safetensors");
+        save(&b, r#"{"hidden": 4}"#, &p2).unwrap();
+        assert_eq!(std::fs::read(&p1).unwrap(), std::fs::read(&p2).unwrap());
+        assert_eq!(read_config(&p1).unwrap(), r#"{"hidden": 4}"#);
+    }
+
+    #[test]
+    fn bad_checkpoints_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = VarMap::new();
+        model(&a, 3);
+        let p = dir.path().join("a.safetensors");
+        save(&a, r#"{"hidden": 4, "heads": 2}"#, &p).unwrap();
+        // another shape
+        let b = VarMap::new();
+        model(&b, 5);
+        let e = load(&b, &p, None).unwrap_err().to_string();
+        assert!(
+            e.contains("head.bias")
+                && e.contains("[3]")
+                && e.contains("[5]")
+                && e.contains("a.safetensors"),
+            "{e}"
+        );
+        // a tensor the file lacks
+        let c = VarMap::new();
+        model(&c, 3);
+        let vb = VarBuilder::from_varmap(&c, DType::F32, &Device::Cpu);
+        linear(2, 2, vb.pp("extra")).unwrap();
+        let e = load(&c, &p, None).unwrap_err().to_string();
+        assert!(e.contains("extra.bias") && e.contains("missing"), "{e}");
+        // another config
+        let e = load(&a, &p, Some(r#"{"hidden": 8, "heads": 2}"#))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`hidden`") && e.contains('8'), "{e}");
+    }
+}

@@ -1,0 +1,220 @@
+//! The depth encoder (SPEC §3: "a small ResNet → 128"): a trainable CNN over each view's depth,
+//! randomly initialised and trained with the waypoint predictor (CWP's depth ResNet was
+//! pretrained on PointGoal navigation; no such network ships in a registry, see the issue).
+//!
+//! Stem 3×3/2 conv, then one residual block per further width, each halving the resolution
+//! (3×3/2 conv → ReLU → 3×3 conv, plus a 1×1/2 projection shortcut, ReLU after the sum), then a
+//! global average pool and a linear map to `out_dim`. No normalisation layers (so nothing fused
+//! that would cut the autograd graph); ReLU only.
+//!
+//! Input: `[n, 1, H', W']` depth in metres divided by 10 (so in `[0, 1]`); [`DepthEncoder::encode_metres`]
+//! takes the panorama layout `[n, H', W']` in metres.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{conv2d, linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// Sizes of the depth encoder (`[depth_encoder]` in a config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthEncoderConfig {
+    /// Channels of the stem and of each residual stage (each stage halves the resolution).
+    pub channels: Vec<usize>,
+    /// Size of the global feature per view.
+    pub out_dim: usize,
+}
+
+impl Default for DepthEncoderConfig {
+    /// Stem 16, stages 32 / 64 / 128, → 128: a stride-16 map (16×16 at 256², 8×8 at 128²).
+    fn default() -> Self {
+        DepthEncoderConfig {
+            channels: vec![16, 32, 64, 128],
+            out_dim: 128,
+        }
+    }
+}
+
+/// What the depth encoder gives for `n` views.
+#[derive(Debug, Clone)]
+pub struct DepthFeatures {
+    /// `[n, out_dim]`
+    pub global: Tensor,
+    /// `[n, h, w, channels.last]`: the last feature map (row 0 at the top), NHWC.
+    pub map: Tensor,
+}
+
+#[derive(Debug, Clone)]
+struct ResBlock {
+    conv1: Conv2d,
+    conv2: Conv2d,
+    shortcut: Conv2d,
+}
+
+impl ResBlock {
+    fn new(vb: VarBuilder, cin: usize, cout: usize) -> Result<Self> {
+        let s2 = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
+        let s1 = Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        let proj = Conv2dConfig {
+            stride: 2,
+            ..Default::default()
+        };
+        Ok(ResBlock {
+            conv1: conv2d(cin, cout, 3, s2, vb.pp("conv1"))?,
+            conv2: conv2d(cout, cout, 3, s1, vb.pp("conv2"))?,
+            shortcut: conv2d(cin, cout, 1, proj, vb.pp("shortcut"))?,
+        })
+    }
+}
+
+impl Module for ResBlock {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv2.forward(&self.conv1.forward(x)?.relu()?)?;
+        (y + self.shortcut.forward(x)?)?.relu()
+    }
+}
+
+/// The depth CNN, trainable.
+#[derive(Debug, Clone)]
+pub struct DepthEncoder {
+    stem: Conv2d,
+    blocks: Vec<ResBlock>,
+    proj: Linear,
+    cfg: DepthEncoderConfig,
+}
+
+impl DepthEncoder {
+    /// Variables: `stem`, `blocks.{i}.{conv1,conv2,shortcut}`, `proj` (weights and biases).
+    pub fn new(vb: VarBuilder, cfg: &DepthEncoderConfig) -> Result<Self> {
+        let Some(&first) = cfg.channels.first() else {
+            candle_core::bail!("depth encoder needs at least one channel width");
+        };
+        let stem_cfg = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
+        let stem = conv2d(1, first, 3, stem_cfg, vb.pp("stem"))?;
+        let blocks = cfg
+            .channels
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| ResBlock::new(vb.pp(format!("blocks.{i}")), w[0], w[1]))
+            .collect::<Result<Vec<_>>>()?;
+        let last = cfg.channels[cfg.channels.len() - 1];
+        Ok(DepthEncoder {
+            stem,
+            blocks,
+            proj: linear(last, cfg.out_dim, vb.pp("proj"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &DepthEncoderConfig {
+        &self.cfg
+    }
+
+    /// Global feature size.
+    pub fn out_dim(&self) -> usize {
+        self.cfg.out_dim
+    }
+
+    /// Side of the feature map for an `h × w` input.
+    pub fn map_size(&self, h: usize, w: usize) -> (usize, usize) {
+        (0..self.cfg.channels.len()).fold((h, w), |(h, w), _| (h.div_ceil(2), w.div_ceil(2)))
+    }
+
+    /// `depth`: `[n, 1, H', W']`, metres / 10.
+    pub fn forward(&self, depth: &Tensor) -> Result<DepthFeatures> {
+        let (_, c, _, _) = depth.dims4()?;
+        if c != 1 {
+            candle_core::bail!("depth input must be [n, 1, H, W], got {:?}", depth.dims());
+        }
+        let mut x = self.stem.forward(depth)?.relu()?;
+        for b in &self.blocks {
+            x = b.forward(&x)?;
+        }
+        let pooled = x.mean(D::Minus1)?.mean(D::Minus1)?;
+        Ok(DepthFeatures {
+            global: self.proj.forward(&pooled)?,
+            map: x.permute((0, 2, 3, 1))?,
+        })
+    }
+
+    /// `depth`: the panorama's `f32 [n, H', W']` in metres (clipped to [0, 10] here).
+    pub fn encode_metres(&self, depth: &Tensor) -> Result<DepthFeatures> {
+        let x = (depth.clamp(0f32, 10f32)? / 10.0)?.unsqueeze(1)?;
+        self.forward(&x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_util::assert_all_gradients;
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn shapes_for_vln_ce_and_cpu_depth_sizes() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = DepthEncoder::new(
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+            &Default::default(),
+        )
+        .unwrap();
+        for (side, map) in [(256usize, 16usize), (128, 8), (90, 6)] {
+            let d = Tensor::rand(0f32, 10.0, (2, side, side), &dev).unwrap();
+            let f = enc.encode_metres(&d).unwrap();
+            assert_eq!(f.global.dims(), &[2, 128]);
+            assert_eq!(f.map.dims(), &[2, map, map, 128]);
+            assert_eq!(enc.map_size(side, side), (map, map));
+        }
+    }
+
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = DepthEncoderConfig {
+            channels: vec![4, 8, 8],
+            out_dim: 6,
+        };
+        let enc = DepthEncoder::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg).unwrap();
+        let d = Tensor::rand(0f32, 10.0, (3, 32, 32), &dev).unwrap();
+        let f = enc.encode_metres(&d).unwrap();
+        let loss = (f.global.sqr().unwrap().sum_all().unwrap() + f.map.sum_all().unwrap()).unwrap();
+        assert_all_gradients(&vm, &loss.backward().unwrap());
+    }
+
+    #[test]
+    fn different_depth_gives_different_features() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = DepthEncoder::new(
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+            &Default::default(),
+        )
+        .unwrap();
+        let near = Tensor::full(1f32, (1, 64, 64), &dev).unwrap();
+        let far = Tensor::full(8f32, (1, 64, 64), &dev).unwrap();
+        let a = enc.encode_metres(&near).unwrap().global;
+        let b = enc.encode_metres(&far).unwrap().global;
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d > 1e-4, "{d}");
+    }
+}

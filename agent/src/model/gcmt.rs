@@ -1,0 +1,72 @@
+//! GCMT, the grid-based cross-modal transformer (paper Eq. GCMT; BEVBert): `M̃ = GCMT(CE(M_t), I)`.
+//! CE adds to every cell an embedding of its position `(cos, sin, r/(U/2))` and of its
+//! navigability type (holds a current candidate or not); the layers cross-attend to the
+//! instruction and self-attend over the cells.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{embedding, Embedding, VarBuilder};
+
+use super::nn::{CrossModalLayer, LinearLn};
+use super::ModelConfig;
+
+/// CE: cell embedding.
+#[derive(Debug, Clone)]
+pub struct CellEmbedding {
+    pos: LinearLn,
+    nav: Embedding,
+}
+
+impl CellEmbedding {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(CellEmbedding {
+            pos: LinearLn::new(vb.pp("position"), 3, cfg.hidden, cfg.layer_norm_eps)?,
+            nav: embedding(2, cfg.hidden, vb.pp("nav_type"))?,
+        })
+    }
+
+    /// `cells: [b, C, h]`, `pos: [C, 3]`, `nav: [C]` (1 = a current candidate's cell).
+    pub fn forward(&self, cells: &Tensor, pos: &Tensor, nav: &[u32]) -> Result<Tensor> {
+        let n = nav.len();
+        let t = self
+            .nav
+            .forward(&Tensor::from_slice(nav, n, cells.device())?)?;
+        cells.broadcast_add(&(self.pos.forward(pos)? + t)?.unsqueeze(0)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Gcmt {
+    layers: Vec<CrossModalLayer>,
+}
+
+impl Gcmt {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(Gcmt {
+            layers: (0..cfg.gcmt_layers)
+                .map(|i| {
+                    CrossModalLayer::new(
+                        vb.pp("layer").pp(i),
+                        cfg.hidden,
+                        cfg.heads,
+                        cfg.ffn,
+                        cfg.layer_norm_eps,
+                    )
+                })
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    /// `cells: [b, C, h]` (after CE), `text: [b, L, h]` → `[b, C, h]`.
+    pub fn forward(
+        &self,
+        cells: &Tensor,
+        text: &Tensor,
+        text_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let mut x = cells.clone();
+        for l in &self.layers {
+            x = l.forward(&x, text, text_mask, None)?;
+        }
+        Ok(x)
+    }
+}

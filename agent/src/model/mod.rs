@@ -1,0 +1,89 @@
+//! The ST-Booster network (SPEC §3), one module per concept of the paper.
+
+pub mod booster;
+pub mod cell2node;
+pub mod checkpoint;
+pub mod gcmt;
+pub mod mgaf;
+pub mod nn;
+pub mod pano;
+pub mod policy;
+pub mod tcmt;
+
+use serde::{Deserialize, Serialize};
+
+/// Sizes of the network (`[model]` in a config). Presets: `configs/paper.toml` (the paper's:
+/// hidden 768, 12 heads, FFN 3072, panorama 2 layers, TCMT 4, GCMT 4), `configs/cpu.toml`,
+/// `configs/tiny.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub hidden: usize,
+    pub heads: usize,
+    pub ffn: usize,
+    pub layer_norm_eps: f64,
+    pub pano_layers: usize,
+    pub tcmt_layers: usize,
+    pub gcmt_layers: usize,
+    /// MGAF passes per ST-Booster call (SPEC §3: default 1).
+    pub mgaf_passes: usize,
+    /// Size of the step-embedding table (steps beyond it share the last entry).
+    pub max_step_embeddings: usize,
+    /// Global RGB feature size per view (from the RGB encoder).
+    pub rgb_global_dim: usize,
+    /// Patch RGB feature size (grid map input).
+    pub rgb_patch_dim: usize,
+    /// Depth feature size per view.
+    pub depth_dim: usize,
+    /// Text encoder output size (projected to `hidden` when different).
+    pub text_dim: usize,
+    /// The waypoint predictor (CWP).
+    #[serde(default)]
+    pub waypoint: waypoint::WaypointConfig,
+    /// The local grid map.
+    #[serde(default)]
+    pub grid: grid_map::GridConfig,
+    /// VGWG: the GAH's geometry, target and fusion weight δ.
+    #[serde(default)]
+    pub gah: gah::GahConfig,
+    /// Where the GAH is used.
+    #[serde(default)]
+    pub gah_use: booster::GahUse,
+}
+
+impl ModelConfig {
+    /// The tiny preset the unit tests use.
+    pub fn tiny() -> ModelConfig {
+        ModelConfig {
+            hidden: 16,
+            heads: 2,
+            ffn: 32,
+            layer_norm_eps: 1e-12,
+            pano_layers: 1,
+            tcmt_layers: 1,
+            gcmt_layers: 1,
+            mgaf_passes: 1,
+            max_step_embeddings: 16,
+            rgb_global_dim: 12,
+            rgb_patch_dim: 10,
+            depth_dim: 8,
+            text_dim: 16,
+            waypoint: waypoint::WaypointConfig {
+                input_dim: 8,
+                hidden: 16,
+                heads: 2,
+                ffn: 32,
+                ..Default::default()
+            },
+            grid: grid_map::GridConfig::default(),
+            gah: gah::GahConfig::default(),
+            gah_use: booster::GahUse::EvalOnly,
+        }
+    }
+}
+pub mod encoders;
+pub mod gah;
+pub mod grid_map;
+pub mod node2cell;
+pub mod topo_map;
+pub mod waypoint;

@@ -1,0 +1,391 @@
+//! Trainable building blocks with an intact autograd graph.
+//!
+//! candle's fused `layer_norm`, `softmax_last_dim` and `rms_norm` (and `candle_nn::LayerNorm` on
+//! contiguous input) return correct values but no gradient: `backward()` succeeds and the
+//! parameters behind them silently receive zeros. Every trainable path here uses the primitive
+//! compositions below instead; `tests::every_parameter_gets_a_gradient` guards it.
+//!
+//! Weight names follow Hugging Face's BERT layout (`attention.self.query`, `LayerNorm`, …) so that
+//! pretrained text encoders load into the same modules.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{linear, Linear, VarBuilder};
+
+/// Layer normalisation over the last dimension, from primitive ops.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let xn = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
+    xn.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+/// Softmax over `dim`, from primitive ops (the max is a constant shift, detached).
+pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
+    let m = x.max_keepdim(dim)?.detach();
+    let e = x.broadcast_sub(&m)?.exp()?;
+    e.broadcast_div(&e.sum_keepdim(dim)?)
+}
+
+/// Log-softmax over `dim`, from primitive ops.
+pub fn log_softmax(x: &Tensor, dim: D) -> Result<Tensor> {
+    let m = x.max_keepdim(dim)?.detach();
+    let s = x.broadcast_sub(&m)?;
+    s.broadcast_sub(&s.exp()?.sum_keepdim(dim)?.log()?)
+}
+
+/// `LayerNorm` with HF's parameter names `weight` and `bias`.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
+        let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(LayerNorm { weight, bias, eps })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        layer_norm(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+/// Linear followed by LayerNorm (`Linear(a→b) + LN`), the GF / MF / embedding shape.
+#[derive(Debug, Clone)]
+pub struct LinearLn {
+    lin: Linear,
+    ln: LayerNorm,
+}
+
+impl LinearLn {
+    pub fn new(vb: VarBuilder, din: usize, dout: usize, eps: f64) -> Result<Self> {
+        Ok(LinearLn {
+            lin: linear(din, dout, vb.pp("linear"))?,
+            ln: LayerNorm::new(vb.pp("layer_norm"), dout, eps)?,
+        })
+    }
+}
+
+impl Module for LinearLn {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.ln.forward(&self.lin.forward(x)?)
+    }
+}
+
+/// Multi-head attention, HF names (`query`, `key`, `value`; output projection separate).
+#[derive(Debug, Clone)]
+pub struct Attention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    pub fn new(vb: VarBuilder, hidden: usize, heads: usize, kv_dim: usize) -> Result<Self> {
+        assert!(
+            hidden.is_multiple_of(heads),
+            "hidden {hidden} is not divisible by {heads} heads"
+        );
+        Ok(Attention {
+            query: linear(hidden, hidden, vb.pp("query"))?,
+            key: linear(kv_dim, hidden, vb.pp("key"))?,
+            value: linear(kv_dim, hidden, vb.pp("value"))?,
+            heads,
+            head_dim: hidden / heads,
+        })
+    }
+
+    fn split(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = x.dims3()?;
+        x.reshape((b, n, self.heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// `q: [b, nq, h]`, `kv: [b, nk, d]`; `bias`: additive logits broadcastable to
+    /// `[b, heads, nq, nk]` (a key mask is `0` / `-1e4`, a graph bias real values).
+    /// Returns `[b, nq, h]`.
+    pub fn forward(&self, q: &Tensor, kv: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let (b, nq, _) = q.dims3()?;
+        let qh = self.split(&self.query.forward(q)?)?;
+        let kh = self.split(&self.key.forward(kv)?)?;
+        let vh = self.split(&self.value.forward(kv)?)?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let mut logits = (qh.matmul(&kh.t()?)? * scale)?;
+        if let Some(bias) = bias {
+            logits = logits.broadcast_add(bias)?;
+        }
+        let att = softmax(&logits, D::Minus1)?;
+        att.matmul(&vh)?
+            .transpose(1, 2)?
+            .reshape((b, nq, self.heads * self.head_dim))
+    }
+}
+
+/// Attention + output dense + residual LayerNorm (`attention.self` / `attention.output`).
+#[derive(Debug, Clone)]
+pub struct AttentionBlock {
+    attn: Attention,
+    dense: Linear,
+    ln: LayerNorm,
+}
+
+impl AttentionBlock {
+    pub fn new(
+        vb: VarBuilder,
+        hidden: usize,
+        heads: usize,
+        kv_dim: usize,
+        eps: f64,
+    ) -> Result<Self> {
+        Ok(AttentionBlock {
+            attn: Attention::new(vb.pp("self"), hidden, heads, kv_dim)?,
+            dense: linear(hidden, hidden, vb.pp("output").pp("dense"))?,
+            ln: LayerNorm::new(vb.pp("output").pp("LayerNorm"), hidden, eps)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let a = self.dense.forward(&self.attn.forward(x, kv, bias)?)?;
+        self.ln.forward(&(a + x)?)
+    }
+}
+
+/// The feed-forward block (`intermediate.dense`, GELU, `output.dense`, residual LayerNorm).
+#[derive(Debug, Clone)]
+pub struct FeedForward {
+    up: Linear,
+    down: Linear,
+    ln: LayerNorm,
+}
+
+impl FeedForward {
+    pub fn new(vb: VarBuilder, hidden: usize, ffn: usize, eps: f64) -> Result<Self> {
+        Ok(FeedForward {
+            up: linear(hidden, ffn, vb.pp("intermediate").pp("dense"))?,
+            down: linear(ffn, hidden, vb.pp("output").pp("dense"))?,
+            ln: LayerNorm::new(vb.pp("output").pp("LayerNorm"), hidden, eps)?,
+        })
+    }
+}
+
+impl Module for FeedForward {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.down.forward(&self.up.forward(x)?.gelu_erf()?)?;
+        self.ln.forward(&(h + x)?)
+    }
+}
+
+/// A BERT encoder layer (self-attention + FFN), HF key layout.
+#[derive(Debug, Clone)]
+pub struct BertLayer {
+    attention: AttentionBlock,
+    ffn: FeedForward,
+}
+
+impl BertLayer {
+    pub fn new(vb: VarBuilder, hidden: usize, heads: usize, ffn: usize, eps: f64) -> Result<Self> {
+        Ok(BertLayer {
+            attention: AttentionBlock::new(vb.pp("attention"), hidden, heads, hidden, eps)?,
+            ffn: FeedForward::new(vb.clone(), hidden, ffn, eps)?,
+        })
+    }
+
+    /// `x: [b, n, h]`, `mask`: additive `[b, 1, 1, n]`.
+    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        self.ffn.forward(&self.attention.forward(x, x, mask)?)
+    }
+}
+
+/// A cross-modal layer (LXMERT / DUET style): cross-attention to the text, self-attention with
+/// an optional additive bias (the graph-aware bias of TCMT), FFN.
+#[derive(Debug, Clone)]
+pub struct CrossModalLayer {
+    cross: AttentionBlock,
+    self_attn: AttentionBlock,
+    ffn: FeedForward,
+}
+
+impl CrossModalLayer {
+    pub fn new(vb: VarBuilder, hidden: usize, heads: usize, ffn: usize, eps: f64) -> Result<Self> {
+        Ok(CrossModalLayer {
+            cross: AttentionBlock::new(vb.pp("cross_attention"), hidden, heads, hidden, eps)?,
+            self_attn: AttentionBlock::new(vb.pp("attention"), hidden, heads, hidden, eps)?,
+            ffn: FeedForward::new(vb, hidden, ffn, eps)?,
+        })
+    }
+
+    /// `x: [b, n, h]` visual tokens, `text: [b, l, h]`, `text_mask` additive `[b, 1, 1, l]`,
+    /// `self_bias` additive, broadcastable to `[b, heads, n, n]`.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        text: &Tensor,
+        text_mask: Option<&Tensor>,
+        self_bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let x = self.cross.forward(x, text, text_mask)?;
+        let x = self.self_attn.forward(&x, &x, self_bias)?;
+        self.ffn.forward(&x)
+    }
+}
+
+/// A two-layer MLP head `Linear → ReLU → LN → Linear` (ETPNav's `ClsPrediction`).
+#[derive(Debug, Clone)]
+pub struct Head {
+    l1: Linear,
+    ln: LayerNorm,
+    l2: Linear,
+}
+
+impl Head {
+    pub fn new(vb: VarBuilder, din: usize, dhid: usize, dout: usize, eps: f64) -> Result<Self> {
+        Ok(Head {
+            l1: linear(din, dhid, vb.pp("0"))?,
+            ln: LayerNorm::new(vb.pp("2"), dhid, eps)?,
+            l2: linear(dhid, dout, vb.pp("3"))?,
+        })
+    }
+}
+
+impl Module for Head {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.l2
+            .forward(&self.ln.forward(&self.l1.forward(x)?.relu()?)?)
+    }
+}
+
+/// Additive attention mask `[b, 1, 1, n]` from a 0/1 mask `[b, n]` (1 = attend).
+pub fn additive_mask(mask: &Tensor) -> Result<Tensor> {
+    let (b, n) = mask.dims2()?;
+    ((mask.to_dtype(DType::F32)? - 1.0)? * 1e4)?.reshape((b, 1, 1, n))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn layer_norm_and_softmax_match_candle_values() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (3, 7), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1.0, 7, &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 7, &dev).unwrap();
+        let ours = layer_norm(&x, &w, &b, 1e-5).unwrap();
+        let theirs = candle_nn::ops::layer_norm(&x, &w, &b, 1e-5).unwrap();
+        let d = (ours - theirs)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-5, "{d}");
+        let s = softmax(&x, D::Minus1).unwrap();
+        let t = candle_nn::ops::softmax_last_dim(&x).unwrap();
+        let d = (s - t)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "{d}");
+        let ls = log_softmax(&x, D::Minus1).unwrap().exp().unwrap();
+        let t = candle_nn::ops::softmax_last_dim(&x).unwrap();
+        let d = (ls - t)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "{d}");
+    }
+
+    #[test]
+    fn our_layer_norm_has_gradients_where_candles_fused_one_has_none() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (4, 6), &dev).unwrap();
+        let w = Var::ones(6, DType::F32, &dev).unwrap();
+        let b = Var::zeros(6, DType::F32, &dev).unwrap();
+        let target = Tensor::randn(0f32, 1.0, (4, 6), &dev).unwrap();
+        let loss = |y: Tensor| (y - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+        let g = loss(layer_norm(&x, &w, &b, 1e-5).unwrap())
+            .backward()
+            .unwrap();
+        let gw = g
+            .get(&w)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(gw > 0.0);
+        // the trap this module exists for
+        let g = loss(candle_nn::ops::layer_norm(&x, &w, &b, 1e-5).unwrap())
+            .backward()
+            .unwrap();
+        let fused = g
+            .get(&w)
+            .map(|t| {
+                t.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or(0.0);
+        assert_eq!(
+            fused, 0.0,
+            "candle's fused layer_norm now has a backward: this guard can go"
+        );
+    }
+
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let layer = CrossModalLayer::new(vb.pp("x"), 16, 4, 32, 1e-12).unwrap();
+        let bert = BertLayer::new(vb.pp("t"), 16, 4, 32, 1e-12).unwrap();
+        let head = Head::new(vb.pp("h"), 16, 16, 1, 1e-12).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 16), &dev).unwrap();
+        let text = bert
+            .forward(&Tensor::randn(0f32, 1.0, (2, 3, 16), &dev).unwrap(), None)
+            .unwrap();
+        let bias = Tensor::randn(0f32, 1.0, (2, 1, 5, 5), &dev).unwrap();
+        let y = layer.forward(&x, &text, None, Some(&bias)).unwrap();
+        let loss = head.forward(&y).unwrap().sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
+            let s = g
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(s > 0.0, "{name}: zero gradient");
+        }
+    }
+}

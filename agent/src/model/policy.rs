@@ -1,0 +1,214 @@
+//! The hybrid action (paper Eqs. action_score / action_fuse, SPEC §3 "Action (HSAP)"): the graph
+//! expert `a^G = FFN(G̃^f)` over the tokens `[stop; visited; ghosts]` (visited nodes masked), the
+//! grid expert `a^M = FFN(M̃^f)` over cells (a current candidate's local logit is its cell's,
+//! stop's is the centre cell's), and the gate `γ = sigmoid(FFN([stop token; centre cell]))`.
+//!
+//! Training uses BEVBert's fused logits: stop and current candidates get `γ·a^G + (1−γ)·a^M`,
+//! other ghosts `γ·a^G + (1−γ)·a^bw`, where the backtrack logit `a^bw` is the sum of the grid
+//! expert's logits on the cells holding earlier visited nodes (DUET's "going back" evidence; our
+//! reading of SPEC's "a backtrack logit"). Inference follows the paper's rule: if the graph
+//! expert's best action is stop or a current candidate, decide by the fused logits among stop and
+//! the current candidates; otherwise take the graph expert's choice.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use super::nn::Head;
+use super::ModelConfig;
+
+/// Logit given to masked (visited) nodes.
+pub const MASKED: f32 = -1e4;
+
+/// Kinds of graph tokens, in the order the model sees them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NodeKind {
+    Stop,
+    Visited,
+    Ghost,
+}
+
+/// What the action heads need besides the features.
+#[derive(Debug, Clone)]
+pub struct ActionLayout {
+    pub kinds: Vec<NodeKind>,
+    /// `(node index, cell index)` of each current candidate (a ghost made or merged this step).
+    pub current: Vec<(usize, usize)>,
+    /// Cells holding earlier visited nodes (backtrack evidence).
+    pub visited_cells: Vec<usize>,
+    /// The centre cell (the agent).
+    pub centre_cell: usize,
+}
+
+/// The heads' outputs, all for batch 1.
+#[derive(Debug, Clone)]
+pub struct ActionLogits {
+    /// `a^G`, `[N]`, visited masked.
+    pub graph: Tensor,
+    /// `a^M` per cell, `[C]`.
+    pub grid: Tensor,
+    /// `γ`, `[1]`.
+    pub gamma: Tensor,
+    /// BEVBert's fused logits over nodes, `[N]` (training target space).
+    pub fused: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct Policy {
+    graph: Head,
+    grid: Head,
+    gate: Head,
+}
+
+impl Policy {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
+        Ok(Policy {
+            graph: Head::new(vb.pp("graph_expert"), h, h, 1, eps)?,
+            grid: Head::new(vb.pp("grid_expert"), h, h, 1, eps)?,
+            gate: Head::new(vb.pp("gate"), 2 * h, h, 1, eps)?,
+        })
+    }
+
+    /// `graph: [1, N, h]` (G̃^f), `grid: [1, C, h]` (M̃^f).
+    pub fn forward(
+        &self,
+        graph: &Tensor,
+        grid: &Tensor,
+        layout: &ActionLayout,
+    ) -> Result<ActionLogits> {
+        let dev = graph.device();
+        let n = layout.kinds.len();
+        let mask: Vec<f32> = layout
+            .kinds
+            .iter()
+            .map(|k| if *k == NodeKind::Visited { MASKED } else { 0.0 })
+            .collect();
+        let keep: Vec<f32> = layout
+            .kinds
+            .iter()
+            .map(|k| (*k != NodeKind::Visited) as u8 as f32)
+            .collect();
+        let a_g = self.graph.forward(graph)?.squeeze(0)?.squeeze(D::Minus1)?;
+        let a_g = (a_g.broadcast_mul(&Tensor::from_vec(keep, n, dev)?)?
+            + Tensor::from_vec(mask.clone(), n, dev)?)?;
+        let a_m = self.grid.forward(grid)?.squeeze(0)?.squeeze(D::Minus1)?;
+        let stop_tok = graph.get(0)?.get(0)?;
+        let centre = grid.get(0)?.get(layout.centre_cell)?;
+        let gamma = candle_nn::ops::sigmoid(
+            &self
+                .gate
+                .forward(&Tensor::cat(&[&stop_tok, &centre], 0)?.unsqueeze(0)?)?
+                .squeeze(0)?,
+        )?;
+        // local logit per node: stop → centre cell, current candidates → their cell,
+        // other ghosts → the backtrack logit, visited → 0 (masked anyway)
+        let mut cell_of_node: Vec<Option<usize>> = vec![None; n];
+        cell_of_node[0] = Some(layout.centre_cell);
+        for &(node, cell) in &layout.current {
+            cell_of_node[node] = Some(cell);
+        }
+        let bw = if layout.visited_cells.is_empty() {
+            Tensor::zeros(1, a_m.dtype(), dev)?
+        } else {
+            let k = layout.visited_cells.len();
+            let idx: Vec<u32> = layout.visited_cells.iter().map(|&c| c as u32).collect();
+            a_m.index_select(&Tensor::from_vec(idx, k, dev)?, 0)?
+                .sum_keepdim(0)?
+        };
+        let mut local = Vec::with_capacity(n);
+        for (i, kind) in layout.kinds.iter().enumerate() {
+            local.push(match (cell_of_node[i], kind) {
+                (Some(c), _) => a_m.get(c)?.unsqueeze(0)?,
+                (None, NodeKind::Ghost) => bw.clone(),
+                (None, _) => Tensor::zeros(1, a_m.dtype(), dev)?,
+            });
+        }
+        let local = Tensor::cat(&local, 0)?;
+        let fused = (a_g.broadcast_mul(&gamma)? + local.broadcast_mul(&(1.0 - &gamma)?)?)?;
+        Ok(ActionLogits {
+            graph: a_g,
+            grid: a_m,
+            gamma,
+            fused,
+        })
+    }
+}
+
+/// The paper's inference rule; returns the chosen node index (0 = stop).
+pub fn decide(logits: &ActionLogits, layout: &ActionLayout) -> Result<usize> {
+    let g: Vec<f32> = logits.graph.to_vec1()?;
+    let fused: Vec<f32> = logits.fused.to_vec1()?;
+    let best_g = argmax(&g);
+    let local: Vec<usize> = std::iter::once(0)
+        .chain(layout.current.iter().map(|&(n, _)| n))
+        .collect();
+    if local.contains(&best_g) {
+        Ok(*local
+            .iter()
+            .max_by(|&&a, &&b| fused[a].total_cmp(&fused[b]).then(b.cmp(&a)))
+            .unwrap_or(&0))
+    } else {
+        Ok(best_g)
+    }
+}
+
+/// Index of the largest value (the first on ties).
+pub fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, x) in v.iter().enumerate() {
+        if *x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn logits(graph: Vec<f32>, fused: Vec<f32>) -> ActionLogits {
+        let dev = Device::Cpu;
+        let n = graph.len();
+        ActionLogits {
+            graph: Tensor::from_vec(graph, n, &dev).unwrap(),
+            grid: Tensor::zeros(9, candle_core::DType::F32, &dev).unwrap(),
+            gamma: Tensor::new(&[0.5f32], &dev).unwrap(),
+            fused: Tensor::from_vec(fused, n, &dev).unwrap(),
+        }
+    }
+
+    fn layout() -> ActionLayout {
+        // stop, visited, current ghost (node 2), far ghost (node 3)
+        ActionLayout {
+            kinds: vec![
+                NodeKind::Stop,
+                NodeKind::Visited,
+                NodeKind::Ghost,
+                NodeKind::Ghost,
+            ],
+            current: vec![(2, 5)],
+            visited_cells: vec![],
+            centre_cell: 4,
+        }
+    }
+
+    #[test]
+    fn inference_takes_the_graph_expert_for_a_far_ghost() {
+        // the graph expert prefers the far ghost 3; the fused logits would prefer the current
+        // candidate 2, but fusion applies only among stop and current candidates
+        let l = logits(vec![0.1, MASKED, 0.5, 2.0], vec![0.0, MASKED, 3.0, 1.0]);
+        assert_eq!(decide(&l, &layout()).unwrap(), 3);
+    }
+
+    #[test]
+    fn inference_fuses_when_the_graph_expert_picks_a_current_candidate_or_stop() {
+        // graph expert: current candidate 2; fused prefers stop → stop
+        let l = logits(vec![0.1, MASKED, 0.5, 0.2], vec![2.0, MASKED, 1.0, 5.0]);
+        assert_eq!(decide(&l, &layout()).unwrap(), 0);
+        // graph expert: stop; fused prefers the current candidate (the far ghost is not eligible)
+        let l = logits(vec![1.0, MASKED, 0.5, 0.2], vec![0.0, MASKED, 1.0, 5.0]);
+        assert_eq!(decide(&l, &layout()).unwrap(), 2);
+    }
+}

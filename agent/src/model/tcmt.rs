@@ -1,0 +1,99 @@
+//! TCMT, the topology-based cross-modal transformer (paper Eq. TCMT; ETPNav's graph-aware
+//! self-attention): `G̃^f = TCMT(NE(G^f), I)`. Per layer: cross-attention to the instruction,
+//! self-attention over nodes whose logits get the graph bias `w·D_ij/30 + b` (D: shortest-path
+//! distances on the graph; w, b learnable scalars shared by every layer and head), FFN.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{embedding, Embedding, VarBuilder};
+
+use super::nn::{CrossModalLayer, LinearLn};
+use super::ModelConfig;
+
+/// NE: node embedding = features + step embedding + LN(Linear(7-d position feature)).
+#[derive(Debug, Clone)]
+pub struct NodeEmbedding {
+    step: Embedding,
+    pos: LinearLn,
+    max_step: usize,
+}
+
+impl NodeEmbedding {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(NodeEmbedding {
+            step: embedding(cfg.max_step_embeddings, cfg.hidden, vb.pp("step"))?,
+            pos: LinearLn::new(vb.pp("position"), 7, cfg.hidden, cfg.layer_norm_eps)?,
+            max_step: cfg.max_step_embeddings,
+        })
+    }
+
+    /// `x: [b, N, h]`, `steps: [N]` (clamped to the table), `pos: [b, N, 7]`.
+    pub fn forward(&self, x: &Tensor, steps: &[u32], pos: &Tensor) -> Result<Tensor> {
+        let ids: Vec<u32> = steps
+            .iter()
+            .map(|&s| s.min(self.max_step as u32 - 1))
+            .collect();
+        let n = ids.len();
+        let s = self
+            .step
+            .forward(&Tensor::from_vec(ids, n, x.device())?)?
+            .unsqueeze(0)?;
+        (x.broadcast_add(&s)? + self.pos.forward(pos)?)?.contiguous()
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Tcmt {
+    layers: Vec<CrossModalLayer>,
+    dist_w: Tensor,
+    dist_b: Tensor,
+}
+
+impl Tcmt {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let layers = (0..cfg.tcmt_layers)
+            .map(|i| {
+                CrossModalLayer::new(
+                    vb.pp("layer").pp(i),
+                    cfg.hidden,
+                    cfg.heads,
+                    cfg.ffn,
+                    cfg.layer_norm_eps,
+                )
+            })
+            .collect::<Result<_>>()?;
+        Ok(Tcmt {
+            layers,
+            dist_w: vb.get_with_hints(1, "distance_weight", candle_nn::Init::Const(-1.0))?,
+            dist_b: vb.get_with_hints(1, "distance_bias", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    /// The graph bias `w·D/30 + b`, `dist: [b, N, N]` → `[b, 1, N, N]`.
+    pub fn graph_bias(&self, dist: &Tensor) -> Result<Tensor> {
+        (dist / 30.0)?
+            .broadcast_mul(&self.dist_w)?
+            .broadcast_add(&self.dist_b)?
+            .unsqueeze(1)
+    }
+
+    /// `nodes: [b, N, h]` (after NE), `text: [b, L, h]`, `text_mask` additive `[b, 1, 1, L]`,
+    /// `dist: [b, N, N]`, `node_mask` additive `[b, 1, 1, N]` → `[b, N, h]`.
+    pub fn forward(
+        &self,
+        nodes: &Tensor,
+        text: &Tensor,
+        text_mask: Option<&Tensor>,
+        dist: &Tensor,
+        node_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let mut bias = self.graph_bias(dist)?;
+        if let Some(m) = node_mask {
+            bias = bias.broadcast_add(m)?;
+        }
+        let mut x = nodes.clone();
+        for l in &self.layers {
+            x = l.forward(&x, text, text_mask, Some(&bias))?;
+        }
+        Ok(x)
+    }
+}
