@@ -3,5 +3,6 @@
 //! simulator lives behind `stbooster_simbridge::Simulator` and the houses in `stbooster_scenes`.
 
 pub mod config;
+pub mod eval;
 pub mod io;
 pub mod model;
