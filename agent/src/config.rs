@@ -14,6 +14,8 @@ pub struct Config {
     #[serde(default)]
     pub description: String,
     pub sim: SimConfig,
+    pub model: crate::model::ModelConfig,
+    pub encoders: crate::model::agent::EncodersConfig,
 }
 
 /// A configuration error, naming the file and what is wrong.
@@ -72,6 +74,22 @@ impl Config {
             path: path.to_path_buf(),
             source: Box::new(e),
         })?;
+        cfg.model
+            .waypoint
+            .validate()
+            .map_err(|message| ConfigError::Parse {
+                path: path.to_path_buf(),
+                message: format!("field `model.waypoint`: {message}"),
+            })?;
+        if cfg.model.waypoint.input_dim != cfg.model.depth_dim {
+            return Err(ConfigError::Parse {
+                path: path.to_path_buf(),
+                message: format!(
+                    "field `model.waypoint.input_dim` = {} must equal `model.depth_dim` = {}",
+                    cfg.model.waypoint.input_dim, cfg.model.depth_dim
+                ),
+            });
+        }
         Ok(cfg)
     }
 }
@@ -118,32 +136,18 @@ pub fn default_data_dir() -> PathBuf {
 mod tests {
     use super::*;
 
-    const GOOD: &str = r#"
-description = "test"
-[sim]
-rgb_height = 64
-rgb_width = 64
-depth_height = 64
-depth_width = 64
-hfov_deg = 90.0
-camera_height_m = 1.25
-agent_radius_m = 0.1
-agent_height_m = 1.5
-forward_step_m = 0.25
-turn_angle_deg = 15.0
-depth_max_m = 10.0
-follower_goal_radius_m = 0.25
-"#;
+    const GOOD: &str = include_str!("../../configs/tiny.toml");
 
     #[test]
     fn parses_a_good_config() {
         let c = Config::parse(GOOD, Path::new("good.toml")).unwrap();
-        assert_eq!(c.sim.rgb_height, 64);
+        assert_eq!(c.sim.rgb_height, 32);
+        assert_eq!(c.model.hidden, 32);
     }
 
     #[test]
     fn unknown_key_is_named() {
-        let bad = GOOD.replace("rgb_width = 64", "rgb_width = 64\nrgb_hieght = 3");
+        let bad = GOOD.replace("rgb_width = 32", "rgb_width = 32\nrgb_hieght = 3");
         let err = Config::parse(&bad, Path::new("configs/bad.toml"))
             .unwrap_err()
             .to_string();
@@ -163,7 +167,7 @@ follower_goal_radius_m = 0.25
             .unwrap_err()
             .to_string();
         assert!(err.contains("sim.hfov_deg") && err.contains("-3"), "{err}");
-        let bad = GOOD.replace("rgb_height = 64", "rgb_height = \"big\"");
+        let bad = GOOD.replace("rgb_height = 32", "rgb_height = \"big\"");
         let err = Config::parse(&bad, Path::new("c.toml"))
             .unwrap_err()
             .to_string();

@@ -7,3 +7,4 @@ mod bridge;
 mod cli;
 mod common;
 mod dataset;
+mod model;

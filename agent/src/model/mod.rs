@@ -1,5 +1,6 @@
 //! The ST-Booster network (SPEC §3), one module per concept of the paper.
 
+pub mod agent;
 pub mod booster;
 pub mod cell2node;
 pub mod checkpoint;

@@ -2,10 +2,12 @@
 //! randomly initialised and trained with the waypoint predictor (CWP's depth ResNet was
 //! pretrained on PointGoal navigation; no such network ships in a registry, see the issue).
 //!
-//! Stem 3×3/2 conv, then one residual block per further width, each halving the resolution
-//! (3×3/2 conv → ReLU → 3×3 conv, plus a 1×1/2 projection shortcut, ReLU after the sum), then a
-//! global average pool and a linear map to `out_dim`. No normalisation layers (so nothing fused
-//! that would cut the autograd graph); ReLU only.
+//! A patchify stem (a `p×p` conv of stride `p`, p = 4: depth is smooth, and the cost of every
+//! later layer falls by p²), then one residual block per further width, each halving the
+//! resolution (3×3/2 conv → ReLU → 3×3 conv, plus a 1×1/2 projection shortcut, ReLU after the
+//! sum), then a global average pool and a linear map to `out_dim`. No normalisation layers (so
+//! nothing fused that would cut the autograd graph); ReLU only. Trained on 2 CPU cores, so small:
+//! about 0.5 GMAC per 12-view panorama at 256² (4× less than a stride-2 stem would cost).
 //!
 //! Input: `[n, 1, H', W']` depth in metres divided by 10 (so in `[0, 1]`); [`DepthEncoder::encode_metres`]
 //! takes the panorama layout `[n, H', W']` in metres.
@@ -18,6 +20,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DepthEncoderConfig {
+    /// Side (and stride) of the patchify stem, in pixels.
+    pub stem_patch: usize,
     /// Channels of the stem and of each residual stage (each stage halves the resolution).
     pub channels: Vec<usize>,
     /// Size of the global feature per view.
@@ -25,9 +29,11 @@ pub struct DepthEncoderConfig {
 }
 
 impl Default for DepthEncoderConfig {
-    /// Stem 16, stages 32 / 64 / 128, → 128: a stride-16 map (16×16 at 256², 8×8 at 128²).
+    /// Stem 4×4/4 to 16, stages 32 / 64 / 128, → 128: a stride-32 map (8×8 at 256², 4×4 at
+    /// 128²).
     fn default() -> Self {
         DepthEncoderConfig {
+            stem_patch: 4,
             channels: vec![16, 32, 64, 128],
             out_dim: 128,
         }
@@ -95,12 +101,12 @@ impl DepthEncoder {
         let Some(&first) = cfg.channels.first() else {
             candle_core::bail!("depth encoder needs at least one channel width");
         };
+        let p = cfg.stem_patch.max(1);
         let stem_cfg = Conv2dConfig {
-            padding: 1,
-            stride: 2,
+            stride: p,
             ..Default::default()
         };
-        let stem = conv2d(1, first, 3, stem_cfg, vb.pp("stem"))?;
+        let stem = conv2d(1, first, p, stem_cfg, vb.pp("stem"))?;
         let blocks = cfg
             .channels
             .windows(2)
@@ -127,7 +133,32 @@ impl DepthEncoder {
 
     /// Side of the feature map for an `h × w` input.
     pub fn map_size(&self, h: usize, w: usize) -> (usize, usize) {
-        (0..self.cfg.channels.len()).fold((h, w), |(h, w), _| (h.div_ceil(2), w.div_ceil(2)))
+        let p = self.cfg.stem_patch.max(1);
+        (1..self.cfg.channels.len())
+            .fold((h / p, w / p), |(h, w), _| (h.div_ceil(2), w.div_ceil(2)))
+    }
+
+    /// The stem as a matrix product over non-overlapping `p×p` patches (what the `p×p`, stride-p
+    /// convolution computes; its backward is far cheaper in this form): `[n, 1, H, W]` →
+    /// `[n, C, H/p, W/p]`, edge pixels beyond a whole patch dropped.
+    fn patchify(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, _, h, w) = x.dims4()?;
+        let p = self.cfg.stem_patch.max(1);
+        let (gh, gw) = (h / p, w / p);
+        let c = self.cfg.channels[0];
+        let weight = self.stem.weight().reshape((c, p * p))?.t()?;
+        let y = x
+            .narrow(2, 0, gh * p)?
+            .narrow(3, 0, gw * p)?
+            .reshape((n, gh, p, gw, p))?
+            .permute((0, 1, 3, 2, 4))?
+            .reshape((n * gh * gw, p * p))?
+            .matmul(&weight)?;
+        let y = match self.stem.bias() {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        y.reshape((n, gh, gw, c))?.permute((0, 3, 1, 2))
     }
 
     /// `depth`: `[n, 1, H', W']`, metres / 10.
@@ -136,7 +167,7 @@ impl DepthEncoder {
         if c != 1 {
             candle_core::bail!("depth input must be [n, 1, H, W], got {:?}", depth.dims());
         }
-        let mut x = self.stem.forward(depth)?.relu()?;
+        let mut x = self.patchify(depth)?.relu()?;
         for b in &self.blocks {
             x = b.forward(&x)?;
         }
@@ -170,7 +201,7 @@ mod tests {
             &Default::default(),
         )
         .unwrap();
-        for (side, map) in [(256usize, 16usize), (128, 8), (90, 6)] {
+        for (side, map) in [(256usize, 8usize), (128, 4), (90, 3)] {
             let d = Tensor::rand(0f32, 10.0, (2, side, side), &dev).unwrap();
             let f = enc.encode_metres(&d).unwrap();
             assert_eq!(f.global.dims(), &[2, 128]);
@@ -180,10 +211,33 @@ mod tests {
     }
 
     #[test]
+    fn patchify_stem_equals_the_strided_convolution() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = DepthEncoder::new(
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+            &Default::default(),
+        )
+        .unwrap();
+        let x = Tensor::rand(0f32, 1.0, (2, 1, 18, 13), &dev).unwrap();
+        let ours = enc.patchify(&x).unwrap();
+        let reference = enc.stem.forward(&x).unwrap();
+        assert_eq!(ours.dims(), &[2, 16, 4, 3]);
+        let d = (ours - reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+    }
+
+    #[test]
     fn every_parameter_gets_a_gradient() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = DepthEncoderConfig {
+            stem_patch: 2,
             channels: vec![4, 8, 8],
             out_dim: 6,
         };
@@ -216,5 +270,30 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(d > 1e-4, "{d}");
+    }
+
+    #[test]
+    #[ignore = "timing; run with --ignored --nocapture"]
+    fn time_twelve_views() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = DepthEncoder::new(
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+            &Default::default(),
+        )
+        .unwrap();
+        for side in [256usize, 128] {
+            let d = Tensor::rand(0f32, 10.0, (12, side, side), &dev).unwrap();
+            let t = std::time::Instant::now();
+            let f = enc.encode_metres(&d).unwrap();
+            let fwd = t.elapsed();
+            let grads = f.global.sum_all().unwrap().backward().unwrap();
+            drop(grads);
+            eprintln!(
+                "depth encoder, 12 views at {side}²: forward {:.0} ms, forward+backward {:.0} ms",
+                fwd.as_secs_f64() * 1e3,
+                t.elapsed().as_secs_f64() * 1e3
+            );
+        }
     }
 }

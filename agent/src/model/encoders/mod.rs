@@ -562,4 +562,30 @@ mod tests {
             other => panic!("{other:?}"),
         }
     }
+
+    #[test]
+    fn load_rgb_encoder_builds_the_embedded_default() {
+        let dir = require_models("efficientnet_lite0");
+        let cfg = RgbEncoderConfig::EfficientnetLite0 {
+            weights: dir.join("model.safetensors"),
+            patch_stage: efficientnet::PatchStage::Stride16,
+        };
+        let enc = load_rgb_encoder(&cfg, &Device::Cpu).unwrap();
+        assert_eq!(
+            enc.dims(),
+            RgbDims {
+                global: 1280,
+                patch: 112
+            }
+        );
+        let rgb = Tensor::zeros((2, 64, 64, 3), DType::U8, &Device::Cpu).unwrap();
+        let f = enc.encode_u8(&rgb).unwrap();
+        assert_eq!(f.patches.dims(), &[2, 4, 4, 112]);
+        let missing = RgbEncoderConfig::EfficientnetLite0 {
+            weights: dir.join("absent.safetensors"),
+            patch_stage: Default::default(),
+        };
+        let err = load_rgb_encoder(&missing, &Device::Cpu).err().unwrap();
+        assert!(err.to_string().contains("absent.safetensors"), "{err}");
+    }
 }

@@ -1,0 +1,265 @@
+//! The agent: encoders + ST-Booster, raw panoramas in, decisions out. It owns the trainable
+//! variables (ST-Booster, the text encoder, the depth encoder) in one `VarMap`, which is what a
+//! checkpoint holds; the RGB encoder is frozen and loaded from its own pretrained file.
+//! Still no I/O beyond loading weights: episodes and simulators live elsewhere.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+use stbooster_simbridge::{Panorama, Pose};
+
+use super::booster::{Decision, EncodedText, Memory, Observation, PassOutput, StBooster};
+use super::checkpoint::{self, CheckpointError};
+use super::encoders::depth::{DepthEncoder, DepthEncoderConfig};
+use super::encoders::text::{BertConfig, KeyLayout, TextEncoder, TextTokenizer};
+use super::encoders::{load_rgb_encoder, EncoderError, RgbEncoder, RgbEncoderConfig};
+use super::grid_map::avg_pool_depth;
+use super::ModelConfig;
+
+/// Which text encoder (`[encoders.text]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TextEncoderConfig {
+    /// `model.safetensors` of a BERT-family encoder (MiniLM, BERT-base, LXMERT).
+    pub weights: PathBuf,
+    /// Its `config.json` (Hugging Face).
+    pub config: PathBuf,
+    /// Its `tokenizer.json`.
+    pub tokenizer: PathBuf,
+    /// Key prefix in the weights (`""`, `bert.`, `lxmert.encoder.`); detected when absent.
+    #[serde(default)]
+    pub key_prefix: Option<String>,
+    /// Use only the first `layers` layers (the paper: 9 of LXMERT's); all when absent.
+    #[serde(default)]
+    pub layers: Option<usize>,
+    /// Instruction tokens kept (the paper: 80).
+    pub max_tokens: usize,
+}
+
+/// The encoders (`[encoders]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncodersConfig {
+    pub rgb: RgbEncoderConfig,
+    pub depth: DepthEncoderConfig,
+    pub text: TextEncoderConfig,
+}
+
+/// An error building or running the agent.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Encoder(#[from] EncoderError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("config: `{field}` = {value}, but {message}")]
+    Mismatch {
+        field: String,
+        value: usize,
+        message: String,
+    },
+    #[error("model: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+type Result<T> = std::result::Result<T, AgentError>;
+
+/// A path from a config: absolute, relative to the working directory when it exists there, else
+/// relative to the repository root (where `models/` is fetched).
+pub fn resolve(p: &Path) -> PathBuf {
+    if p.is_absolute() || p.exists() {
+        return p.to_path_buf();
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
+}
+
+/// Encoders and network.
+pub struct Agent {
+    pub vars: VarMap,
+    pub net: StBooster,
+    pub rgb: Box<dyn RgbEncoder>,
+    pub depth: DepthEncoder,
+    pub text: TextEncoder,
+    pub tokenizer: TextTokenizer,
+    pub model_cfg: ModelConfig,
+    pub encoders_cfg: EncodersConfig,
+    pub device: Device,
+}
+
+impl std::fmt::Debug for Agent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Agent")
+            .field("model", &self.model_cfg)
+            .finish()
+    }
+}
+
+impl Agent {
+    /// Builds the agent, loading the pretrained encoders; the rest starts from its
+    /// initialisation (a checkpoint can then be loaded with [`Agent::load_checkpoint`]).
+    pub fn new(model: &ModelConfig, enc: &EncodersConfig, device: &Device) -> Result<Agent> {
+        let rgb_cfg = match &enc.rgb {
+            RgbEncoderConfig::EfficientnetLite0 {
+                weights,
+                patch_stage,
+            } => RgbEncoderConfig::EfficientnetLite0 {
+                weights: resolve(weights),
+                patch_stage: *patch_stage,
+            },
+            RgbEncoderConfig::Clip {
+                weights,
+                key_prefix,
+                config,
+            } => RgbEncoderConfig::Clip {
+                weights: resolve(weights),
+                key_prefix: key_prefix.clone(),
+                config: config.clone(),
+            },
+        };
+        let rgb = load_rgb_encoder(&rgb_cfg, device)?;
+        let dims = rgb.dims();
+        let check = |field: &str, value: usize, want: usize, what: &str| -> Result<()> {
+            if value != want {
+                return Err(AgentError::Mismatch {
+                    field: field.into(),
+                    value,
+                    message: format!("{what} gives {want}"),
+                });
+            }
+            Ok(())
+        };
+        check(
+            "model.rgb_global_dim",
+            model.rgb_global_dim,
+            dims.global,
+            "the RGB encoder",
+        )?;
+        check(
+            "model.rgb_patch_dim",
+            model.rgb_patch_dim,
+            dims.patch,
+            "the RGB encoder",
+        )?;
+        check(
+            "model.depth_dim",
+            model.depth_dim,
+            enc.depth.out_dim,
+            "encoders.depth.out_dim",
+        )?;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, device);
+        let mut bert = BertConfig::from_file(&resolve(&enc.text.config))?;
+        if let Some(l) = enc.text.layers {
+            bert.num_hidden_layers = l.min(bert.num_hidden_layers);
+        }
+        check(
+            "model.text_dim",
+            model.text_dim,
+            bert.hidden_size,
+            "the text encoder",
+        )?;
+        let weights = resolve(&enc.text.weights);
+        let layout = match &enc.text.key_prefix {
+            Some(p) => KeyLayout::with_prefix(p),
+            None => KeyLayout::detect(&weights)?,
+        };
+        let text = TextEncoder::new(vb.pp("text"), &bert)
+            .map_err(|e| EncoderError::candle(&weights, e))?;
+        TextEncoder::load_weights(&vars, "text", &weights, &layout)?;
+        let tokenizer =
+            TextTokenizer::from_file(&resolve(&enc.text.tokenizer), enc.text.max_tokens)?;
+        let depth = DepthEncoder::new(vb.pp("depth"), &enc.depth)?;
+        let net = StBooster::new(vb.pp("booster"), model)?;
+        Ok(Agent {
+            vars,
+            net,
+            rgb,
+            depth,
+            text,
+            tokenizer,
+            model_cfg: model.clone(),
+            encoders_cfg: enc.clone(),
+            device: device.clone(),
+        })
+    }
+
+    /// The config a checkpoint of this agent records.
+    pub fn config_json(&self) -> String {
+        serde_json::json!({ "model": self.model_cfg, "encoders": {
+            "rgb": self.encoders_cfg.rgb, "depth": self.encoders_cfg.depth,
+            "text_layers": self.encoders_cfg.text.layers, "text_max_tokens": self.encoders_cfg.text.max_tokens,
+        }})
+        .to_string()
+    }
+
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        Ok(checkpoint::save(&self.vars, &self.config_json(), path)?)
+    }
+
+    /// Loads trained weights; refuses a checkpoint made with another config.
+    pub fn load_checkpoint(&self, path: &Path) -> Result<()> {
+        Ok(checkpoint::load(
+            &self.vars,
+            path,
+            Some(&self.config_json()),
+        )?)
+    }
+
+    /// Tokenises and encodes an instruction.
+    pub fn encode_instruction(&self, instruction: &str) -> Result<EncodedText> {
+        let batch = self.tokenizer.batch(&[instruction], &self.device)?;
+        let tokens = self
+            .text
+            .forward(&batch.ids, Some(&batch.type_ids), &batch.mask)?;
+        Ok(EncodedText {
+            tokens,
+            mask: batch.mask,
+        })
+    }
+
+    /// Runs the encoders on a panorama seen at `pose`.
+    pub fn observe(&self, pano: &Panorama, pose: Pose) -> Result<Observation> {
+        let (v, h, w, _) = pano.rgb.dim();
+        let rgb = Tensor::from_slice(
+            pano.rgb
+                .as_slice()
+                .unwrap_or(&pano.rgb.iter().copied().collect::<Vec<_>>()),
+            (v, h, w, 3),
+            &self.device,
+        )?;
+        let feats = self.rgb.encode_u8(&rgb)?;
+        let (_, p, _, _) = feats.patches.dims4()?;
+        let (_, dh, dw) = pano.depth.dim();
+        let depth_v: Vec<f32> = pano.depth.iter().copied().collect();
+        let depth_t = Tensor::from_slice(&depth_v, (v, dh, dw), &self.device)?;
+        let d = self.depth.encode_metres(&depth_t)?;
+        Ok(Observation {
+            pose,
+            rgb_global: feats.global,
+            rgb_patches: feats.patches.flatten_all()?.to_vec1()?,
+            patch_grid: p,
+            depth: d.global,
+            pooled_depth: avg_pool_depth(&depth_v, dh, dw, p),
+        })
+    }
+
+    /// A new episode: empty maps and the encoded instruction.
+    pub fn start(&self, instruction: &str) -> Result<(Memory, EncodedText)> {
+        Ok((self.net.memory(), self.encode_instruction(instruction)?))
+    }
+
+    /// One decision of Algorithm 1 on a rendered panorama.
+    pub fn decide(
+        &self,
+        mem: &mut Memory,
+        text: &EncodedText,
+        pano: &Panorama,
+        pose: Pose,
+        use_gah: bool,
+    ) -> Result<(Decision, PassOutput)> {
+        let obs = self.observe(pano, pose)?;
+        Ok(self.net.decide(mem, text, &obs, use_gah, false)?)
+    }
+}
