@@ -46,6 +46,8 @@ enum Command {
     },
     /// Measure render, step, bridge and geodesic costs (docs/PERFORMANCE.md).
     Bench(BenchArgs),
+    /// Measure the model: encoders, one decision (both stages), one training step.
+    BenchModel(BenchModelArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -109,6 +111,20 @@ struct BenchArgs {
     iters: usize,
 }
 
+#[derive(Args, Debug)]
+struct BenchModelArgs {
+    /// Config files to measure (default: configs/cpu.toml).
+    #[arg(long = "config")]
+    configs: Vec<PathBuf>,
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Build the encoders untrained (for configs whose weights are not on this machine).
+    #[arg(long)]
+    untrained: bool,
+    #[arg(long, default_value_t = 5)]
+    iters: usize,
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
@@ -132,6 +148,25 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Panorama(a) => panorama(a),
         Command::Validate { configs } => validate(&configs),
         Command::Bench(a) => bench(a),
+        Command::BenchModel(a) => {
+            let data = a.data.clone().unwrap_or_else(default_data_dir);
+            let configs = if a.configs.is_empty() {
+                vec![PathBuf::from("configs/cpu.toml")]
+            } else {
+                a.configs.clone()
+            };
+            for c in &configs {
+                let cfg = Config::load(c)?;
+                stbooster::bench::bench_model(
+                    &cfg,
+                    &c.display().to_string(),
+                    &data,
+                    a.untrained,
+                    a.iters,
+                )?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 

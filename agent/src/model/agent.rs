@@ -185,6 +185,45 @@ impl Agent {
         })
     }
 
+    /// The same architecture with every encoder freshly initialised instead of loaded: for timing
+    /// configs whose pretrained weights are not on this machine (the paper's CLIP and LXMERT).
+    /// `tokenizer` is any BERT-style `tokenizer.json`; `text` the text encoder's sizes.
+    pub fn untrained(
+        model: &ModelConfig,
+        enc: &EncodersConfig,
+        text: &BertConfig,
+        tokenizer: &Path,
+        device: &Device,
+    ) -> Result<Agent> {
+        use super::encoders::clip::ClipVision;
+        use super::encoders::efficientnet::EfficientNetLite0;
+        let frozen = VarMap::new();
+        let fvb = VarBuilder::from_varmap(&frozen, DType::F32, device);
+        let rgb: Box<dyn RgbEncoder> = match &enc.rgb {
+            RgbEncoderConfig::EfficientnetLite0 { patch_stage, .. } => {
+                Box::new(EfficientNetLite0::new(fvb, *patch_stage)?)
+            }
+            RgbEncoderConfig::Clip { config, .. } => Box::new(ClipVision::new(fvb, config)?),
+        };
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, device);
+        let mut bert = text.clone();
+        if let Some(l) = enc.text.layers {
+            bert.num_hidden_layers = l.min(bert.num_hidden_layers);
+        }
+        Ok(Agent {
+            text: TextEncoder::new(vb.pp("text"), &bert)?,
+            tokenizer: TextTokenizer::from_file(tokenizer, enc.text.max_tokens)?,
+            depth: DepthEncoder::new(vb.pp("depth"), &enc.depth)?,
+            net: StBooster::new(vb.pp("booster"), model)?,
+            vars,
+            rgb,
+            model_cfg: model.clone(),
+            encoders_cfg: enc.clone(),
+            device: device.clone(),
+        })
+    }
+
     /// The config a checkpoint of this agent records.
     pub fn config_json(&self) -> String {
         serde_json::json!({ "model": self.model_cfg, "encoders": {
