@@ -55,7 +55,7 @@ fn the_agent_decides_on_rendered_panoramas() {
         .decide(&mut mem, &text, &pano, sim.pose().unwrap(), true)
         .unwrap();
     assert_eq!(d2.step, 1);
-    assert!(mem.topo.visited().len() >= 1);
+    assert!(!mem.topo.visited().is_empty());
     match d2.choice {
         Choice::Stop => {}
         Choice::Ghost { node, .. } => assert!(mem.topo.ghosts().contains(&node)),

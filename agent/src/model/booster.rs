@@ -612,9 +612,25 @@ mod tests {
             StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg).unwrap();
         let mut mem = net.memory();
         let t = text(&cfg);
-        // step 1 far away so that step 1's ghosts are off the grid at step 2 (Cell2Node's flag)
-        net.decide(&mut mem, &t, &obs(0.0, 9.0, 0.0, 1, &cfg), false, false)
-            .unwrap();
+        // step 1 far away, with ghosts 2–3 m ahead, so that they are off the grid at step 2
+        // (Cell2Node's "not on grid" vector) whatever the random weights predict
+        let o1 = obs(0.0, 9.0, 0.0, 1, &cfg);
+        let (v1, _) = net.perceive(&o1).unwrap();
+        let v1: Vec<f32> = v1.flatten_all().unwrap().to_vec1().unwrap();
+        let far: Vec<Candidate> = [(0usize, 11usize), (10, 7)]
+            .iter()
+            .map(|&(a, d)| Candidate {
+                angle_bin: a,
+                distance_bin: d,
+                angle_rad: cfg.waypoint.bin_angle_rad(a),
+                distance_m: cfg.waypoint.bin_distance_m(d),
+                score: 1.0,
+            })
+            .collect();
+        let (c1, _) = net.update(&mut mem.topo, &mut mem.grid, &o1, &v1, &far, 0);
+        mem.cell_features.insert(c1, vec![0.5; cfg.hidden]);
+        mem.step = 1;
+        assert_eq!(mem.topo.ghosts().len(), 2);
         let o = obs(0.0, 0.0, 0.0, 2, &cfg);
         let (views, _) = net.perceive(&o).unwrap();
         let views_v: Vec<f32> = views.flatten_all().unwrap().to_vec1().unwrap();
@@ -662,8 +678,20 @@ mod tests {
         // the gate: its graph runs only through the fused logits
         let loss = ((hsap + gahp).unwrap() + wpl).unwrap();
         let grads = loss.backward().unwrap();
+        // Exempt: parameters that shift every logit of a softmax by the same amount, whose
+        // gradient is therefore zero in exact arithmetic (only round-off makes it non-zero): the
+        // graph expert's last bias and its LayerNorm's bias (followed by a shared linear map), and
+        // TCMT's distance bias b (added to every attention logit; SPEC's `w·D/30 + b`).
+        let exempt = [
+            "policy.graph_expert.3.bias",
+            "policy.graph_expert.2.bias",
+            "mgaf.tcmt.distance_bias",
+        ];
         let mut zero = vec![];
         for (name, var) in vm.data().lock().unwrap().iter() {
+            if exempt.contains(&name.as_str()) {
+                continue;
+            }
             let s = grads
                 .get(var.as_tensor())
                 .map(|g| {
