@@ -16,6 +16,9 @@ pub struct Config {
     pub sim: SimConfig,
     pub model: crate::model::ModelConfig,
     pub encoders: crate::model::agent::EncodersConfig,
+    /// The evaluation loop (`[eval]`; defaults: 15 decisions, 500 actions, predictor candidates).
+    #[serde(default)]
+    pub eval: crate::eval::run::EvalConfig,
 }
 
 /// A configuration error, naming the file and what is wrong.

@@ -48,6 +48,10 @@ enum Command {
     Bench(BenchArgs),
     /// Measure the model: encoders, one decision (both stages), one training step.
     BenchModel(BenchModelArgs),
+    /// Run evaluation episodes: metrics.json, episodes.jsonl (resumable).
+    Eval(EvalArgs),
+    /// Run a regression suite against its golden metrics; non-zero exit on a regression.
+    Regress(RegressArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -112,6 +116,47 @@ struct BenchArgs {
 }
 
 #[derive(Args, Debug)]
+struct EvalArgs {
+    /// Config file (default: configs/cpu.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value = "val_unseen")]
+    split: String,
+    /// Episodes: a count (the first N) or comma-separated episode ids; all when absent.
+    #[arg(long)]
+    episodes: Option<String>,
+    /// Trained weights (needed by the model and by predictor candidates).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "stbooster")]
+    agent: stbooster::eval::run::AgentKind,
+    /// Candidate waypoints: `predictor` or `oracle` (overrides `[eval] candidates`).
+    #[arg(long)]
+    candidates: Option<String>,
+    #[arg(long, default_value = "out/eval")]
+    out: PathBuf,
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Seed of the random agent (overrides `[eval] seed`).
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+#[derive(Args, Debug)]
+struct RegressArgs {
+    #[arg(long, default_value = "configs/regress.toml")]
+    suite: PathBuf,
+    /// Rewrite the golden file with this run's metrics.
+    #[arg(long)]
+    bless: bool,
+    /// Run only the cases whose name contains this.
+    #[arg(long)]
+    only: Option<String>,
+    #[arg(long)]
+    data: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
 struct BenchModelArgs {
     /// Config files to measure (default: configs/cpu.toml).
     #[arg(long = "config")]
@@ -148,6 +193,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Panorama(a) => panorama(a),
         Command::Validate { configs } => validate(&configs),
         Command::Bench(a) => bench(a),
+        Command::Eval(a) => eval(a),
+        Command::Regress(a) => regress(a),
         Command::BenchModel(a) => {
             let data = a.data.clone().unwrap_or_else(default_data_dir);
             let configs = if a.configs.is_empty() {
@@ -328,6 +375,21 @@ fn panorama(a: PanoramaArgs) -> Result<ExitCode> {
 fn validate(configs: &[PathBuf]) -> Result<ExitCode> {
     let mut failed = 0;
     for p in configs {
+        // a regression suite (top-level `[[case]]` tables) is checked as a suite
+        let is_suite = std::fs::read_to_string(p)
+            .ok()
+            .and_then(|t| t.parse::<toml::Table>().ok())
+            .is_some_and(|t| t.contains_key("case"));
+        if is_suite {
+            match stbooster::eval::regress::Suite::load(p) {
+                Ok(_) => println!("ok: {} (regression suite)", p.display()),
+                Err(e) => {
+                    failed += 1;
+                    println!("invalid: {e}");
+                }
+            }
+            continue;
+        }
         match Config::load(p) {
             Ok(_) => println!("ok: {}", p.display()),
             Err(e) => {
@@ -453,6 +515,232 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
     println!(
         "| geodesic distance, cached goal field | {:.3} ms |",
         warm * 1e3 / nw as f64
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let s = run_eval(&a)?;
+    println!(
+        "{} on {} ({} episodes): TL {:.2} m, NE {:.2} m, OSR {:.1}%, SR {:.1}%, SPL {:.1}%, nDTW {:.1}%, SDTW {:.1}%\nwrote {}/{{metrics.json, episodes.jsonl}}",
+        s.agent, s.split, s.episodes, s.TL, s.NE, s.OSR * 100.0, s.SR * 100.0, s.SPL * 100.0, s.nDTW * 100.0, s.SDTW * 100.0,
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
+    use stbooster::eval::output::RunDir;
+    use stbooster::eval::run::{AgentKind, CandidateSource, Runner};
+    let mut cfg = load_config(a.config.as_deref())?;
+    if let Some(seed) = a.seed {
+        cfg.eval.seed = seed;
+    }
+    if let Some(c) = &a.candidates {
+        cfg.eval.candidates = match c.as_str() {
+            "oracle" => CandidateSource::Oracle,
+            "predictor" => CandidateSource::Predictor,
+            other => bail!("--candidates {other}: expected `predictor` or `oracle`"),
+        };
+    }
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let file = load_split(&episodes_dir(&data), &a.split)
+        .with_context(|| format!("loading split {} from {}", a.split, data.display()))?;
+    let gt = stbooster_scenes::episodes::load_ground_truth(&episodes_dir(&data), &a.split).ok();
+    let mut eps: Vec<&stbooster_scenes::episodes::Episode> = file.episodes.iter().collect();
+    if let Some(sel) = &a.episodes {
+        if let Ok(n) = sel.parse::<usize>() {
+            eps.truncate(n);
+        } else {
+            let ids: Vec<&str> = sel.split(',').map(str::trim).collect();
+            for id in &ids {
+                if !eps.iter().any(|e| e.episode_id.to_string() == *id) {
+                    bail!("--episodes: split {} has no episode {id}", a.split);
+                }
+            }
+            eps.retain(|e| ids.contains(&e.episode_id.to_string().as_str()));
+        }
+    }
+    let needs_model = a.agent == AgentKind::Stbooster
+        || (a.agent != AgentKind::ShortestPath
+            && cfg.eval.candidates == CandidateSource::Predictor);
+    let agent = if needs_model {
+        let ck = a
+            .checkpoint
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("checkpoints/cpu.safetensors"));
+        let ck = stbooster::model::agent::resolve(&ck);
+        if !ck.is_file() {
+            bail!(
+                "no checkpoint at {}: the `{}` agent with `{:?}` candidates needs trained weights (pass --checkpoint), \
+                 or run a model-free agent: --agent teacher|random --candidates oracle, or --agent shortest-path",
+                ck.display(),
+                a.agent.name(),
+                cfg.eval.candidates
+            );
+        }
+        let agent = stbooster::model::agent::Agent::new(
+            &cfg.model,
+            &cfg.encoders,
+            &candle_core::Device::Cpu,
+        )?;
+        agent.load_checkpoint(&ck)?;
+        Some(agent)
+    } else {
+        None
+    };
+    let sim = BridgeSimulator::new(&cfg.sim, &data)?;
+    let mut runner = Runner::new(sim, agent.as_ref(), a.agent, cfg.eval.clone(), &data)?;
+    let mut run = RunDir::open(&a.out)?;
+    let done = run.finished_ids();
+    let todo: Vec<_> = eps
+        .iter()
+        .filter(|e| !done.contains(&e.episode_id.to_string()))
+        .collect();
+    if !done.is_empty() {
+        tracing::info!(finished = done.len(), remaining = todo.len(), "resuming");
+    }
+    let pb = progress_bar(todo.len() as u64, "episodes");
+    let plain = pb.is_hidden();
+    let start = Instant::now();
+    let (mut ok, mut succ) = (0usize, 0usize);
+    for (k, ep) in todo.iter().enumerate() {
+        let reference: Vec<[f64; 3]> = gt
+            .as_ref()
+            .and_then(|g| g.get(&ep.episode_id.to_string()))
+            .map(|g| g.locations.clone())
+            .unwrap_or_default();
+        let rec = runner.run_episode(ep, &reference);
+        if let Some(e) = &rec.error {
+            tracing::warn!(episode = %rec.episode_id, error = %e, "episode failed");
+        } else {
+            ok += 1;
+            succ += rec.success as usize;
+        }
+        run.append(rec)?;
+        let sr = succ as f64 / ok.max(1) as f64;
+        let per_min = (k + 1) as f64 / start.elapsed().as_secs_f64().max(1e-9) * 60.0;
+        pb.set_message(format!(
+            "episodes (SR {:.1}%, {per_min:.1}/min)",
+            sr * 100.0
+        ));
+        pb.inc(1);
+        if plain && ((k + 1) % 10 == 0 || k + 1 == todo.len()) {
+            tracing::info!(
+                "{}/{} episodes, SR so far {:.1}%, {per_min:.1} episodes/min",
+                k + 1,
+                todo.len(),
+                sr * 100.0
+            );
+        }
+    }
+    pb.finish_and_clear();
+    let order: Vec<String> = eps.iter().map(|e| e.episode_id.to_string()).collect();
+    let (s, recs) = run.write_metrics(&a.split, a.agent.name(), &order)?;
+    stbooster::eval::report::write_report(&a.out, &s, &recs)?;
+    // pictures: one top-down render per scene
+    let mut tops: std::collections::HashMap<String, stbooster_simbridge::TopDown> =
+        Default::default();
+    for rec in &recs {
+        let Some(ep) = eps
+            .iter()
+            .find(|e| e.episode_id.to_string() == rec.episode_id)
+        else {
+            continue;
+        };
+        if !tops.contains_key(&rec.scene_id) {
+            if runner.sim.load_scene(&rec.scene_id).is_err() {
+                continue; // a missing scene is already this episode's error
+            }
+            tops.insert(rec.scene_id.clone(), runner.sim.topdown(600)?);
+        }
+        let goal = ep
+            .goals
+            .first()
+            .map(|g| (g.position, g.radius.unwrap_or(3.0)));
+        if let (Some(td), Some((goal, radius))) = (tops.get(&rec.scene_id), goal) {
+            stbooster::eval::pictures::write_episode_picture(
+                &a.out,
+                td,
+                &ep.reference_path,
+                goal,
+                radius,
+                rec,
+            )?;
+        }
+    }
+    Ok(s)
+}
+
+fn regress(a: RegressArgs) -> Result<ExitCode> {
+    use stbooster::eval::regress::{compare, metrics_of, table, Golden, Suite};
+    use stbooster::model::agent::resolve;
+    let suite = Suite::load(&a.suite)?;
+    let golden_path = a
+        .suite
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join(&suite.golden);
+    let golden: Golden = if golden_path.is_file() {
+        serde_json::from_str(&std::fs::read_to_string(&golden_path)?)
+            .with_context(|| format!("{}: not a golden metrics file", golden_path.display()))?
+    } else {
+        Golden::new()
+    };
+    let tmp = tempfile::tempdir()?;
+    let mut now = Golden::new();
+    for case in suite
+        .cases
+        .iter()
+        .filter(|c| a.only.as_ref().is_none_or(|o| c.name.contains(o.as_str())))
+    {
+        let agent: stbooster::eval::run::AgentKind = clap::ValueEnum::from_str(&case.agent, true)
+            .map_err(|e| {
+            anyhow::anyhow!(
+                "{}: case {}: agent `{}`: {e}",
+                a.suite.display(),
+                case.name,
+                case.agent
+            )
+        })?;
+        let args = EvalArgs {
+            config: Some(resolve(&case.config)),
+            split: case.split.clone(),
+            episodes: Some(case.episodes.to_string()),
+            checkpoint: case.checkpoint.as_ref().map(|c| resolve(c)),
+            agent,
+            candidates: case.candidates.clone(),
+            out: tmp.path().join(&case.name),
+            data: a.data.clone(),
+            seed: Some(case.seed),
+        };
+        tracing::info!(case = %case.name, "running");
+        let s = run_eval(&args).with_context(|| format!("regression case {}", case.name))?;
+        now.insert(case.name.clone(), metrics_of(&s));
+    }
+    if a.bless {
+        let mut merged = golden.clone();
+        merged.extend(now.clone());
+        let text = serde_json::to_string_pretty(&merged)? + "\n";
+        stbooster_scenes::episodes::write_atomic(&golden_path, text.as_bytes())?;
+        println!("blessed {} cases into {}", now.len(), golden_path.display());
+        return Ok(ExitCode::SUCCESS);
+    }
+    let rows = compare(&golden, &now, &suite.tolerance);
+    let bad = rows.iter().filter(|r| r.regressed).count();
+    print!("{}", table(&rows, false));
+    if bad > 0 {
+        println!(
+            "{bad} metric(s) regressed against {}",
+            golden_path.display()
+        );
+        return Ok(ExitCode::FAILURE);
+    }
+    println!(
+        "no regression: {} cases, {} metrics match {}",
+        now.len(),
+        rows.len(),
+        golden_path.display()
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -7,4 +7,5 @@ mod bridge;
 mod cli;
 mod common;
 mod dataset;
+mod eval;
 mod model;

@@ -1,3 +1,9 @@
 //! Evaluation: VLN-CE metrics (and, next, the episode loop, records and reports).
 
 pub mod metrics;
+pub mod output;
+pub mod pictures;
+pub mod record;
+pub mod regress;
+pub mod report;
+pub mod run;

@@ -289,6 +289,22 @@ impl Agent {
         Ok((self.net.memory(), self.encode_instruction(instruction)?))
     }
 
+    /// One decision on a rendered panorama with the candidates given (oracle waypoints).
+    pub fn decide_with(
+        &self,
+        mem: &mut Memory,
+        text: &EncodedText,
+        pano: &Panorama,
+        pose: Pose,
+        use_gah: bool,
+        candidates: Option<&[super::waypoint::Candidate]>,
+    ) -> Result<(Decision, PassOutput)> {
+        let obs = self.observe(pano, pose)?;
+        Ok(self
+            .net
+            .decide_with(mem, text, &obs, use_gah, false, candidates)?)
+    }
+
     /// One decision of Algorithm 1 on a rendered panorama.
     pub fn decide(
         &self,

@@ -396,10 +396,33 @@ impl StBooster {
         use_gah: bool,
         gah_only: bool,
     ) -> Result<(Decision, PassOutput)> {
+        self.decide_with(mem, text, obs, use_gah, gah_only, None)
+    }
+
+    /// [`StBooster::decide`] with the candidates given from outside (oracle waypoints: the
+    /// viewpoint graph's neighbours) instead of the predictor's; the GAH stage is then skipped,
+    /// since there is no predictor heatmap to fuse with.
+    pub fn decide_with(
+        &self,
+        mem: &mut Memory,
+        text: &EncodedText,
+        obs: &Observation,
+        use_gah: bool,
+        gah_only: bool,
+        given: Option<&[Candidate]>,
+    ) -> Result<(Decision, PassOutput)> {
         let (views, p) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
         let p_v: Vec<f32> = p.to_vec1()?;
-        let w = nms(&p_v, &self.cfg.waypoint);
+        let w = match given {
+            Some(c) => c.to_vec(),
+            None => nms(&p_v, &self.cfg.waypoint),
+        };
+        let (use_gah, gah_only) = if given.is_some() {
+            (false, false)
+        } else {
+            (use_gah, gah_only)
+        };
         let step = mem.step;
         let (fused, gah) = if use_gah || gah_only {
             let (mut t1, mut g1) = (mem.topo.clone(), mem.grid.clone());

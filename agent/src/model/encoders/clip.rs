@@ -425,22 +425,4 @@ mod tests {
             "{msg}"
         );
     }
-
-    #[test]
-    #[ignore = "timing; run with --ignored --nocapture"]
-    fn time_vit_b16_twelve_views() {
-        // random weights: the cost does not depend on the values
-        let dev = Device::Cpu;
-        let vm = candle_nn::VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let clip = ClipVision::new(vb, &ClipVisionConfig::vit_b16()).unwrap();
-        let x = Tensor::randn(0f32, 1.0, (12, 3, 224, 224), &dev).unwrap();
-        let t = std::time::Instant::now();
-        let f = clip.forward(&x).unwrap();
-        f.global.sum_all().unwrap().to_scalar::<f32>().unwrap();
-        eprintln!(
-            "CLIP ViT-B/16, 12 views at 224²: {:.0} ms",
-            t.elapsed().as_secs_f64() * 1e3
-        );
-    }
 }

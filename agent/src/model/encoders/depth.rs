@@ -271,29 +271,4 @@ mod tests {
             .unwrap();
         assert!(d > 1e-4, "{d}");
     }
-
-    #[test]
-    #[ignore = "timing; run with --ignored --nocapture"]
-    fn time_twelve_views() {
-        let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let enc = DepthEncoder::new(
-            VarBuilder::from_varmap(&vm, DType::F32, &dev),
-            &Default::default(),
-        )
-        .unwrap();
-        for side in [256usize, 128] {
-            let d = Tensor::rand(0f32, 10.0, (12, side, side), &dev).unwrap();
-            let t = std::time::Instant::now();
-            let f = enc.encode_metres(&d).unwrap();
-            let fwd = t.elapsed();
-            let grads = f.global.sum_all().unwrap().backward().unwrap();
-            drop(grads);
-            eprintln!(
-                "depth encoder, 12 views at {side}²: forward {:.0} ms, forward+backward {:.0} ms",
-                fwd.as_secs_f64() * 1e3,
-                t.elapsed().as_secs_f64() * 1e3
-            );
-        }
-    }
 }

@@ -924,24 +924,4 @@ mod tests {
             "checkerboard → class {b}, not one of {GRIDS:?}"
         );
     }
-
-    #[test]
-    #[ignore = "timing; run with --ignored --nocapture"]
-    fn time_twelve_views() {
-        let net = real();
-        for size in [224usize, 128] {
-            let x = Tensor::randn(0f32, 1.0, (12, 3, size, size), &Device::Cpu).unwrap();
-            let _ = net.forward(&x).unwrap();
-            let t = std::time::Instant::now();
-            let reps = 3;
-            for _ in 0..reps {
-                let f = net.forward(&x).unwrap();
-                f.global.sum_all().unwrap().to_scalar::<f32>().unwrap();
-            }
-            eprintln!(
-                "EfficientNet-Lite0, 12 views at {size}²: {:.1} ms",
-                t.elapsed().as_secs_f64() * 1e3 / reps as f64
-            );
-        }
-    }
 }

@@ -787,28 +787,4 @@ mod tests {
             .unwrap();
         assert_all_gradients(&vm, &loss.backward().unwrap());
     }
-
-    #[test]
-    #[ignore = "timing; run with --ignored --nocapture"]
-    fn time_minilm() {
-        let vm = VarMap::new();
-        let (enc, tok) = real(&vm);
-        let text = "walk out of the bedroom, turn left into the hallway and stop next to the red sofa in the living room";
-        let b = tok.batch(&[text], &Device::Cpu).unwrap();
-        let _ = enc.forward(&b.ids, None, &b.mask).unwrap();
-        let t = std::time::Instant::now();
-        for _ in 0..5 {
-            enc.forward(&b.ids, None, &b.mask)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-        }
-        eprintln!(
-            "MiniLM, one {}-token instruction: {:.1} ms",
-            b.lengths[0],
-            t.elapsed().as_secs_f64() * 200.0
-        );
-    }
 }

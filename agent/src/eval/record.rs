@@ -1,0 +1,125 @@
+//! The stable output formats of `stbooster eval` (documented in the README):
+//! `metrics.json` ([`Summary`]) and `episodes.jsonl` (one [`EpisodeRecord`] per line, appended
+//! and flushed as each episode ends, so a killed run loses at most the episode in flight).
+
+use serde::{Deserialize, Serialize};
+
+use super::metrics::EpisodeMetrics;
+
+/// A candidate waypoint as recorded: ego polar coordinates and its heat.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RecordedCandidate {
+    /// Ego angle, radians counter-clockwise from the agent's heading.
+    pub angle_rad: f64,
+    pub distance_m: f64,
+    pub score: f32,
+    /// Habitat-frame position.
+    pub position: [f64; 3],
+}
+
+/// One decision of an episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionRecord {
+    pub step: usize,
+    /// Agent position when deciding.
+    pub position: [f64; 3],
+    /// Candidates before GAH fusion.
+    pub candidates: Vec<RecordedCandidate>,
+    /// Candidates after GAH fusion (equal to `candidates` when the GAH is off or for
+    /// model-free agents).
+    pub fused_candidates: Vec<RecordedCandidate>,
+    /// `"stop"`, or the position of the chosen ghost.
+    pub chosen: Option<[f64; 3]>,
+    /// The gate γ (the model only).
+    pub gamma: Option<f32>,
+    /// Probability of stopping (the model only).
+    pub stop_prob: Option<f32>,
+    /// Positions of the graph's nodes at this decision: visited, then ghosts.
+    pub visited_nodes: Vec<[f64; 3]>,
+    pub ghost_nodes: Vec<[f64; 3]>,
+    /// The GAH `[55 · 55]` (row-major, docs/DESIGN.md conventions) when it was computed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gah: Option<Vec<f32>>,
+    /// Agent heading when deciding (radians, habitat).
+    pub heading: f64,
+    /// Whether the graph expert's and the grid expert's best actions agree (the model only;
+    /// the report's GEL).
+    #[serde(default)]
+    pub experts_agree: Option<bool>,
+}
+
+/// One line of `episodes.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[allow(non_snake_case)] // the benchmark's metric names
+pub struct EpisodeRecord {
+    pub episode_id: String,
+    pub scene_id: String,
+    pub instruction: String,
+    pub stopped: bool,
+    pub success: bool,
+    pub TL: f64,
+    pub NE: f64,
+    pub OSR: f64,
+    pub SPL: f64,
+    pub nDTW: f64,
+    pub SDTW: f64,
+    pub geodesic_start: f64,
+    /// Every low-level position, `[x, y, z]` in the episode frame, start included.
+    pub trajectory: Vec<[f64; 3]>,
+    /// Low-level action codes (VLN-CE's: 0 STOP, 1 FORWARD, 2 LEFT, 3 RIGHT).
+    pub actions: Vec<u8>,
+    pub decisions: Vec<DecisionRecord>,
+    /// `null`, or why the episode could not be run.
+    pub error: Option<String>,
+}
+
+impl EpisodeRecord {
+    pub fn metrics(&self) -> EpisodeMetrics {
+        EpisodeMetrics {
+            TL: self.TL,
+            NE: self.NE,
+            OSR: self.OSR,
+            SR: self.success as u8 as f64,
+            SPL: self.SPL,
+            nDTW: self.nDTW,
+            SDTW: self.SDTW,
+        }
+    }
+}
+
+/// `metrics.json`: means over the episodes that ran (rates in [0, 1], lengths in metres).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[allow(non_snake_case)]
+pub struct Summary {
+    pub split: String,
+    pub agent: String,
+    pub episodes: usize,
+    pub TL: f64,
+    pub NE: f64,
+    pub OSR: f64,
+    pub SR: f64,
+    pub SPL: f64,
+    pub nDTW: f64,
+    pub SDTW: f64,
+}
+
+impl Summary {
+    /// Means over the records without an error.
+    pub fn of(split: &str, agent: &str, records: &[EpisodeRecord]) -> Summary {
+        let ok: Vec<&EpisodeRecord> = records.iter().filter(|r| r.error.is_none()).collect();
+        let n = ok.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| ok.iter().map(|r| f(r)).sum::<f64>() / n;
+        Summary {
+            split: split.to_string(),
+            agent: agent.to_string(),
+            episodes: ok.len(),
+            TL: mean(&|r| r.TL),
+            NE: mean(&|r| r.NE),
+            OSR: mean(&|r| r.OSR),
+            SR: mean(&|r| r.success as u8 as f64),
+            SPL: mean(&|r| r.SPL),
+            nDTW: mean(&|r| r.nDTW),
+            SDTW: mean(&|r| r.SDTW),
+        }
+    }
+}

@@ -1,0 +1,499 @@
+//! The evaluation loop (paper Algorithm 1 driven through a simulator): per episode, at most
+//! `max_decisions` decisions (the last forced to STOP) and `max_actions` low-level actions.
+//! Agents: `stbooster` (the model), `teacher` (the same loop choosing the teacher's ghost, SPEC
+//! §4: STOP within 1.5 m geodesic of the goal, else the ghost geodesically nearest the goal),
+//! `shortest-path` (the geodesic follower on low-level actions) and `random` (a random current
+//! candidate or STOP). Candidates come from the waypoint predictor or, as an oracle, from the
+//! viewpoint graph's neighbours of the nearest viewpoint (CWP's training targets).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use stbooster_scenes::episodes::{read_json, Episode};
+use stbooster_scenes::generate::scene_dir;
+use stbooster_scenes::viewpoints::ViewpointGraph;
+use stbooster_scenes::Action;
+use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, SimError, Simulator};
+
+use super::metrics::episode_metrics;
+use super::record::{DecisionRecord, EpisodeRecord, RecordedCandidate};
+use crate::control::go_through;
+use crate::model::agent::Agent;
+use crate::model::booster::{Choice, EncodedText, Memory};
+use crate::model::grid_map::{ego_to_world, world_to_ego};
+use crate::model::policy::{argmax, NodeKind as TokenKind};
+use crate::model::topo_map::{NodeKind, TopoMap};
+use crate::model::waypoint::{nms, Candidate, WaypointConfig};
+
+/// Which agent runs the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum AgentKind {
+    Stbooster,
+    Teacher,
+    ShortestPath,
+    Random,
+}
+
+impl AgentKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentKind::Stbooster => "stbooster",
+            AgentKind::Teacher => "teacher",
+            AgentKind::ShortestPath => "shortest-path",
+            AgentKind::Random => "random",
+        }
+    }
+}
+
+/// Where candidate waypoints come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CandidateSource {
+    /// The waypoint predictor (needs the model).
+    #[default]
+    Predictor,
+    /// The viewpoint graph's neighbours of the viewpoint nearest the agent.
+    Oracle,
+}
+
+fn default_decisions() -> usize {
+    15
+}
+fn default_actions() -> usize {
+    500
+}
+fn default_teacher_stop() -> f64 {
+    1.5
+}
+
+/// `[eval]` in a config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Planning decisions per episode; the last is forced to STOP (ETPNav: 15).
+    #[serde(default = "default_decisions")]
+    pub max_decisions: usize,
+    /// Low-level actions per episode (VLN-CE: 500).
+    #[serde(default = "default_actions")]
+    pub max_actions: usize,
+    #[serde(default)]
+    pub candidates: CandidateSource,
+    /// The teacher stops within this geodesic distance of the goal (SPEC §4: 1.5 m).
+    #[serde(default = "default_teacher_stop")]
+    pub teacher_stop_m: f64,
+    /// Seed of the random agent (per episode, mixed with the episode id).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            max_decisions: default_decisions(),
+            max_actions: default_actions(),
+            candidates: CandidateSource::default(),
+            teacher_stop_m: default_teacher_stop(),
+            seed: 0,
+        }
+    }
+}
+
+/// Runs episodes on one simulator.
+pub struct Runner<'a> {
+    pub sim: BridgeSimulator,
+    agent: Option<&'a Agent>,
+    kind: AgentKind,
+    cfg: EvalConfig,
+    use_gah: bool,
+    data: PathBuf,
+    graphs: HashMap<String, ViewpointGraph>,
+    wp: WaypointConfig,
+    pano: Panorama,
+}
+
+impl std::fmt::Debug for Runner<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Runner").field("kind", &self.kind).finish()
+    }
+}
+
+fn candidate_at(pose: &Pose, q: [f64; 3], wp: &WaypointConfig) -> Candidate {
+    let (fwd, left) = world_to_ego(pose.position, pose.heading, q);
+    let angle = left.atan2(fwd).rem_euclid(std::f64::consts::TAU);
+    let dist = fwd.hypot(left);
+    let a = ((angle.to_degrees() / wp.angle_bin_deg).round() as usize) % wp.angle_bins;
+    let d = ((dist / wp.distance_bin_m).round() as usize).clamp(1, wp.distance_bins) - 1;
+    Candidate {
+        angle_bin: a,
+        distance_bin: d,
+        angle_rad: angle,
+        distance_m: dist,
+        score: 1.0,
+    }
+}
+
+fn recorded(pose: &Pose, cands: &[Candidate]) -> Vec<RecordedCandidate> {
+    cands
+        .iter()
+        .map(|c| {
+            let (f, l) = c.ego();
+            RecordedCandidate {
+                angle_rad: c.angle_rad,
+                distance_m: c.distance_m,
+                score: c.score,
+                position: ego_to_world(pose.position, pose.heading, f, l),
+            }
+        })
+        .collect()
+}
+
+fn node_positions(topo: &TopoMap) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    let pos = |ids: Vec<usize>| {
+        ids.iter()
+            .filter_map(|&i| topo.node(i).map(|n| n.position))
+            .collect()
+    };
+    (pos(topo.visited()), pos(topo.ghosts()))
+}
+
+impl<'a> Runner<'a> {
+    /// `agent` is needed for `stbooster` and for predictor candidates.
+    pub fn new(
+        sim: BridgeSimulator,
+        agent: Option<&'a Agent>,
+        kind: AgentKind,
+        cfg: EvalConfig,
+        data: &Path,
+    ) -> Result<Self, SimError> {
+        let wp = agent
+            .map(|a| a.model_cfg.waypoint.clone())
+            .unwrap_or_default();
+        let use_gah =
+            agent.is_some_and(|a| a.model_cfg.gah_use != crate::model::booster::GahUse::Off);
+        let pano = Panorama::new(sim.config());
+        Ok(Runner {
+            sim,
+            agent,
+            kind,
+            cfg,
+            use_gah,
+            data: data.to_path_buf(),
+            graphs: HashMap::new(),
+            wp,
+            pano,
+        })
+    }
+
+    fn graph(&mut self, scene: &str) -> Result<&ViewpointGraph, String> {
+        if !self.graphs.contains_key(scene) {
+            let p = scene_dir(&self.data, scene).join("viewpoints.json");
+            let g: ViewpointGraph = read_json(&p).map_err(|e| e.to_string())?;
+            self.graphs.insert(scene.to_string(), g);
+        }
+        Ok(&self.graphs[scene])
+    }
+
+    fn oracle(&mut self, scene: &str, pose: &Pose) -> Result<Vec<Candidate>, String> {
+        let wp = self.wp.clone();
+        let g = self.graph(scene)?;
+        let p = pose.position;
+        let nearest = (0..g.viewpoints.len())
+            .min_by(|&a, &b| {
+                let d = |i: usize| {
+                    let q = g.viewpoints[i].position;
+                    (q[0] - p[0]).hypot(q[2] - p[2])
+                };
+                d(a).total_cmp(&d(b))
+            })
+            .ok_or("the scene has no viewpoints")?;
+        Ok(g.neighbours(nearest)
+            .map(|(j, _)| candidate_at(pose, g.viewpoints[j].position, &wp))
+            .filter(|c| c.distance_m > 0.3)
+            .take(wp.max_candidates.max(1) * 2)
+            .collect())
+    }
+
+    /// Runs one episode; failures become the record's `error`, never a panic.
+    pub fn run_episode(&mut self, ep: &Episode, reference: &[[f64; 3]]) -> EpisodeRecord {
+        let mut rec = EpisodeRecord {
+            episode_id: ep.episode_id.to_string(),
+            scene_id: ep.scene_id.clone(),
+            instruction: ep.instruction.instruction_text.clone(),
+            stopped: false,
+            success: false,
+            TL: 0.0,
+            NE: 0.0,
+            OSR: 0.0,
+            SPL: 0.0,
+            nDTW: 0.0,
+            SDTW: 0.0,
+            geodesic_start: ep.info.geodesic_distance,
+            trajectory: vec![],
+            actions: vec![],
+            decisions: vec![],
+            error: None,
+        };
+        if let Err(e) = self.run_inner(ep, reference, &mut rec) {
+            rec.error = Some(e);
+        }
+        rec
+    }
+
+    fn run_inner(
+        &mut self,
+        ep: &Episode,
+        reference: &[[f64; 3]],
+        rec: &mut EpisodeRecord,
+    ) -> Result<(), String> {
+        let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
+        let pose = self.sim.reset(ep).map_err(|e| e.to_string())?;
+        rec.trajectory.push(pose.position);
+        match self.kind {
+            AgentKind::ShortestPath => {
+                while rec.actions.len() < self.cfg.max_actions {
+                    let a = self.sim.next_action(goal).map_err(|e| e.to_string())?;
+                    rec.actions.push(a.code());
+                    if a == Action::Stop {
+                        rec.stopped = true;
+                        break;
+                    }
+                    let s = self.sim.step(a).map_err(|e| e.to_string())?;
+                    rec.trajectory.push(s.pose.position);
+                }
+            }
+            _ => self.decision_loop(ep, goal, rec)?,
+        }
+        let sim = &mut self.sim;
+        let mut geo = |p: [f64; 3]| sim.geodesic_distance(p, goal).unwrap_or(f64::INFINITY);
+        let reference = if reference.is_empty() {
+            &ep.reference_path[..]
+        } else {
+            reference
+        };
+        let m = episode_metrics(
+            &rec.trajectory,
+            rec.stopped,
+            reference,
+            ep.info.geodesic_distance,
+            &mut geo,
+        );
+        rec.success = m.SR > 0.5;
+        rec.TL = m.TL;
+        rec.NE = if m.NE.is_finite() { m.NE } else { 1e3 };
+        rec.OSR = m.OSR;
+        rec.SPL = m.SPL;
+        rec.nDTW = m.nDTW;
+        rec.SDTW = m.SDTW;
+        Ok(())
+    }
+
+    fn decision_loop(
+        &mut self,
+        ep: &Episode,
+        goal: [f64; 3],
+        rec: &mut EpisodeRecord,
+    ) -> Result<(), String> {
+        let need_model =
+            self.kind == AgentKind::Stbooster || self.cfg.candidates == CandidateSource::Predictor;
+        let agent = match (need_model, self.agent) {
+            (true, Some(a)) => Some(a),
+            (true, None) => {
+                return Err("this agent / candidate source needs the model (a checkpoint)".into())
+            }
+            (false, _) => None,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id));
+        // the model's memory, or a feature-less map for the model-free agents
+        let mut model_state: Option<(Memory, EncodedText)> = match (self.kind, agent) {
+            (AgentKind::Stbooster, Some(a)) => Some(
+                a.start(&ep.instruction.instruction_text)
+                    .map_err(|e| e.to_string())?,
+            ),
+            _ => None,
+        };
+        let mut topo = TopoMap::new(1);
+        for t in 0..self.cfg.max_decisions {
+            let pose = self.sim.pose().map_err(|e| e.to_string())?;
+            let last = t + 1 == self.cfg.max_decisions || rec.actions.len() >= self.cfg.max_actions;
+            let oracle = if self.cfg.candidates == CandidateSource::Oracle {
+                Some(self.oracle(&ep.scene_id, &pose)?)
+            } else {
+                None
+            };
+            let (mut dec, choice) = match (&mut model_state, agent) {
+                (Some((mem, text)), Some(a)) => {
+                    self.sim
+                        .panorama(&mut self.pano)
+                        .map_err(|e| e.to_string())?;
+                    let (d, out) = a
+                        .decide_with(mem, text, &self.pano, pose, self.use_gah, oracle.as_deref())
+                        .map_err(|e| e.to_string())?;
+                    let g: Vec<f32> = out.logits.graph.to_vec1().map_err(|e| e.to_string())?;
+                    let local: Vec<f32> = out.logits.grid.to_vec1().map_err(|e| e.to_string())?;
+                    let best_g = argmax(&g);
+                    let mut best_l = (local[out.layout.centre_cell], 0usize);
+                    for &(node, cell) in &out.layout.current {
+                        if local[cell] > best_l.0 {
+                            best_l = (local[cell], node);
+                        }
+                    }
+                    let (visited, ghosts) = node_positions(&mem.topo);
+                    let rec_d = DecisionRecord {
+                        step: t,
+                        position: pose.position,
+                        heading: pose.heading,
+                        candidates: recorded(&pose, &d.candidates),
+                        fused_candidates: recorded(&pose, &d.fused_candidates),
+                        chosen: None,
+                        gamma: Some(d.gamma),
+                        stop_prob: Some(d.stop_prob),
+                        visited_nodes: visited,
+                        ghost_nodes: ghosts,
+                        gah: d.gah.clone(),
+                        experts_agree: Some(
+                            best_g == best_l.1 && out.layout.kinds[best_g] != TokenKind::Visited,
+                        ),
+                    };
+                    let choice = match d.choice {
+                        Choice::Ghost { node, position } => Some((node, position)),
+                        Choice::Stop => None,
+                    };
+                    (rec_d, choice)
+                }
+                _ => {
+                    let cands = match (oracle, agent) {
+                        (Some(c), _) => c,
+                        (None, Some(a)) => {
+                            self.sim
+                                .panorama(&mut self.pano)
+                                .map_err(|e| e.to_string())?;
+                            let obs = a.observe(&self.pano, pose).map_err(|e| e.to_string())?;
+                            let (_, p) = a.net.perceive(&obs).map_err(|e| e.to_string())?;
+                            nms(
+                                &p.to_vec1::<f32>().map_err(|e| e.to_string())?,
+                                &a.model_cfg.waypoint,
+                            )
+                        }
+                        (None, None) => return Err("no candidate source".into()),
+                    };
+                    let cur = topo.add_visited(pose.position, t, vec![0.0]);
+                    let mut current = vec![];
+                    for c in &cands {
+                        let (f, l) = c.ego();
+                        let id = topo.add_candidate(
+                            cur,
+                            ego_to_world(pose.position, pose.heading, f, l),
+                            &[0.0],
+                        );
+                        if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost)
+                            && !current.contains(&id)
+                        {
+                            current.push(id);
+                        }
+                    }
+                    let choice = match self.kind {
+                        AgentKind::Teacher => {
+                            let here = self
+                                .sim
+                                .geodesic_distance(pose.position, goal)
+                                .map_err(|e| e.to_string())?;
+                            if here < self.cfg.teacher_stop_m {
+                                None
+                            } else {
+                                let mut best: Option<(f64, usize, [f64; 3])> = None;
+                                for g in topo.ghosts() {
+                                    let p =
+                                        topo.node(g).map(|n| n.position).ok_or("ghost vanished")?;
+                                    let d = self
+                                        .sim
+                                        .geodesic_distance(p, goal)
+                                        .map_err(|e| e.to_string())?;
+                                    if best.is_none_or(|b| d < b.0) {
+                                        best = Some((d, g, p));
+                                    }
+                                }
+                                best.map(|(_, g, p)| (g, p))
+                            }
+                        }
+                        _ => {
+                            let k = rng.gen_range(0..=current.len());
+                            current
+                                .get(k)
+                                .and_then(|&g| topo.node(g).map(|n| (g, n.position)))
+                        }
+                    };
+                    let (visited, ghosts) = node_positions(&topo);
+                    let rc = recorded(&pose, &cands);
+                    (
+                        DecisionRecord {
+                            step: t,
+                            position: pose.position,
+                            heading: pose.heading,
+                            candidates: rc.clone(),
+                            fused_candidates: rc,
+                            chosen: None,
+                            gamma: None,
+                            stop_prob: None,
+                            visited_nodes: visited,
+                            ghost_nodes: ghosts,
+                            gah: None,
+                            experts_agree: None,
+                        },
+                        choice,
+                    )
+                }
+            };
+            let choice = if last { None } else { choice };
+            dec.chosen = choice.map(|c| c.1);
+            rec.decisions.push(dec);
+            let Some((ghost, target)) = choice else {
+                rec.stopped = true;
+                rec.actions.push(Action::Stop.code());
+                break;
+            };
+            // walk the graph: visited nodes on the shortest path, then the ghost
+            let map = match &model_state {
+                Some((mem, _)) => &mem.topo,
+                None => &topo,
+            };
+            let cur = map.current().ok_or("no current node")?;
+            let mut targets: Vec<[f64; 3]> = map
+                .path(cur, ghost)
+                .unwrap_or_default()
+                .into_iter()
+                .skip(1)
+                .filter_map(|id| map.node(id).map(|n| n.position))
+                .collect();
+            if targets.last() != Some(&target) {
+                targets.push(target);
+            }
+            let budget = self.cfg.max_actions.saturating_sub(rec.actions.len());
+            let ex = go_through(&mut self.sim, &targets, budget).map_err(|e| e.to_string())?;
+            rec.actions.extend(ex.actions.iter().map(|a| a.code()));
+            rec.trajectory.extend(ex.positions);
+            match &mut model_state {
+                Some((mem, _)) => {
+                    mem.topo.remove_ghost(ghost);
+                }
+                None => {
+                    topo.remove_ghost(ghost);
+                }
+            }
+            if ex.out_of_budget {
+                break;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A stable hash of an episode id (FNV-1a), to seed per-episode randomness.
+fn fxhash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}

@@ -1,0 +1,212 @@
+//! `stbooster eval` with the model-free agents: the loop, the controller, geodesics and the
+//! teacher proven together; records, determinism, resume after a kill, errors per episode.
+
+use std::path::Path;
+use std::process::Command;
+
+use stbooster::eval::record::{EpisodeRecord, Summary};
+
+use crate::common::{default_data, small_data};
+
+fn stbooster() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_stbooster"))
+}
+
+fn eval(args: &[&str], data: &Path, out: &Path) -> std::process::Output {
+    let res = stbooster()
+        .arg("eval")
+        .args(args)
+        .arg("--data")
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .args(["--log", "warn"])
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    res
+}
+
+fn summary(out: &Path) -> Summary {
+    serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap()
+}
+
+fn records(out: &Path) -> Vec<EpisodeRecord> {
+    std::fs::read_to_string(out.join("episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn teacher_shortest_path_and_random_on_the_default_val_unseen() {
+    let data = default_data();
+    let dir = tempfile::tempdir().unwrap();
+    let t = dir.path().join("teacher");
+    eval(&["--agent", "teacher", "--candidates", "oracle"], &data, &t);
+    let teacher = summary(&t);
+    assert!(teacher.episodes >= 100);
+    assert!(
+        teacher.SR >= 0.9,
+        "teacher with oracle waypoints: SR {}",
+        teacher.SR
+    );
+    let s = dir.path().join("sp");
+    eval(&["--agent", "shortest-path"], &data, &s);
+    let sp = summary(&s);
+    assert!(sp.SR >= 0.95, "shortest-path: SR {}", sp.SR);
+    let r = dir.path().join("random");
+    eval(&["--agent", "random", "--candidates", "oracle"], &data, &r);
+    let random = summary(&r);
+    assert!(
+        random.SR < 0.3 && random.SR < teacher.SR - 0.5,
+        "random: SR {}",
+        random.SR
+    );
+    // records are complete
+    for rec in records(&t) {
+        assert!(rec.error.is_none());
+        assert_eq!(
+            rec.trajectory.len(),
+            rec.actions.iter().filter(|a| **a != 0).count() + 1
+        );
+        assert!(rec.decisions.len() <= 15 && rec.actions.len() <= 500);
+    }
+}
+
+#[test]
+fn two_runs_give_identical_records() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    eval(
+        &["--agent", "random", "--candidates", "oracle"],
+        small_data(),
+        &a,
+    );
+    eval(
+        &["--agent", "random", "--candidates", "oracle"],
+        small_data(),
+        &b,
+    );
+    assert_eq!(
+        std::fs::read(a.join("episodes.jsonl")).unwrap(),
+        std::fs::read(b.join("episodes.jsonl")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(a.join("metrics.json")).unwrap(),
+        std::fs::read(b.join("metrics.json")).unwrap()
+    );
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_files() {
+    let data = default_data();
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole");
+    let args = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "24",
+    ];
+    eval(&args, &data, &whole);
+    // the same run, killed once a few episodes are on disk, then rerun
+    let cut = dir.path().join("cut");
+    let mut child = stbooster()
+        .arg("eval")
+        .args(args)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&cut)
+        .args(["--log", "warn"])
+        .spawn()
+        .unwrap();
+    let jsonl = cut.join("episodes.jsonl");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&jsonl)
+        .map(|s| s.lines().count())
+        .unwrap_or(0)
+        < 3
+        && t0.elapsed().as_secs() < 60
+    {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let partial = std::fs::read_to_string(&jsonl).unwrap().lines().count();
+    assert!(partial < 24, "the run finished before it could be killed");
+    // a torn line, as a kill in the middle of a write leaves
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(&jsonl)
+        .map(|mut f| std::io::Write::write_all(&mut f, b"{\"episode_id\": \"1"))
+        .unwrap()
+        .unwrap();
+    eval(&args, &data, &cut);
+    assert_eq!(
+        std::fs::read(whole.join("episodes.jsonl")).unwrap(),
+        std::fs::read(&jsonl).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(whole.join("metrics.json")).unwrap(),
+        std::fs::read(cut.join("metrics.json")).unwrap()
+    );
+}
+
+#[test]
+fn a_missing_scene_is_that_episodes_error_not_a_crash() {
+    let src = small_data();
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    // a copy of the small set whose second val_unseen episode names a scene that is not there
+    let copy = |from: &Path, to: &Path| {
+        let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
+        while let Some((f, t)) = stack.pop() {
+            std::fs::create_dir_all(&t).unwrap();
+            for e in std::fs::read_dir(&f).unwrap() {
+                let p = e.unwrap().path();
+                let q = t.join(p.file_name().unwrap());
+                if p.is_dir() {
+                    stack.push((p, q));
+                } else {
+                    std::fs::copy(&p, &q).unwrap();
+                }
+            }
+        }
+    };
+    copy(src, &data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    let mut file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    file["episodes"][1]["scene_id"] = serde_json::json!("house_9999");
+    stbooster_scenes::episodes::write_json(&p, &file).unwrap();
+    let out = dir.path().join("out");
+    eval(
+        &["--agent", "teacher", "--candidates", "oracle"],
+        &data,
+        &out,
+    );
+    let recs = records(&out);
+    let n = file["episodes"].as_array().unwrap().len();
+    assert_eq!(recs.len(), n);
+    let err = recs[1].error.as_deref().unwrap();
+    assert!(
+        err.contains("house_9999") && err.contains("not found"),
+        "{err}"
+    );
+    assert!(recs
+        .iter()
+        .enumerate()
+        .all(|(i, r)| (i == 1) == r.error.is_some()));
+    assert_eq!(summary(&out).episodes, n - 1);
+}
