@@ -52,6 +52,9 @@ enum Command {
     Eval(EvalArgs),
     /// Run a regression suite against its golden metrics; non-zero exit on a regression.
     Regress(RegressArgs),
+    /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
+    #[command(hide = true)]
+    EvalWorker(EvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -140,6 +143,12 @@ struct EvalArgs {
     /// Seed of the random agent (overrides `[eval] seed`).
     #[arg(long)]
     seed: Option<u64>,
+    /// Worker processes (each with its own Python and simulator); 0 runs in this process.
+    #[arg(long, default_value_t = 0)]
+    workers: usize,
+    /// A worker silent for longer than this on one episode is killed and restarted.
+    #[arg(long, default_value_t = 900)]
+    episode_timeout_s: u64,
 }
 
 #[derive(Args, Debug)]
@@ -195,6 +204,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench(a) => bench(a),
         Command::Eval(a) => eval(a),
         Command::Regress(a) => regress(a),
+        Command::EvalWorker(a) => eval_worker(a),
         Command::BenchModel(a) => {
             let data = a.data.clone().unwrap_or_else(default_data_dir);
             let configs = if a.configs.is_empty() {
@@ -529,9 +539,29 @@ fn eval(a: EvalArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
-    use stbooster::eval::output::RunDir;
-    use stbooster::eval::run::{AgentKind, CandidateSource, Runner};
+/// Everything an evaluation needs, resolved from its arguments.
+struct Prepared {
+    cfg: Config,
+    data: PathBuf,
+    file: EpisodeFile,
+    gt: Option<std::collections::BTreeMap<String, stbooster_scenes::episodes::GroundTruth>>,
+    /// Indices into `file.episodes` of the selected episodes, in split order.
+    selected: Vec<usize>,
+    agent: Option<stbooster::model::agent::Agent>,
+}
+
+impl Prepared {
+    fn reference(&self, id: &str) -> Vec<[f64; 3]> {
+        self.gt
+            .as_ref()
+            .and_then(|g| g.get(id))
+            .map(|g| g.locations.clone())
+            .unwrap_or_default()
+    }
+}
+
+fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
+    use stbooster::eval::run::{AgentKind, CandidateSource};
     let mut cfg = load_config(a.config.as_deref())?;
     if let Some(seed) = a.seed {
         cfg.eval.seed = seed;
@@ -547,24 +577,28 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let file = load_split(&episodes_dir(&data), &a.split)
         .with_context(|| format!("loading split {} from {}", a.split, data.display()))?;
     let gt = stbooster_scenes::episodes::load_ground_truth(&episodes_dir(&data), &a.split).ok();
-    let mut eps: Vec<&stbooster_scenes::episodes::Episode> = file.episodes.iter().collect();
+    let mut selected: Vec<usize> = (0..file.episodes.len()).collect();
     if let Some(sel) = &a.episodes {
         if let Ok(n) = sel.parse::<usize>() {
-            eps.truncate(n);
+            selected.truncate(n);
         } else {
             let ids: Vec<&str> = sel.split(',').map(str::trim).collect();
             for id in &ids {
-                if !eps.iter().any(|e| e.episode_id.to_string() == *id) {
+                if !file
+                    .episodes
+                    .iter()
+                    .any(|e| e.episode_id.to_string() == *id)
+                {
                     bail!("--episodes: split {} has no episode {id}", a.split);
                 }
             }
-            eps.retain(|e| ids.contains(&e.episode_id.to_string().as_str()));
+            selected.retain(|&i| ids.contains(&file.episodes[i].episode_id.to_string().as_str()));
         }
     }
     let needs_model = a.agent == AgentKind::Stbooster
         || (a.agent != AgentKind::ShortestPath
             && cfg.eval.candidates == CandidateSource::Predictor);
-    let agent = if needs_model {
+    let agent = if needs_model && load_model {
         let ck = a
             .checkpoint
             .clone()
@@ -589,8 +623,47 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     } else {
         None
     };
-    let sim = BridgeSimulator::new(&cfg.sim, &data)?;
-    let mut runner = Runner::new(sim, agent.as_ref(), a.agent, cfg.eval.clone(), &data)?;
+    Ok(Prepared {
+        cfg,
+        data,
+        file,
+        gt,
+        selected,
+        agent,
+    })
+}
+
+static STOP: std::sync::OnceLock<std::sync::Arc<std::sync::atomic::AtomicBool>> =
+    std::sync::OnceLock::new();
+
+/// The Ctrl-C flag (the handler is installed once per process).
+fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    STOP.get_or_init(|| {
+        let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let f = flag.clone();
+        let _ = ctrlc::set_handler(move || {
+            if f.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("stopping after the episodes in flight (everything finished is on disk; Ctrl-C again to abort)");
+        });
+        flag
+    })
+    .clone()
+}
+
+fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
+    use stbooster::eval::output::RunDir;
+    use stbooster::eval::record::EpisodeRecord;
+    use stbooster::eval::run::Runner;
+    use stbooster::eval::workers::{run_parallel, Outcome, WorkerCommand};
+    use std::sync::atomic::Ordering;
+    let p = prepare(a, a.workers == 0)?;
+    let stop = stop_flag();
+    let eps: Vec<&stbooster_scenes::episodes::Episode> =
+        p.selected.iter().map(|&i| &p.file.episodes[i]).collect();
+    let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
+    let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
     let mut run = RunDir::open(&a.out)?;
     let done = run.finished_ids();
     let todo: Vec<_> = eps
@@ -603,14 +676,9 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let pb = progress_bar(todo.len() as u64, "episodes");
     let plain = pb.is_hidden();
     let start = Instant::now();
-    let (mut ok, mut succ) = (0usize, 0usize);
-    for (k, ep) in todo.iter().enumerate() {
-        let reference: Vec<[f64; 3]> = gt
-            .as_ref()
-            .and_then(|g| g.get(&ep.episode_id.to_string()))
-            .map(|g| g.locations.clone())
-            .unwrap_or_default();
-        let rec = runner.run_episode(ep, &reference);
+    let (mut ok, mut succ, mut k) = (0usize, 0usize, 0usize);
+    let total = todo.len();
+    let mut record = |run: &mut RunDir, rec: EpisodeRecord| -> Result<()> {
         if let Some(e) = &rec.error {
             tracing::warn!(episode = %rec.episode_id, error = %e, "episode failed");
         } else {
@@ -618,24 +686,82 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
             succ += rec.success as usize;
         }
         run.append(rec)?;
+        k += 1;
         let sr = succ as f64 / ok.max(1) as f64;
-        let per_min = (k + 1) as f64 / start.elapsed().as_secs_f64().max(1e-9) * 60.0;
+        let per_min = k as f64 / start.elapsed().as_secs_f64().max(1e-9) * 60.0;
         pb.set_message(format!(
             "episodes (SR {:.1}%, {per_min:.1}/min)",
             sr * 100.0
         ));
         pb.inc(1);
-        if plain && ((k + 1) % 10 == 0 || k + 1 == todo.len()) {
+        if plain && (k % 10 == 0 || k == total) {
             tracing::info!(
-                "{}/{} episodes, SR so far {:.1}%, {per_min:.1} episodes/min",
-                k + 1,
-                todo.len(),
+                "{k}/{total} episodes, SR so far {:.1}%, {per_min:.1} episodes/min",
                 sr * 100.0
             );
         }
+        Ok(())
+    };
+    if a.workers == 0 {
+        for ep in &todo {
+            if stop.load(Ordering::SeqCst) {
+                break;
+            }
+            let rec = runner.run_episode(ep, &p.reference(&ep.episode_id.to_string()));
+            record(&mut run, rec)?;
+        }
+    } else {
+        let mut args: Vec<String> = [
+            "eval-worker",
+            "--split",
+            &a.split,
+            "--agent",
+            a.agent.name(),
+            "--log",
+            "warn",
+        ]
+        .map(String::from)
+        .to_vec();
+        let mut opt = |flag: &str, v: Option<String>| {
+            if let Some(v) = v {
+                args.push(flag.into());
+                args.push(v);
+            }
+        };
+        opt(
+            "--config",
+            a.config.as_ref().map(|c| c.display().to_string()),
+        );
+        opt(
+            "--checkpoint",
+            a.checkpoint.as_ref().map(|c| c.display().to_string()),
+        );
+        opt("--candidates", a.candidates.clone());
+        opt("--seed", Some(p.cfg.eval.seed.to_string()));
+        opt("--data", Some(p.data.display().to_string()));
+        let cmd = WorkerCommand {
+            program: std::env::current_exe()?,
+            args,
+        };
+        let ids: Vec<String> = todo.iter().map(|e| e.episode_id.to_string()).collect();
+        let timeout = std::time::Duration::from_secs(a.episode_timeout_s);
+        run_parallel(&cmd, ids, a.workers, timeout, stop.clone(), |o| {
+            let rec = match o {
+                Outcome::Record(r) => *r,
+                Outcome::Failed { episode_id, error } => {
+                    let ep = eps
+                        .iter()
+                        .find(|e| e.episode_id.to_string() == episode_id)
+                        .context("a worker answered for an unknown episode")?;
+                    EpisodeRecord::empty(ep, Some(error))
+                }
+            };
+            record(&mut run, rec)
+        })?;
     }
     pb.finish_and_clear();
     let order: Vec<String> = eps.iter().map(|e| e.episode_id.to_string()).collect();
+    run.rewrite_in_order(&order)?;
     let (s, recs) = run.write_metrics(&a.split, a.agent.name(), &order)?;
     stbooster::eval::report::write_report(&a.out, &s, &recs)?;
     // pictures: one top-down render per scene
@@ -670,6 +796,61 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
         }
     }
     Ok(s)
+}
+
+/// `stbooster eval-worker`: the worker side of `eval --workers N`.
+fn eval_worker(a: EvalArgs) -> Result<ExitCode> {
+    use stbooster::eval::run::Runner;
+    use std::io::{BufRead, Write};
+    let p = prepare(&a, true)?;
+    let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
+    let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "ready")?;
+    out.flush()?;
+    for line in std::io::stdin().lock().lines() {
+        let id = line?;
+        test_hooks(&id);
+        let Some(ep) = p
+            .file
+            .episodes
+            .iter()
+            .find(|e| e.episode_id.to_string() == id)
+        else {
+            bail!("worker: no episode {id} in split {}", a.split);
+        };
+        let rec = runner.run_episode(ep, &p.reference(&id));
+        writeln!(out, "{}", serde_json::to_string(&rec)?)?;
+        out.flush()?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Fault injection for the worker tests: `STBOOSTER_TEST_KILL_ONCE=ID:MARKER` makes a worker
+/// SIGKILL itself on episode ID (once: the marker file records that it happened), and
+/// `STBOOSTER_TEST_HANG_ONCE=ID:MARKER` makes it hang.
+fn test_hooks(id: &str) {
+    for (var, hang) in [
+        ("STBOOSTER_TEST_KILL_ONCE", false),
+        ("STBOOSTER_TEST_HANG_ONCE", true),
+    ] {
+        let Ok(v) = std::env::var(var) else { continue };
+        let Some((want, marker)) = v.split_once(':') else {
+            continue;
+        };
+        if want != id || Path::new(marker).exists() {
+            continue;
+        }
+        let _ = std::fs::write(marker, b"");
+        if hang {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        } else {
+            let _ = std::process::Command::new("kill")
+                .args(["-9", &std::process::id().to_string()])
+                .status();
+            std::thread::sleep(std::time::Duration::from_secs(60));
+        }
+    }
 }
 
 fn regress(a: RegressArgs) -> Result<ExitCode> {
@@ -713,6 +894,8 @@ fn regress(a: RegressArgs) -> Result<ExitCode> {
             out: tmp.path().join(&case.name),
             data: a.data.clone(),
             seed: Some(case.seed),
+            workers: 0,
+            episode_timeout_s: 900,
         };
         tracing::info!(case = %case.name, "running");
         let s = run_eval(&args).with_context(|| format!("regression case {}", case.name))?;

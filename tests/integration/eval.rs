@@ -210,3 +210,66 @@ fn a_missing_scene_is_that_episodes_error_not_a_crash() {
         .all(|(i, r)| (i == 1) == r.error.is_some()));
     assert_eq!(summary(&out).episodes, n - 1);
 }
+
+#[test]
+fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
+    let data = default_data();
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "16",
+    ];
+    let single = dir.path().join("single");
+    eval(&args, &data, &single);
+    // worker 1 is SIGKILLed on episode 3 and another hangs on episode 7: both are restarted
+    // and the episodes retried; the files equal the single-process run's
+    let par = dir.path().join("par");
+    let res = stbooster()
+        .arg("eval")
+        .args(args)
+        .args([
+            "--workers",
+            "2",
+            "--episode-timeout-s",
+            "5",
+            "--log",
+            "warn",
+        ])
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&par)
+        .env(
+            "STBOOSTER_TEST_KILL_ONCE",
+            format!("3:{}", dir.path().join("killed").display()),
+        )
+        .env(
+            "STBOOSTER_TEST_HANG_ONCE",
+            format!("7:{}", dir.path().join("hung").display()),
+        )
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    assert!(
+        dir.path().join("killed").exists() && dir.path().join("hung").exists(),
+        "the faults were injected"
+    );
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("restarting the worker"), "{err}");
+    assert_eq!(
+        std::fs::read(single.join("episodes.jsonl")).unwrap(),
+        std::fs::read(par.join("episodes.jsonl")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(single.join("metrics.json")).unwrap(),
+        std::fs::read(par.join("metrics.json")).unwrap()
+    );
+}

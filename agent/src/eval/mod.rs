@@ -7,3 +7,4 @@ pub mod record;
 pub mod regress;
 pub mod report;
 pub mod run;
+pub mod workers;

@@ -85,6 +85,25 @@ impl RunDir {
         Ok(())
     }
 
+    /// Rewrites `episodes.jsonl` atomically in `order` (episode ids): parallel workers append in
+    /// completion order; the finished file is in episode order.
+    pub fn rewrite_in_order(&mut self, order: &[String]) -> Result<()> {
+        let pos = |id: &str| order.iter().position(|o| o == id).unwrap_or(usize::MAX);
+        self.done.sort_by_key(|r| pos(&r.episode_id));
+        let mut text = String::new();
+        for r in &self.done {
+            text.push_str(&serde_json::to_string(r)?);
+            text.push('\n');
+        }
+        let path = self.dir.join("episodes.jsonl");
+        write_atomic(&path, text.as_bytes())?;
+        self.file = OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        Ok(())
+    }
+
     /// Writes `metrics.json` from the finished records, ordered as `order` (episode ids).
     pub fn write_metrics(
         &self,

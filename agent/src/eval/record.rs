@@ -74,6 +74,28 @@ pub struct EpisodeRecord {
 }
 
 impl EpisodeRecord {
+    /// A record of an episode that did not run (or not yet), with `error` set when given.
+    pub fn empty(ep: &stbooster_scenes::episodes::Episode, error: Option<String>) -> EpisodeRecord {
+        EpisodeRecord {
+            episode_id: ep.episode_id.to_string(),
+            scene_id: ep.scene_id.clone(),
+            instruction: ep.instruction.instruction_text.clone(),
+            stopped: false,
+            success: false,
+            TL: 0.0,
+            NE: 0.0,
+            OSR: 0.0,
+            SPL: 0.0,
+            nDTW: 0.0,
+            SDTW: 0.0,
+            geodesic_start: ep.info.geodesic_distance,
+            trajectory: vec![],
+            actions: vec![],
+            decisions: vec![],
+            error,
+        }
+    }
+
     pub fn metrics(&self) -> EpisodeMetrics {
         EpisodeMetrics {
             TL: self.TL,

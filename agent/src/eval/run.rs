@@ -219,24 +219,7 @@ impl<'a> Runner<'a> {
 
     /// Runs one episode; failures become the record's `error`, never a panic.
     pub fn run_episode(&mut self, ep: &Episode, reference: &[[f64; 3]]) -> EpisodeRecord {
-        let mut rec = EpisodeRecord {
-            episode_id: ep.episode_id.to_string(),
-            scene_id: ep.scene_id.clone(),
-            instruction: ep.instruction.instruction_text.clone(),
-            stopped: false,
-            success: false,
-            TL: 0.0,
-            NE: 0.0,
-            OSR: 0.0,
-            SPL: 0.0,
-            nDTW: 0.0,
-            SDTW: 0.0,
-            geodesic_start: ep.info.geodesic_distance,
-            trajectory: vec![],
-            actions: vec![],
-            decisions: vec![],
-            error: None,
-        };
+        let mut rec = EpisodeRecord::empty(ep, None);
         if let Err(e) = self.run_inner(ep, reference, &mut rec) {
             rec.error = Some(e);
         }

@@ -1,0 +1,191 @@
+//! Parallel evaluation (`stbooster eval --workers N`): N worker processes, each embedding its own
+//! Python and simulator (`stbooster eval-worker`), fed episode ids on stdin and answering one
+//! JSON record per line on stdout. A worker that crashes (a segfault, a SIGKILL, an exit) or
+//! hangs past the timeout is killed and restarted; its episode is retried once, then recorded
+//! with its error, and the run goes on.
+
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, Write};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+
+use super::record::EpisodeRecord;
+
+/// How to start one worker.
+#[derive(Debug, Clone)]
+pub struct WorkerCommand {
+    pub program: PathBuf,
+    pub args: Vec<String>,
+}
+
+/// What a worker slot reports for an episode.
+#[derive(Debug)]
+pub enum Outcome {
+    Record(Box<EpisodeRecord>),
+    /// The episode failed twice with a dead or hung worker.
+    Failed {
+        episode_id: String,
+        error: String,
+    },
+}
+
+struct Worker {
+    child: Child,
+    stdin: ChildStdin,
+    lines: Receiver<String>,
+}
+
+impl Worker {
+    fn spawn(cmd: &WorkerCommand, startup: Duration) -> Result<Worker> {
+        let mut child = Command::new(&cmd.program)
+            .args(&cmd.args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting worker {}", cmd.program.display()))?;
+        let stdin = child.stdin.take().context("worker stdin")?;
+        let stdout = child.stdout.take().context("worker stdout")?;
+        let (tx, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(|l| l.ok()) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut w = Worker {
+            child,
+            stdin,
+            lines,
+        };
+        match w.lines.recv_timeout(startup) {
+            Ok(l) if l == "ready" => Ok(w),
+            Ok(l) => {
+                w.kill();
+                bail!("worker said {l:?} instead of `ready`")
+            }
+            Err(_) => {
+                w.kill();
+                bail!("worker did not start within {} s", startup.as_secs())
+            }
+        }
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Runs one episode; `Err` when the worker died or hung.
+    fn run(&mut self, id: &str, timeout: Duration) -> std::result::Result<EpisodeRecord, String> {
+        writeln!(self.stdin, "{id}")
+            .and_then(|_| self.stdin.flush())
+            .map_err(|e| format!("worker stdin: {e}"))?;
+        match self.lines.recv_timeout(timeout) {
+            Ok(line) => serde_json::from_str(&line)
+                .map_err(|e| format!("worker sent a malformed record: {e}")),
+            Err(RecvTimeoutError::Timeout) => {
+                Err(format!("worker hung for more than {} s", timeout.as_secs()))
+            }
+            Err(RecvTimeoutError::Disconnected) => {
+                let status = self
+                    .child
+                    .wait()
+                    .map(|s| s.to_string())
+                    .unwrap_or_else(|e| e.to_string());
+                Err(format!("worker crashed ({status})"))
+            }
+        }
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Runs `episodes` on `n` workers; every outcome goes to `sink` as it arrives (in completion
+/// order). Stops dispatching when `stop` is set.
+pub fn run_parallel(
+    cmd: &WorkerCommand,
+    episodes: Vec<String>,
+    n: usize,
+    timeout: Duration,
+    stop: Arc<AtomicBool>,
+    mut sink: impl FnMut(Outcome) -> Result<()>,
+) -> Result<()> {
+    let queue: Arc<Mutex<VecDeque<(String, u32)>>> =
+        Arc::new(Mutex::new(episodes.into_iter().map(|e| (e, 0)).collect()));
+    let (tx, rx): (Sender<Result<Outcome>>, Receiver<Result<Outcome>>) = channel();
+    let startup = Duration::from_secs(600);
+    let mut handles = vec![];
+    for slot in 0..n.max(1) {
+        let (queue, tx, stop, cmd) = (queue.clone(), tx.clone(), stop.clone(), cmd.clone());
+        handles.push(std::thread::spawn(move || {
+            let mut worker: Option<Worker> = None;
+            loop {
+                if stop.load(Ordering::SeqCst) {
+                    break;
+                }
+                let Some((id, attempt)) = queue.lock().ok().and_then(|mut q| q.pop_front()) else {
+                    break;
+                };
+                if worker.is_none() {
+                    match Worker::spawn(&cmd, startup) {
+                        Ok(w) => worker = Some(w),
+                        Err(e) => {
+                            let _ = tx.send(Err(e.context(format!("worker slot {slot}"))));
+                            break;
+                        }
+                    }
+                }
+                let Some(w) = worker.as_mut() else { break };
+                match w.run(&id, timeout) {
+                    Ok(rec) => {
+                        let _ = tx.send(Ok(Outcome::Record(Box::new(rec))));
+                    }
+                    Err(error) => {
+                        tracing::warn!(episode = %id, slot, %error, "restarting the worker");
+                        worker = None; // dropped: killed
+                        if attempt == 0 {
+                            if let Ok(mut q) = queue.lock() {
+                                q.push_front((id, 1));
+                            }
+                        } else {
+                            let _ = tx.send(Ok(Outcome::Failed {
+                                episode_id: id,
+                                error: format!("{error}; failed again after a restart"),
+                            }));
+                        }
+                    }
+                }
+            }
+        }));
+    }
+    drop(tx);
+    let mut first_err = None;
+    for o in rx {
+        match o {
+            Ok(o) => sink(o)?,
+            Err(e) => {
+                stop.store(true, Ordering::SeqCst);
+                first_err.get_or_insert(e);
+            }
+        }
+    }
+    for h in handles {
+        let _ = h.join();
+    }
+    match first_err {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
