@@ -19,6 +19,9 @@ pub struct Config {
     /// The evaluation loop (`[eval]`; defaults: 15 decisions, 500 actions, predictor candidates).
     #[serde(default)]
     pub eval: crate::eval::run::EvalConfig,
+    /// The robustness study's disturbances (`[disturb]`; all 0 by default).
+    #[serde(default)]
+    pub disturb: crate::eval::disturb::DisturbConfig,
 }
 
 /// A configuration error, naming the file and what is wrong.

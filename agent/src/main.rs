@@ -118,7 +118,7 @@ struct BenchArgs {
     iters: usize,
 }
 
-#[derive(Args, Debug)]
+#[derive(Args, Debug, Clone)]
 struct EvalArgs {
     /// Config file (default: configs/cpu.toml).
     #[arg(long)]
@@ -149,6 +149,13 @@ struct EvalArgs {
     /// A worker silent for longer than this on one episode is killed and restarted.
     #[arg(long, default_value_t = 900)]
     episode_timeout_s: u64,
+    /// Set a disturbance (repeatable): `--set disturb.noise_level=0.3`.
+    #[arg(long = "set")]
+    set: Vec<String>,
+    /// Sweep a disturbance: `--sweep disturb.waypoint_ratio=0,0.1,0.2`; a run per level under
+    /// `--out`, then `sweep.json` and `sweep.png` there.
+    #[arg(long)]
+    sweep: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -530,6 +537,55 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
 }
 
 fn eval(a: EvalArgs) -> Result<ExitCode> {
+    if let Some(sweep) = &a.sweep {
+        use stbooster::eval::sweep::{write_sweep, SweepRow};
+        let (key, values) = sweep
+            .split_once('=')
+            .with_context(|| format!("--sweep {sweep}: expected KEY=V1,V2,…"))?;
+        let levels: Vec<f64> = values
+            .split(',')
+            .map(|v| {
+                v.trim()
+                    .parse::<f64>()
+                    .with_context(|| format!("--sweep {sweep}: `{v}` is not a number"))
+            })
+            .collect::<Result<_>>()?;
+        let label = match &a.checkpoint {
+            Some(c) => format!(
+                "{} {}",
+                a.agent.name(),
+                c.file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            ),
+            None => a.agent.name().to_string(),
+        };
+        let mut rows = vec![];
+        for level in levels {
+            let mut one = a.clone();
+            one.sweep = None;
+            one.set.push(format!("{key}={level}"));
+            one.out = a
+                .out
+                .join(format!("{}-{key}={level}", label.replace(' ', "_")));
+            let s = run_eval(&one)?;
+            println!(
+                "{key} = {level}: SR {:.1}%, SPL {:.1}% ({} episodes)",
+                s.SR * 100.0,
+                s.SPL * 100.0,
+                s.episodes
+            );
+            rows.push(SweepRow {
+                label: label.clone(),
+                key: key.to_string(),
+                level,
+                summary: s,
+            });
+        }
+        write_sweep(&a.out, key, &rows)?;
+        println!("wrote {}/{{sweep.json, sweep.png}}", a.out.display());
+        return Ok(ExitCode::SUCCESS);
+    }
     let s = run_eval(&a)?;
     println!(
         "{} on {} ({} episodes): TL {:.2} m, NE {:.2} m, OSR {:.1}%, SR {:.1}%, SPL {:.1}%, nDTW {:.1}%, SDTW {:.1}%\nwrote {}/{{metrics.json, episodes.jsonl}}",
@@ -572,6 +628,20 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             "predictor" => CandidateSource::Predictor,
             other => bail!("--candidates {other}: expected `predictor` or `oracle`"),
         };
+    }
+    for kv in &a.set {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        let key = k
+            .strip_prefix("disturb.")
+            .with_context(|| format!("--set {kv}: only disturb.* can be set"))?;
+        let v: f64 = v
+            .parse()
+            .with_context(|| format!("--set {kv}: `{v}` is not a number"))?;
+        cfg.disturb
+            .set(key, v)
+            .map_err(|e| anyhow::anyhow!("--set: {e}"))?;
     }
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let file = load_split(&episodes_dir(&data), &a.split)
@@ -664,6 +734,7 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
         p.selected.iter().map(|&i| &p.file.episodes[i]).collect();
     let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
+    runner.set_disturb(p.cfg.disturb.clone());
     let mut run = RunDir::open(&a.out)?;
     let done = run.finished_ids();
     let todo: Vec<_> = eps
@@ -739,6 +810,9 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
         opt("--candidates", a.candidates.clone());
         opt("--seed", Some(p.cfg.eval.seed.to_string()));
         opt("--data", Some(p.data.display().to_string()));
+        for kv in &a.set {
+            opt("--set", Some(kv.clone()));
+        }
         let cmd = WorkerCommand {
             program: std::env::current_exe()?,
             args,
@@ -805,6 +879,7 @@ fn eval_worker(a: EvalArgs) -> Result<ExitCode> {
     let p = prepare(&a, true)?;
     let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
+    runner.set_disturb(p.cfg.disturb.clone());
     let mut out = std::io::stdout().lock();
     writeln!(out, "ready")?;
     out.flush()?;
@@ -896,6 +971,8 @@ fn regress(a: RegressArgs) -> Result<ExitCode> {
             seed: Some(case.seed),
             workers: 0,
             episode_timeout_s: 900,
+            set: vec![],
+            sweep: None,
         };
         tracing::info!(case = %case.name, "running");
         let s = run_eval(&args).with_context(|| format!("regression case {}", case.name))?;

@@ -273,3 +273,58 @@ fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
         std::fs::read(par.join("metrics.json")).unwrap()
     );
 }
+
+#[test]
+fn disturbances_degrade_the_teacher_and_a_sweep_writes_its_rows_and_plot() {
+    let data = default_data();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sweep");
+    eval(
+        &[
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+            "--episodes",
+            "20",
+            "--sweep",
+            "disturb.waypoint_ratio=0,1",
+        ],
+        &data,
+        &out,
+    );
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(rows.len(), 2);
+    let sr = |i: usize| rows[i]["summary"]["SR"].as_f64().unwrap();
+    assert!(
+        sr(0) >= 0.9 && sr(1) < sr(0) - 0.2,
+        "clean {} vs all waypoints random {}",
+        sr(0),
+        sr(1)
+    );
+    assert!(image::open(out.join("sweep.png")).is_ok());
+    // a bad key is named
+    let res = stbooster()
+        .args([
+            "eval",
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+            "--episodes",
+            "1",
+            "--set",
+            "disturb.wind=0.3",
+            "--log",
+            "warn",
+        ])
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("bad"))
+        .output()
+        .unwrap();
+    assert!(!res.status.success());
+    assert!(String::from_utf8_lossy(&res.stderr).contains("disturb.wind"));
+}

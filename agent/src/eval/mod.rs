@@ -1,5 +1,6 @@
 //! Evaluation: VLN-CE metrics (and, next, the episode loop, records and reports).
 
+pub mod disturb;
 pub mod metrics;
 pub mod output;
 pub mod pictures;
@@ -7,4 +8,5 @@ pub mod record;
 pub mod regress;
 pub mod report;
 pub mod run;
+pub mod sweep;
 pub mod workers;

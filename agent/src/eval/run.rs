@@ -18,6 +18,7 @@ use stbooster_scenes::viewpoints::ViewpointGraph;
 use stbooster_scenes::Action;
 use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, SimError, Simulator};
 
+use super::disturb::{disturb_waypoints, local_noise, memory_decay, DisturbConfig};
 use super::metrics::episode_metrics;
 use super::record::{DecisionRecord, EpisodeRecord, RecordedCandidate};
 use crate::control::go_through;
@@ -113,6 +114,7 @@ pub struct Runner<'a> {
     graphs: HashMap<String, ViewpointGraph>,
     wp: WaypointConfig,
     pano: Panorama,
+    disturb: DisturbConfig,
 }
 
 impl std::fmt::Debug for Runner<'_> {
@@ -185,7 +187,13 @@ impl<'a> Runner<'a> {
             graphs: HashMap::new(),
             wp,
             pano,
+            disturb: DisturbConfig::default(),
         })
+    }
+
+    /// Disturbs the runs that follow (SPEC §6).
+    pub fn set_disturb(&mut self, d: DisturbConfig) {
+        self.disturb = d;
     }
 
     fn graph(&mut self, scene: &str) -> Result<&ViewpointGraph, String> {
@@ -290,6 +298,11 @@ impl<'a> Runner<'a> {
             (false, _) => None,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id));
+        // the disturbances draw from their own stream, so a clean run's choices do not move
+        let mut drng =
+            ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id) ^ 0xD157_0B);
+        let dist = self.disturb.clone();
+        let wp = self.wp.clone();
         // the model's memory, or a feature-less map for the model-free agents
         let mut model_state: Option<(Memory, EncodedText)> = match (self.kind, agent) {
             (AgentKind::Stbooster, Some(a)) => Some(
@@ -303,7 +316,9 @@ impl<'a> Runner<'a> {
             let pose = self.sim.pose().map_err(|e| e.to_string())?;
             let last = t + 1 == self.cfg.max_decisions || rec.actions.len() >= self.cfg.max_actions;
             let oracle = if self.cfg.candidates == CandidateSource::Oracle {
-                Some(self.oracle(&ep.scene_id, &pose)?)
+                let mut c = self.oracle(&ep.scene_id, &pose)?;
+                disturb_waypoints(&mut c, dist.waypoint_ratio, &wp, &mut drng);
+                Some(c)
             } else {
                 None
             };
@@ -312,8 +327,23 @@ impl<'a> Runner<'a> {
                     self.sim
                         .panorama(&mut self.pano)
                         .map_err(|e| e.to_string())?;
+                    local_noise(&mut self.pano, dist.noise_level, &mut drng);
+                    let predicted = oracle.is_none() && dist.waypoint_ratio > 0.0;
+                    let mut perturb = |c: &mut Vec<Candidate>| {
+                        disturb_waypoints(c, dist.waypoint_ratio, &wp, &mut drng)
+                    };
+                    let perturb: Option<&mut dyn FnMut(&mut Vec<Candidate>)> =
+                        if predicted { Some(&mut perturb) } else { None };
                     let (d, out) = a
-                        .decide_with(mem, text, &self.pano, pose, self.use_gah, oracle.as_deref())
+                        .decide_with(
+                            mem,
+                            text,
+                            &self.pano,
+                            pose,
+                            self.use_gah,
+                            oracle.as_deref(),
+                            perturb,
+                        )
                         .map_err(|e| e.to_string())?;
                     let g: Vec<f32> = out.logits.graph.to_vec1().map_err(|e| e.to_string())?;
                     let local: Vec<f32> = out.logits.grid.to_vec1().map_err(|e| e.to_string())?;
@@ -354,12 +384,15 @@ impl<'a> Runner<'a> {
                             self.sim
                                 .panorama(&mut self.pano)
                                 .map_err(|e| e.to_string())?;
+                            local_noise(&mut self.pano, dist.noise_level, &mut drng);
                             let obs = a.observe(&self.pano, pose).map_err(|e| e.to_string())?;
                             let (_, p) = a.net.perceive(&obs).map_err(|e| e.to_string())?;
-                            nms(
+                            let mut c = nms(
                                 &p.to_vec1::<f32>().map_err(|e| e.to_string())?,
                                 &a.model_cfg.waypoint,
-                            )
+                            );
+                            disturb_waypoints(&mut c, dist.waypoint_ratio, &wp, &mut drng);
+                            c
                         }
                         (None, None) => return Err("no candidate source".into()),
                     };
@@ -458,13 +491,13 @@ impl<'a> Runner<'a> {
             let ex = go_through(&mut self.sim, &targets, budget).map_err(|e| e.to_string())?;
             rec.actions.extend(ex.actions.iter().map(|a| a.code()));
             rec.trajectory.extend(ex.positions);
-            match &mut model_state {
-                Some((mem, _)) => {
-                    mem.topo.remove_ghost(ghost);
-                }
-                None => {
-                    topo.remove_ghost(ghost);
-                }
+            let map = match &mut model_state {
+                Some((mem, _)) => &mut mem.topo,
+                None => &mut topo,
+            };
+            map.remove_ghost(ghost);
+            if dist.memory_decay > 0.0 {
+                memory_decay(map, dist.memory_decay, &mut drng);
             }
             if ex.out_of_budget {
                 break;

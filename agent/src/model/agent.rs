@@ -298,11 +298,12 @@ impl Agent {
         pose: Pose,
         use_gah: bool,
         candidates: Option<&[super::waypoint::Candidate]>,
+        perturb: Option<&mut dyn FnMut(&mut Vec<super::waypoint::Candidate>)>,
     ) -> Result<(Decision, PassOutput)> {
         let obs = self.observe(pano, pose)?;
         Ok(self
             .net
-            .decide_with(mem, text, &obs, use_gah, false, candidates)?)
+            .decide_with(mem, text, &obs, use_gah, false, candidates, perturb)?)
     }
 
     /// One decision of Algorithm 1 on a rendered panorama.

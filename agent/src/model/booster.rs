@@ -396,7 +396,7 @@ impl StBooster {
         use_gah: bool,
         gah_only: bool,
     ) -> Result<(Decision, PassOutput)> {
-        self.decide_with(mem, text, obs, use_gah, gah_only, None)
+        self.decide_with(mem, text, obs, use_gah, gah_only, None, None)
     }
 
     /// [`StBooster::decide`] with the candidates given from outside (oracle waypoints: the
@@ -410,6 +410,7 @@ impl StBooster {
         use_gah: bool,
         gah_only: bool,
         given: Option<&[Candidate]>,
+        perturb: Option<&mut dyn FnMut(&mut Vec<Candidate>)>,
     ) -> Result<(Decision, PassOutput)> {
         let (views, p) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
@@ -445,6 +446,11 @@ impl StBooster {
         } else {
             (w.clone(), None)
         };
+        // the robustness study's waypoint disturbance acts on the candidates that enter the map
+        let mut fused = fused;
+        if let Some(f) = perturb {
+            f(&mut fused);
+        }
         let (cur, cands) = self.update(&mut mem.topo, &mut mem.grid, obs, &views_v, &fused, step);
         let out = self.pass(
             &mem.topo,

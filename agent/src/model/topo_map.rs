@@ -311,6 +311,20 @@ impl TopoMap {
         g
     }
 
+    /// Removes an earlier visited node and its edges (the robustness study's memory decay, SPEC
+    /// §6); the current node is never removed. Returns whether it was removed.
+    pub fn remove_visited(&mut self, id: NodeId) -> bool {
+        if Some(id) == self.current || !self.node(id).is_some_and(|n| n.kind == NodeKind::Visited) {
+            return false;
+        }
+        self.nodes[id] = None;
+        let nbrs = std::mem::take(&mut self.adj[id]);
+        for v in nbrs {
+            self.adj[v].remove(&id);
+        }
+        true
+    }
+
     /// Removes a ghost and its edges (the agent walked to it). Returns whether it was a ghost.
     pub fn remove_ghost(&mut self, id: NodeId) -> bool {
         if !self.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) {
@@ -454,6 +468,17 @@ mod tests {
 
     fn p(x: f64, z: f64) -> [f64; 3] {
         [x, 0.0, z]
+    }
+
+    #[test]
+    fn memory_decay_removes_earlier_visited_nodes_only() {
+        let mut m = TopoMap::new(1);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]);
+        let b = m.add_visited(p(2.0, 0.0), 1, vec![0.0]);
+        assert!(!m.remove_visited(b), "the current node stays");
+        assert!(m.remove_visited(a));
+        assert_eq!(m.visited(), vec![b]);
+        assert!(m.neighbours(b).is_empty());
     }
 
     #[test]
