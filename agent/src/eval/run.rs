@@ -300,7 +300,7 @@ impl<'a> Runner<'a> {
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id));
         // the disturbances draw from their own stream, so a clean run's choices do not move
         let mut drng =
-            ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id) ^ 0xD157_0B);
+            ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id) ^ 0x00D1_570B);
         let dist = self.disturb.clone();
         let wp = self.wp.clone();
         // the model's memory, or a feature-less map for the model-free agents
@@ -332,7 +332,7 @@ impl<'a> Runner<'a> {
                     let mut perturb = |c: &mut Vec<Candidate>| {
                         disturb_waypoints(c, dist.waypoint_ratio, &wp, &mut drng)
                     };
-                    let perturb: Option<&mut dyn FnMut(&mut Vec<Candidate>)> =
+                    let perturb: Option<crate::model::booster::Perturb> =
                         if predicted { Some(&mut perturb) } else { None };
                     let (d, out) = a
                         .decide_with(
@@ -340,9 +340,12 @@ impl<'a> Runner<'a> {
                             text,
                             &self.pano,
                             pose,
-                            self.use_gah,
-                            oracle.as_deref(),
-                            perturb,
+                            crate::model::booster::DecideOptions {
+                                use_gah: self.use_gah,
+                                gah_only: false,
+                                given: oracle.as_deref(),
+                                perturb,
+                            },
                         )
                         .map_err(|e| e.to_string())?;
                     let g: Vec<f32> = out.logits.graph.to_vec1().map_err(|e| e.to_string())?;

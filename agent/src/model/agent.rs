@@ -289,21 +289,18 @@ impl Agent {
         Ok((self.net.memory(), self.encode_instruction(instruction)?))
     }
 
-    /// One decision on a rendered panorama with the candidates given (oracle waypoints).
+    /// One decision on a rendered panorama with [`super::booster::DecideOptions`] (oracle
+    /// candidates, a perturbation of the candidates).
     pub fn decide_with(
         &self,
         mem: &mut Memory,
         text: &EncodedText,
         pano: &Panorama,
         pose: Pose,
-        use_gah: bool,
-        candidates: Option<&[super::waypoint::Candidate]>,
-        perturb: Option<&mut dyn FnMut(&mut Vec<super::waypoint::Candidate>)>,
+        opts: super::booster::DecideOptions,
     ) -> Result<(Decision, PassOutput)> {
         let obs = self.observe(pano, pose)?;
-        Ok(self
-            .net
-            .decide_with(mem, text, &obs, use_gah, false, candidates, perturb)?)
+        Ok(self.net.decide_with(mem, text, &obs, opts)?)
     }
 
     /// One decision of Algorithm 1 on a rendered panorama.

@@ -27,6 +27,23 @@ use super::topo_map::{NodeId, NodeKind, TopoMap, STOP};
 use super::waypoint::{heatmap_probs, nms, Candidate, WaypointPredictor};
 use super::ModelConfig;
 
+/// A change applied to a decision's final candidates (the robustness study's waypoint
+/// disturbance).
+pub type Perturb<'a> = &'a mut dyn FnMut(&mut Vec<Candidate>);
+
+/// How [`StBooster::decide_with`] decides.
+#[derive(Default)]
+pub struct DecideOptions<'a> {
+    /// Run stage 1 and fuse the GAH.
+    pub use_gah: bool,
+    /// Choose the top waypoint of `Ĥ` instead of the policy (analysis).
+    pub gah_only: bool,
+    /// Candidates from outside (oracle waypoints) instead of the predictor's.
+    pub given: Option<&'a [Candidate]>,
+    /// Applied to the final candidates before they enter the map.
+    pub perturb: Option<Perturb<'a>>,
+}
+
 /// Where the GAH is used (SPEC §3 config switches).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -396,22 +413,35 @@ impl StBooster {
         use_gah: bool,
         gah_only: bool,
     ) -> Result<(Decision, PassOutput)> {
-        self.decide_with(mem, text, obs, use_gah, gah_only, None, None)
+        self.decide_with(
+            mem,
+            text,
+            obs,
+            DecideOptions {
+                use_gah,
+                gah_only,
+                ..Default::default()
+            },
+        )
     }
 
-    /// [`StBooster::decide`] with the candidates given from outside (oracle waypoints: the
-    /// viewpoint graph's neighbours) instead of the predictor's; the GAH stage is then skipped,
-    /// since there is no predictor heatmap to fuse with.
+    /// [`StBooster::decide`] with [`DecideOptions`]: candidates given from outside (oracle
+    /// waypoints: the viewpoint graph's neighbours) instead of the predictor's — the GAH stage
+    /// is then skipped, since there is no predictor heatmap to fuse with — and a perturbation of
+    /// the final candidates.
     pub fn decide_with(
         &self,
         mem: &mut Memory,
         text: &EncodedText,
         obs: &Observation,
-        use_gah: bool,
-        gah_only: bool,
-        given: Option<&[Candidate]>,
-        perturb: Option<&mut dyn FnMut(&mut Vec<Candidate>)>,
+        opts: DecideOptions,
     ) -> Result<(Decision, PassOutput)> {
+        let DecideOptions {
+            use_gah,
+            gah_only,
+            given,
+            perturb,
+        } = opts;
         let (views, p) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
         let p_v: Vec<f32> = p.to_vec1()?;
