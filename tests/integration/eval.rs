@@ -328,3 +328,45 @@ fn disturbances_degrade_the_teacher_and_a_sweep_writes_its_rows_and_plot() {
     assert!(!res.status.success());
     assert!(String::from_utf8_lossy(&res.stderr).contains("disturb.wind"));
 }
+
+#[test]
+fn resuming_into_a_directory_of_another_run_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    eval(
+        &[
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+            "--episodes",
+            "2",
+        ],
+        small_data(),
+        &out,
+    );
+    let res = stbooster()
+        .args([
+            "eval",
+            "--agent",
+            "random",
+            "--candidates",
+            "oracle",
+            "--episodes",
+            "2",
+            "--log",
+            "warn",
+        ])
+        .arg("--data")
+        .arg(small_data())
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("another `agent`") && err.contains("teacher"),
+        "{err}"
+    );
+}
