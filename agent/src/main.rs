@@ -52,6 +52,15 @@ enum Command {
     Eval(EvalArgs),
     /// Run a regression suite against its golden metrics; non-zero exit on a regression.
     Regress(RegressArgs),
+    /// Write a checkpoint of the untrained model (pretrained encoders, freshly initialised
+    /// ST-Booster): the starting point of training, and a way to exercise the full loop.
+    InitCheckpoint {
+        /// Config file (default: configs/cpu.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
     #[command(hide = true)]
     EvalWorker(EvalArgs),
@@ -211,6 +220,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench(a) => bench(a),
         Command::Eval(a) => eval(a),
         Command::Regress(a) => regress(a),
+        Command::InitCheckpoint { config, out } => {
+            let cfg = load_config(config.as_deref())?;
+            let agent = stbooster::model::agent::Agent::new(
+                &cfg.model,
+                &cfg.encoders,
+                &candle_core::Device::Cpu,
+            )?;
+            agent.save_checkpoint(&out)?;
+            let n: usize = agent.vars.all_vars().iter().map(|v| v.elem_count()).sum();
+            println!(
+                "wrote {} ({:.1} M trainable values, untrained ST-Booster)",
+                out.display(),
+                n as f64 / 1e6
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::EvalWorker(a) => eval_worker(a),
         Command::BenchModel(a) => {
             let data = a.data.clone().unwrap_or_else(default_data_dir);

@@ -370,3 +370,67 @@ fn resuming_into_a_directory_of_another_run_is_refused() {
         "{err}"
     );
 }
+
+#[test]
+fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
+    let repo = crate::common::repo();
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("tiny.safetensors");
+    let res = stbooster()
+        .args(["init-checkpoint", "--config"])
+        .arg(repo.join("configs/tiny.toml"))
+        .arg("--out")
+        .arg(&ck)
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let run = |name: &str| {
+        let out = dir.path().join(name);
+        let cfg = repo.join("configs/tiny.toml");
+        let cfg = cfg.to_str().unwrap();
+        let ckp = ck.to_str().unwrap();
+        eval(
+            &[
+                "--config",
+                cfg,
+                "--checkpoint",
+                ckp,
+                "--agent",
+                "stbooster",
+                "--episodes",
+                "2",
+            ],
+            small_data(),
+            &out,
+        );
+        out
+    };
+    let (a, b) = (run("a"), run("b"));
+    assert_eq!(
+        std::fs::read(a.join("episodes.jsonl")).unwrap(),
+        std::fs::read(b.join("episodes.jsonl")).unwrap()
+    );
+    let recs = records(&a);
+    assert_eq!(recs.len(), 2);
+    for r in &recs {
+        assert!(r.error.is_none(), "{:?}", r.error);
+        assert!(!r.decisions.is_empty() && r.decisions.len() <= 15);
+        let d = &r.decisions[0];
+        assert!(d.gamma.is_some() && d.stop_prob.is_some() && d.experts_agree.is_some());
+        assert_eq!(
+            d.gah.as_ref().map(Vec::len),
+            Some(55 * 55),
+            "the GAH is used at evaluation"
+        );
+        assert!(!d.candidates.is_empty());
+    }
+    assert!(a.join("report.md").is_file());
+    assert!(a
+        .join("pictures")
+        .join(format!("{}.png", recs[0].episode_id))
+        .is_file());
+}

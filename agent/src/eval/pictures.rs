@@ -59,8 +59,16 @@ pub fn draw_episode(
     let s = pixel_scale(td);
     let px = |q: [f64; 3]| td.to_pixel(q[0], q[2]);
 
-    for d in &rec.decisions {
-        tint_gah(&mut img, td, d);
+    // the GAH of at most three decisions (the first, middle and last that have one): more
+    // overlays would hide the house
+    let with_gah: Vec<&DecisionRecord> = rec.decisions.iter().filter(|d| d.gah.is_some()).collect();
+    let mut shown: Vec<usize> = match with_gah.len() {
+        0 => vec![],
+        n => vec![0, n / 2, n - 1],
+    };
+    shown.dedup();
+    for i in shown {
+        tint_gah(&mut img, td, with_gah[i]);
     }
 
     let (gx, gy) = px(goal);
