@@ -72,6 +72,11 @@ pub fn bench_model(
         &dev,
     )?;
     let depth_ms = time(iters, || Ok(agent.depth.encode_metres(&depth)?))?;
+    let render_ms = time(iters, || Ok(sim.panorama(&mut pano)?))?;
+    let step_ms = time(iters * 20, || {
+        sim.step(stbooster_scenes::Action::TurnLeft)?;
+        Ok(())
+    })?;
     let obs = agent.observe(&pano, pose)?;
     // a decision after three earlier ones, so the maps are not empty
     let mut mem = agent.net.memory();
@@ -87,6 +92,18 @@ pub fn bench_model(
         Ok(agent
             .net
             .decide(&mut mem.clone(), &text, &obs, false, false)?)
+    })?;
+    // the maps alone: Update(G, M, w) with the predictor's candidates
+    let (views0, p0) = agent.net.perceive(&obs)?;
+    let views_v0: Vec<f32> = views0.flatten_all()?.to_vec1()?;
+    let cands0 = nms(&p0.to_vec1::<f32>()?, &cfg.model.waypoint);
+    let maps_ms = time(iters, || {
+        let (mut t, mut g) = (mem.topo.clone(), mem.grid.clone());
+        let (cur, _) = agent
+            .net
+            .update(&mut t, &mut g, &obs, &views_v0, &cands0, mem.step);
+        let _ = (t.shortest_paths(), g.cells(&obs.pose), cur);
+        Ok(())
     })?;
     // one training step: forward with the text encoder, HSAP + GAHP + waypoint losses, backward
     let gg = GahGrid::new(&cfg.model.grid, &cfg.model.gah);
@@ -155,6 +172,11 @@ pub fn bench_model(
         "| full decision: encoders + both stages | {:.1} |",
         rgb_ms + depth_ms + both_ms
     );
+    println!(
+        "| of which: maps update (topological + grid, all-pairs paths, cells) | {maps_ms:.1} |"
+    );
+    println!("| render the panorama (bridge, EGL) | {render_ms:.1} |");
+    println!("| one low-level action through the bridge (controller step) | {step_ms:.3} |");
     println!("| training step forward + backward (text encoder, one pass, HSAP + GAHP + waypoint) | {train_ms:.1} |");
     println!("| trainable parameters | {:.1} M |", params as f64 / 1e6);
     Ok(())
