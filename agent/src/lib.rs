@@ -8,3 +8,4 @@ pub mod control;
 pub mod eval;
 pub mod io;
 pub mod model;
+pub mod train;

@@ -1,0 +1,249 @@
+//! Optimisation for training (SPEC §4): AdamW (β 0.9 / 0.98, weight decay 0.01) whose state is
+//! plain tensors that a checkpoint can save and restore exactly, gradient-norm clipping, and the
+//! warm-up + linear-decay learning-rate schedule. candle-nn's AdamW keeps its moments private and
+//! has neither clipping nor schedules, hence these.
+
+use std::collections::BTreeMap;
+
+use candle_core::backprop::GradStore;
+use candle_core::{Result, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+/// AdamW's settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamWConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    /// SPEC §4: β 0.9 / 0.98, weight decay 0.01.
+    fn default() -> Self {
+        AdamWConfig {
+            beta1: 0.9,
+            beta2: 0.98,
+            eps: 1e-8,
+            weight_decay: 0.01,
+        }
+    }
+}
+
+/// AdamW over named variables; the moments are kept by name so that they can be checkpointed.
+#[derive(Debug)]
+pub struct AdamW {
+    cfg: AdamWConfig,
+    vars: Vec<(String, Var)>,
+    /// First and second moments by variable name.
+    pub m: BTreeMap<String, Tensor>,
+    pub v: BTreeMap<String, Tensor>,
+    /// Steps taken.
+    pub step: u64,
+}
+
+impl AdamW {
+    /// `vars` in a stable order (sorted by name).
+    pub fn new(mut vars: Vec<(String, Var)>, cfg: AdamWConfig) -> Result<Self> {
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut m = BTreeMap::new();
+        let mut v = BTreeMap::new();
+        for (name, var) in &vars {
+            m.insert(name.clone(), var.zeros_like()?);
+            v.insert(name.clone(), var.zeros_like()?);
+        }
+        Ok(AdamW {
+            cfg,
+            vars,
+            m,
+            v,
+            step: 0,
+        })
+    }
+
+    /// One update with learning rate `lr`; variables without a gradient are left alone.
+    pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step += 1;
+        let t = self.step as i32;
+        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+        let c1 = 1.0 - b1.powi(t);
+        let c2 = 1.0 - b2.powi(t);
+        for (name, var) in &self.vars {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let m = self
+                .m
+                .get(name)
+                .ok_or_else(|| candle_core::Error::Msg(format!("no moment for {name}")))?;
+            let v = self
+                .v
+                .get(name)
+                .ok_or_else(|| candle_core::Error::Msg(format!("no moment for {name}")))?;
+            let m = ((m * b1)? + (g * (1.0 - b1))?)?;
+            let v = ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
+            let decayed = (var.as_tensor() * (1.0 - lr * self.cfg.weight_decay))?;
+            var.set(&(decayed - (update * lr)?)?)?;
+            self.m.insert(name.clone(), m);
+            self.v.insert(name.clone(), v);
+        }
+        Ok(())
+    }
+}
+
+/// The global L2 norm of the gradients of `vars`.
+pub fn grad_norm(grads: &GradStore, vars: &[(String, Var)]) -> Result<f64> {
+    let mut total = 0f64;
+    for (_, var) in vars {
+        if let Some(g) = grads.get(var.as_tensor()) {
+            total += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?;
+        }
+    }
+    Ok(total.sqrt())
+}
+
+/// Scales every gradient so that their global norm is at most `max_norm` (SPEC §4: 5); returns
+/// the norm before clipping.
+pub fn clip_grad_norm(grads: &mut GradStore, vars: &[(String, Var)], max_norm: f64) -> Result<f64> {
+    let norm = grad_norm(grads, vars)?;
+    if norm > max_norm && norm.is_finite() {
+        let scale = max_norm / (norm + 1e-6);
+        for (_, var) in vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                let scaled = (g * scale)?;
+                grads.insert(var.as_tensor(), scaled);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// Linear warm-up to `peak` over `warmup` iterations, then linear decay to `floor · peak` at
+/// `total`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LrSchedule {
+    pub peak: f64,
+    pub warmup: u64,
+    pub total: u64,
+    /// Fraction of the peak left at the end.
+    pub floor: f64,
+}
+
+impl LrSchedule {
+    pub fn at(&self, it: u64) -> f64 {
+        if self.warmup > 0 && it < self.warmup {
+            return self.peak * (it + 1) as f64 / self.warmup as f64;
+        }
+        let span = self.total.saturating_sub(self.warmup).max(1) as f64;
+        let done = (it.saturating_sub(self.warmup) as f64 / span).min(1.0);
+        self.peak * (1.0 - done * (1.0 - self.floor))
+    }
+}
+
+/// The fine-tuning sample ratio (SPEC §4): the teacher's action is executed with probability
+/// `r = 0.75^(⌊it / interval⌋ + 1)`.
+pub fn teacher_ratio(it: u64, interval: u64) -> f64 {
+    0.75f64.powi((it / interval.max(1)) as i32 + 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn adamw_matches_a_hand_computed_first_step_and_minimises_a_quadratic() {
+        let dev = Device::Cpu;
+        let x = Var::from_vec(vec![1.0f32, -2.0], 2, &dev).unwrap();
+        let mut opt = AdamW::new(vec![("x".into(), x.clone())], AdamWConfig::default()).unwrap();
+        // loss = Σ x², gradient 2x; the first Adam step moves each coordinate by lr·sign(g)
+        let g = x
+            .as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        opt.step(&g, 0.1).unwrap();
+        let v: Vec<f32> = x.as_tensor().to_vec1().unwrap();
+        let want = [
+            1.0 * (1.0 - 0.1 * 0.01) - 0.1,
+            -2.0 * (1.0 - 0.1 * 0.01) + 0.1,
+        ];
+        for (a, b) in v.iter().zip(want) {
+            assert!((*a as f64 - b).abs() < 1e-5, "{v:?} vs {want:?}");
+        }
+        for _ in 0..300 {
+            let g = x
+                .as_tensor()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            opt.step(&g, 0.05).unwrap();
+        }
+        let n: f32 = x
+            .as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(n < 1e-3, "{n}");
+        assert_eq!(opt.step, 301);
+        assert_eq!(opt.m["x"].dtype(), DType::F32);
+    }
+
+    #[test]
+    fn clipping_bounds_the_global_norm() {
+        let dev = Device::Cpu;
+        let a = Var::from_vec(vec![3.0f32], 1, &dev).unwrap();
+        let b = Var::from_vec(vec![4.0f32], 1, &dev).unwrap();
+        let vars = vec![("a".to_string(), a.clone()), ("b".to_string(), b.clone())];
+        // loss = a·3 + b·4 → gradients (3, 4), norm 5
+        let loss = ((a.as_tensor() * 3.0).unwrap() + (b.as_tensor() * 4.0).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let mut g = loss.backward().unwrap();
+        let before = clip_grad_norm(&mut g, &vars, 1.0).unwrap();
+        assert!((before - 5.0).abs() < 1e-6);
+        let after = grad_norm(&g, &vars).unwrap();
+        assert!((after - 1.0).abs() < 1e-4, "{after}");
+        // below the bound nothing changes
+        let mut g2 = loss.backward().unwrap();
+        clip_grad_norm(&mut g2, &vars, 10.0).unwrap();
+        assert!((grad_norm(&g2, &vars).unwrap() - 5.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn schedules() {
+        let s = LrSchedule {
+            peak: 1e-4,
+            warmup: 10,
+            total: 110,
+            floor: 0.1,
+        };
+        assert!((s.at(0) - 1e-5).abs() < 1e-12);
+        assert!((s.at(9) - 1e-4).abs() < 1e-12);
+        assert!((s.at(60) - 1e-4 * 0.55).abs() < 1e-12);
+        assert!((s.at(110) - 1e-5).abs() < 1e-12);
+        assert!((s.at(1000) - 1e-5).abs() < 1e-12);
+        // ETPNav's interval 3000: r = 0.75, then 0.5625 from iteration 3000
+        assert_eq!(teacher_ratio(0, 3000), 0.75);
+        assert_eq!(teacher_ratio(2999, 3000), 0.75);
+        assert_eq!(teacher_ratio(3000, 3000), 0.5625);
+        assert!((teacher_ratio(9000, 3000) - 0.75f64.powi(4)).abs() < 1e-15);
+    }
+}
