@@ -93,6 +93,44 @@ impl AdamW {
     }
 }
 
+impl AdamW {
+    /// The optimiser state as named tensors (`m.NAME`, `v.NAME`) plus the step count, for a
+    /// checkpoint (`step` goes into the metadata).
+    pub fn state_tensors(&self) -> BTreeMap<String, Tensor> {
+        let mut out = BTreeMap::new();
+        for (k, t) in &self.m {
+            out.insert(format!("m.{k}"), t.clone());
+        }
+        for (k, t) in &self.v {
+            out.insert(format!("v.{k}"), t.clone());
+        }
+        out
+    }
+
+    /// Restores the state written by [`AdamW::state_tensors`]; every moment must be present with
+    /// its variable's shape (the error names the tensor).
+    pub fn restore(&mut self, state: &BTreeMap<String, Tensor>, step: u64) -> Result<()> {
+        for (name, var) in &self.vars {
+            for (prefix, map) in [("m", &mut self.m), ("v", &mut self.v)] {
+                let key = format!("{prefix}.{name}");
+                let t = state.get(&key).ok_or_else(|| {
+                    candle_core::Error::Msg(format!("optimizer state: tensor `{key}` is missing"))
+                })?;
+                if t.dims() != var.dims() {
+                    candle_core::bail!(
+                        "optimizer state: tensor `{key}` has shape {:?}, expected {:?}",
+                        t.dims(),
+                        var.dims()
+                    );
+                }
+                map.insert(name.clone(), t.clone());
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
 /// The global L2 norm of the gradients of `vars`.
 pub fn grad_norm(grads: &GradStore, vars: &[(String, Var)]) -> Result<f64> {
     let mut total = 0f64;
@@ -203,6 +241,58 @@ mod tests {
         assert!(n < 1e-3, "{n}");
         assert_eq!(opt.step, 301);
         assert_eq!(opt.m["x"].dtype(), DType::F32);
+    }
+
+    #[test]
+    fn a_restored_optimizer_continues_exactly() {
+        let dev = Device::Cpu;
+        let run = |restart_at: Option<usize>| {
+            let x = Var::from_vec(vec![1.0f32, -2.0, 0.5], 3, &dev).unwrap();
+            let mut opt =
+                AdamW::new(vec![("x".into(), x.clone())], AdamWConfig::default()).unwrap();
+            for i in 0..20 {
+                if Some(i) == restart_at {
+                    let (state, step) = (opt.state_tensors(), opt.step);
+                    let saved = x.as_tensor().copy().unwrap();
+                    let y = Var::from_tensor(&saved).unwrap();
+                    opt =
+                        AdamW::new(vec![("x".into(), y.clone())], AdamWConfig::default()).unwrap();
+                    opt.restore(&state, step).unwrap();
+                    return (y, opt, i);
+                }
+                let g = x
+                    .as_tensor()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                opt.step(&g, 0.01).unwrap();
+            }
+            (x, opt, 20)
+        };
+        let (x, _, _) = run(None);
+        let (y, mut opt, from) = run(Some(7));
+        for _ in from..20 {
+            let g = y
+                .as_tensor()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            opt.step(&g, 0.01).unwrap();
+        }
+        assert_eq!(
+            x.as_tensor().to_vec1::<f32>().unwrap(),
+            y.as_tensor().to_vec1::<f32>().unwrap()
+        );
+        let mut bad = opt.state_tensors();
+        bad.remove("v.x");
+        let e = opt.restore(&bad, 3).unwrap_err().to_string();
+        assert!(e.contains("v.x"), "{e}");
     }
 
     #[test]
