@@ -299,6 +299,7 @@ impl NavGrid {
         (0..=n).all(|i| self.is_navigable(a + (b - a) * (i as f64 / n as f64)))
     }
 
+    /// The distance field toward `goal_cell`, from the cache or computed (and cached).
     fn field(&mut self, goal_cell: usize) -> &Field {
         if let Some(i) = self.cache.iter().position(|f| f.goal_cell == goal_cell) {
             let f = self.cache.remove(i);
@@ -381,9 +382,14 @@ impl NavGrid {
         let goal = gr * w + gc;
         let start = sr * w + sc;
         let cells: Vec<usize> = {
-            let grid = &*self;
-            let _ = grid;
-            let f = self.field(goal).dist.clone();
+            self.field(goal);
+            // the field just used is the cache's last entry; read it in place (no copy: this
+            // runs on every follower step)
+            let f = &self
+                .cache
+                .last()
+                .expect("field() caches what it returns")
+                .dist;
             if !f[start].is_finite() {
                 return None;
             }

@@ -261,13 +261,15 @@ impl Agent {
     /// Runs the encoders on a panorama seen at `pose`.
     pub fn observe(&self, pano: &Panorama, pose: Pose) -> Result<Observation> {
         let (v, h, w, _) = pano.rgb.dim();
-        let rgb = Tensor::from_slice(
-            pano.rgb
-                .as_slice()
-                .unwrap_or(&pano.rgb.iter().copied().collect::<Vec<_>>()),
-            (v, h, w, 3),
-            &self.device,
-        )?;
+        // the panorama buffer is contiguous (Panorama::new); copy element-wise only if not
+        let rgb = match pano.rgb.as_slice() {
+            Some(px) => Tensor::from_slice(px, (v, h, w, 3), &self.device)?,
+            None => Tensor::from_vec(
+                pano.rgb.iter().copied().collect::<Vec<u8>>(),
+                (v, h, w, 3),
+                &self.device,
+            )?,
+        };
         let feats = self.rgb.encode_u8(&rgb)?;
         let (_, p, _, _) = feats.patches.dims4()?;
         let (_, dh, dw) = pano.depth.dim();
