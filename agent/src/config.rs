@@ -22,6 +22,9 @@ pub struct Config {
     /// The robustness study's disturbances (`[disturb]`; all 0 by default).
     #[serde(default)]
     pub disturb: crate::eval::disturb::DisturbConfig,
+    /// Training (`[train]`; defaults in [`crate::train::config`]).
+    #[serde(default)]
+    pub train: crate::train::config::TrainConfig,
 }
 
 /// A configuration error, naming the file and what is wrong.

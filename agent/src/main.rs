@@ -17,6 +17,8 @@ use stbooster_scenes::generate::{
 use stbooster_scenes::Action;
 use stbooster_simbridge::{BridgeSimulator, Panorama, SimConfig, Simulator};
 
+mod train_cli;
+
 #[derive(Parser, Debug)]
 #[command(
     name = "stbooster",
@@ -61,6 +63,13 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Train the waypoint predictor and the depth encoder on the train houses' viewpoint graphs
+    /// (CWP targets); reports the matched fraction of ground-truth neighbours on val_unseen.
+    TrainWaypoints(train_cli::TrainArgs),
+    /// Offline pretraining (MLM, HSAP, GAHP) on cached teacher-forced rollouts of train episodes.
+    Pretrain(train_cli::TrainArgs),
+    /// Online fine-tuning in the simulator: HSAP against the teacher, teacher → student forcing.
+    Finetune(train_cli::TrainArgs),
     /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
     #[command(hide = true)]
     EvalWorker(EvalArgs),
@@ -237,6 +246,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::EvalWorker(a) => eval_worker(a),
+        Command::TrainWaypoints(a) => train_cli::train_waypoints(a),
+        Command::Pretrain(a) => train_cli::pretrain(a),
+        Command::Finetune(a) => train_cli::finetune(a),
         Command::BenchModel(a) => {
             let data = a.data.clone().unwrap_or_else(default_data_dir);
             let configs = if a.configs.is_empty() {

@@ -9,3 +9,4 @@ mod common;
 mod dataset;
 mod eval;
 mod model;
+mod train;

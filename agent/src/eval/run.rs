@@ -123,7 +123,7 @@ impl std::fmt::Debug for Runner<'_> {
     }
 }
 
-fn candidate_at(pose: &Pose, q: [f64; 3], wp: &WaypointConfig) -> Candidate {
+pub fn candidate_at(pose: &Pose, q: [f64; 3], wp: &WaypointConfig) -> Candidate {
     let (fwd, left) = world_to_ego(pose.position, pose.heading, q);
     let angle = left.atan2(fwd).rem_euclid(std::f64::consts::TAU);
     let dist = fwd.hypot(left);
@@ -208,21 +208,7 @@ impl<'a> Runner<'a> {
     fn oracle(&mut self, scene: &str, pose: &Pose) -> Result<Vec<Candidate>, String> {
         let wp = self.wp.clone();
         let g = self.graph(scene)?;
-        let p = pose.position;
-        let nearest = (0..g.viewpoints.len())
-            .min_by(|&a, &b| {
-                let d = |i: usize| {
-                    let q = g.viewpoints[i].position;
-                    (q[0] - p[0]).hypot(q[2] - p[2])
-                };
-                d(a).total_cmp(&d(b))
-            })
-            .ok_or("the scene has no viewpoints")?;
-        Ok(g.neighbours(nearest)
-            .map(|(j, _)| candidate_at(pose, g.viewpoints[j].position, &wp))
-            .filter(|c| c.distance_m > 0.3)
-            .take(wp.max_candidates.max(1) * 2)
-            .collect())
+        oracle_candidates(g, pose, &wp)
     }
 
     /// Runs one episode; failures become the record's `error`, never a panic.
@@ -508,6 +494,30 @@ impl<'a> Runner<'a> {
         }
         Ok(())
     }
+}
+
+/// Oracle waypoints: the viewpoint graph's neighbours of the viewpoint nearest `pose` (CWP's
+/// training targets), as candidates in `pose`'s ego frame.
+pub fn oracle_candidates(
+    g: &ViewpointGraph,
+    pose: &Pose,
+    wp: &WaypointConfig,
+) -> Result<Vec<Candidate>, String> {
+    let p = pose.position;
+    let nearest = (0..g.viewpoints.len())
+        .min_by(|&a, &b| {
+            let d = |i: usize| {
+                let q = g.viewpoints[i].position;
+                (q[0] - p[0]).hypot(q[2] - p[2])
+            };
+            d(a).total_cmp(&d(b))
+        })
+        .ok_or("the scene has no viewpoints")?;
+    Ok(g.neighbours(nearest)
+        .map(|(j, _)| candidate_at(pose, g.viewpoints[j].position, wp))
+        .filter(|c| c.distance_m > 0.3)
+        .take(wp.max_candidates.max(1) * 2)
+        .collect())
 }
 
 /// A stable hash of an episode id (FNV-1a), to seed per-episode randomness.

@@ -17,6 +17,7 @@ use super::encoders::text::{BertConfig, KeyLayout, TextEncoder, TextTokenizer};
 use super::encoders::{load_rgb_encoder, EncoderError, RgbEncoder, RgbEncoderConfig};
 use super::grid_map::avg_pool_depth;
 use super::ModelConfig;
+use crate::train::mlm::MlmHead;
 
 /// Which text encoder (`[encoders.text]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -66,6 +67,9 @@ pub enum AgentError {
 
 type Result<T> = std::result::Result<T, AgentError>;
 
+/// The seed of the untrained weights (see [`super::init`]).
+pub const INIT_SEED: u64 = 0x57B0_0573;
+
 /// A path from a config: absolute, relative to the working directory when it exists there, else
 /// relative to the repository root (where `models/` is fetched).
 pub fn resolve(p: &Path) -> PathBuf {
@@ -83,6 +87,8 @@ pub struct Agent {
     pub depth: DepthEncoder,
     pub text: TextEncoder,
     pub tokenizer: TextTokenizer,
+    /// Pretraining's MLM head (tied to the text encoder's word embeddings).
+    pub mlm: MlmHead,
     pub model_cfg: ModelConfig,
     pub encoders_cfg: EncodersConfig,
     pub device: Device,
@@ -149,7 +155,7 @@ impl Agent {
             "encoders.depth.out_dim",
         )?;
         let vars = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vars, DType::F32, device);
+        let vb = super::init::seeded_builder(&vars, INIT_SEED, DType::F32, device);
         let mut bert = BertConfig::from_file(&resolve(&enc.text.config))?;
         if let Some(l) = enc.text.layers {
             bert.num_hidden_layers = l.min(bert.num_hidden_layers);
@@ -172,7 +178,9 @@ impl Agent {
             TextTokenizer::from_file(&resolve(&enc.text.tokenizer), enc.text.max_tokens)?;
         let depth = DepthEncoder::new(vb.pp("depth"), &enc.depth)?;
         let net = StBooster::new(vb.pp("booster"), model)?;
+        let mlm = MlmHead::new(vb.pp("mlm"), &bert)?;
         Ok(Agent {
+            mlm,
             vars,
             net,
             rgb,
@@ -206,12 +214,13 @@ impl Agent {
             RgbEncoderConfig::Clip { config, .. } => Box::new(ClipVision::new(fvb, config)?),
         };
         let vars = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vars, DType::F32, device);
+        let vb = super::init::seeded_builder(&vars, INIT_SEED, DType::F32, device);
         let mut bert = text.clone();
         if let Some(l) = enc.text.layers {
             bert.num_hidden_layers = l.min(bert.num_hidden_layers);
         }
         Ok(Agent {
+            mlm: MlmHead::new(vb.pp("mlm"), &bert)?,
             text: TextEncoder::new(vb.pp("text"), &bert)?,
             tokenizer: TextTokenizer::from_file(tokenizer, enc.text.max_tokens)?,
             depth: DepthEncoder::new(vb.pp("depth"), &enc.depth)?,
@@ -284,6 +293,14 @@ impl Agent {
             depth: d.global,
             pooled_depth: avg_pool_depth(&depth_v, dh, dw, p),
         })
+    }
+
+    /// The depth features `[12, depth_dim]` of a panorama (the waypoint predictor's input).
+    pub fn observe_depth(&self, pano: &Panorama) -> Result<Tensor> {
+        let (v, dh, dw) = pano.depth.dim();
+        let depth_v: Vec<f32> = pano.depth.iter().copied().collect();
+        let depth_t = Tensor::from_vec(depth_v, (v, dh, dw), &self.device)?;
+        Ok(self.depth.encode_metres(&depth_t)?.global)
     }
 
     /// A new episode: empty maps and the encoded instruction.

@@ -48,22 +48,40 @@ type Result<T> = std::result::Result<T, CheckpointError>;
 
 /// Saves every variable of `vars` with `config_json` in the metadata, atomically.
 pub fn save(vars: &VarMap, config_json: &str, path: &Path) -> Result<()> {
+    save_with(vars, &[], &[], config_json, path)
+}
+
+/// [`save`] plus `extra` tensors (an optimiser's moments) and `extra_meta` entries (a training
+/// run's iteration and RNG state), in one atomically written file. The model's loaders ignore
+/// what they do not ask for, so a training checkpoint is also a model checkpoint.
+pub fn save_with(
+    vars: &VarMap,
+    extra: &[(String, Tensor)],
+    extra_meta: &[(String, String)],
+    config_json: &str,
+    path: &Path,
+) -> Result<()> {
     let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
         path: path.to_path_buf(),
         message: "variable map lock poisoned".into(),
     })?;
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
+    let mut all: Vec<(String, Tensor)> = data
+        .iter()
+        .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+        .collect();
+    drop(data);
+    all.extend(extra.iter().cloned());
+    all.sort_by(|a, b| a.0.cmp(&b.0));
     let terr = |e: candle_core::Error| CheckpointError::Tensor {
         path: path.to_path_buf(),
         message: e.to_string(),
     };
-    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(names.len());
-    for name in names {
-        let t = data[name].as_tensor().to_dtype(DType::F32).map_err(terr)?;
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(all.len());
+    for (name, t) in all {
+        let t = t.to_dtype(DType::F32).map_err(terr)?;
         let v: Vec<f32> = t.flatten_all().and_then(|f| f.to_vec1()).map_err(terr)?;
         let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-        owned.push((name.clone(), t.dims().to_vec(), bytes));
+        owned.push((name, t.dims().to_vec(), bytes));
     }
     let views: Vec<(String, TensorView)> = owned
         .iter()
@@ -76,7 +94,9 @@ pub fn save(vars: &VarMap, config_json: &str, path: &Path) -> Result<()> {
                 })
         })
         .collect::<Result<_>>()?;
-    let meta: HashMap<String, String> = [(CONFIG_KEY.to_string(), config_json.to_string())].into();
+    let mut meta: HashMap<String, String> =
+        [(CONFIG_KEY.to_string(), config_json.to_string())].into();
+    meta.extend(extra_meta.iter().cloned());
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -85,6 +105,62 @@ pub fn save(vars: &VarMap, config_json: &str, path: &Path) -> Result<()> {
         path: path.to_path_buf(),
         source: std::io::Error::other(e.to_string()),
     })
+}
+
+/// One metadata entry of a checkpoint (`None` when absent).
+pub fn read_metadata(path: &Path, key: &str) -> Result<Option<String>> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    Ok(meta.metadata().as_ref().and_then(|m| m.get(key).cloned()))
+}
+
+/// Every F32 tensor whose name starts with `prefix`, the prefix stripped (an optimiser's state).
+pub fn read_prefixed(
+    path: &Path,
+    prefix: &str,
+) -> Result<std::collections::BTreeMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let st =
+        safetensors::SafeTensors::deserialize(&bytes).map_err(|e| CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    let mut out = std::collections::BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let Some(short) = name.strip_prefix(prefix) else {
+            continue;
+        };
+        if view.dtype() != Dtype::F32 {
+            return Err(CheckpointError::Dtype {
+                path: path.to_path_buf(),
+                tensor: name.clone(),
+                got: format!("{:?}", view.dtype()),
+            });
+        }
+        let vals: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let t = Tensor::from_vec(vals, view.shape(), &Device::Cpu).map_err(|e| {
+            CheckpointError::Tensor {
+                path: path.to_path_buf(),
+                message: format!("{name}: {e}"),
+            }
+        })?;
+        out.insert(short.to_string(), t);
+    }
+    Ok(out)
 }
 
 /// Reads the config JSON stored in a checkpoint.

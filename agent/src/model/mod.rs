@@ -5,6 +5,7 @@ pub mod booster;
 pub mod cell2node;
 pub mod checkpoint;
 pub mod gcmt;
+pub mod init;
 pub mod mgaf;
 pub mod nn;
 pub mod pano;

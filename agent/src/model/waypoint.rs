@@ -232,7 +232,7 @@ pub fn waypoint_loss(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
 }
 
 /// A candidate waypoint picked by [`nms`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Candidate {
     pub angle_bin: usize,
     pub distance_bin: usize,

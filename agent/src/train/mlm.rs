@@ -44,6 +44,97 @@ pub fn mask_tokens(
     out
 }
 
+/// BERT's MLM head: dense + GELU + LayerNorm, then scores against the word embeddings (tied) plus
+/// a per-word bias.
+#[derive(Debug, Clone)]
+pub struct MlmHead {
+    dense: candle_nn::Linear,
+    ln: crate::model::nn::LayerNorm,
+    bias: candle_core::Tensor,
+}
+
+impl MlmHead {
+    pub fn new(
+        vb: candle_nn::VarBuilder,
+        cfg: &crate::model::encoders::text::BertConfig,
+    ) -> candle_core::Result<Self> {
+        let h = cfg.hidden_size;
+        Ok(MlmHead {
+            dense: candle_nn::linear(h, h, vb.pp("dense"))?,
+            ln: crate::model::nn::LayerNorm::new(vb.pp("ln"), h, cfg.layer_norm_eps)?,
+            bias: vb.get_with_hints(cfg.vocab_size, "bias", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    /// `hidden: [n, h]` → word scores `[n, vocab]`.
+    pub fn forward(
+        &self,
+        hidden: &candle_core::Tensor,
+        words: &candle_core::Tensor,
+    ) -> candle_core::Result<candle_core::Tensor> {
+        use candle_core::Module;
+        let x = self.ln.forward(&self.dense.forward(hidden)?.gelu_erf()?)?;
+        x.matmul(&words.t()?)?.broadcast_add(&self.bias)
+    }
+}
+
+/// The MLM loss of one instruction: mask it ([`mask_tokens`]), encode, and take the mean
+/// cross-entropy at the chosen positions. `None` when nothing was chosen (a very short text).
+pub fn mlm_loss(
+    agent: &crate::model::agent::Agent,
+    instruction: &str,
+    rng: &mut ChaCha8Rng,
+) -> std::result::Result<Option<candle_core::Tensor>, crate::model::agent::AgentError> {
+    use candle_core::{Tensor, D};
+    let tok = &agent.tokenizer;
+    let ids = tok.encode(instruction)?;
+    let special: Vec<u32> = ["[CLS]", "[SEP]", "[PAD]", "[UNK]"]
+        .iter()
+        .filter_map(|t| tok.token_id(t))
+        .collect();
+    let mask_id = tok.token_id("[MASK]").unwrap_or(103);
+    // BERT's vocabulary: ids below 999 are [PAD], [unused…], [UNK], [CLS], [SEP], [MASK]
+    let first_word = 999u32.min(tok.vocab_size() as u32 - 1);
+    let m = mask_tokens(
+        &ids,
+        &special,
+        mask_id,
+        first_word,
+        tok.vocab_size() as u32,
+        rng,
+    );
+    let picked: Vec<(usize, u32)> = m
+        .targets
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| t.map(|t| (i, t)))
+        .collect();
+    if picked.is_empty() {
+        return Ok(None);
+    }
+    let dev = &agent.device;
+    let l = m.ids.len();
+    let input = Tensor::from_vec(m.ids.clone(), (1, l), dev)?;
+    let mask = Tensor::ones((1, l), candle_core::DType::F32, dev)?;
+    let hidden = agent.text.forward(&input, None, &mask)?.squeeze(0)?;
+    let rows = Tensor::from_vec(
+        picked.iter().map(|p| p.0 as u32).collect::<Vec<u32>>(),
+        picked.len(),
+        dev,
+    )?;
+    let scores = agent.mlm.forward(
+        &hidden.index_select(&rows, 0)?,
+        agent.text.word_embeddings(),
+    )?;
+    let logp = crate::model::nn::log_softmax(&scores, D::Minus1)?;
+    let targets = Tensor::from_vec(
+        picked.iter().map(|p| p.1).collect::<Vec<u32>>(),
+        (picked.len(), 1),
+        dev,
+    )?;
+    Ok(Some(logp.gather(&targets, 1)?.mean_all()?.neg()?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

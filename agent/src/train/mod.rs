@@ -1,5 +1,14 @@
-//! Training building blocks (issue "Training"): the optimiser with checkpointable state,
-//! gradient clipping, schedules, and MLM masking. The training commands build on these.
+//! Training (issue "Training", SPEC §4): `train-waypoints` (CWP on the viewpoint graphs),
+//! `pretrain` (MLM, HSAP, GAHP on cached teacher-forced rollouts) and `finetune` (online, teacher
+//! → student forcing), on one run-directory format with exact resume ([`state`]).
 
+pub mod config;
+pub mod finetune;
+pub mod losses;
 pub mod mlm;
 pub mod optim;
+pub mod plot;
+pub mod pretrain;
+pub mod rollout;
+pub mod state;
+pub mod waypoints;

@@ -282,6 +282,11 @@ impl TextEncoder {
         &self.cfg
     }
 
+    /// The word-embedding matrix `[vocab, hidden]` (MLM ties its output layer to it).
+    pub fn word_embeddings(&self) -> &Tensor {
+        self.embeddings.word.embeddings()
+    }
+
     /// Output size (`hidden_size`).
     pub fn dim(&self) -> usize {
         self.cfg.hidden_size

@@ -1,0 +1,147 @@
+//! `[train]` in a config: the three training commands' settings (SPEC §4). Every table rejects
+//! unknown keys; every field has a default, so a config without `[train]` still trains.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+/// `[train]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Gradient-norm clip (SPEC §4: 5).
+    pub clip_norm: f64,
+    /// AdamW weight decay (SPEC §4: 0.01).
+    pub weight_decay: f64,
+    /// Where `pretrain` caches encoder features (keyed by encoder, scene and pose).
+    pub cache_dir: PathBuf,
+    pub waypoints: WaypointTrainConfig,
+    pub pretrain: PretrainConfig,
+    pub finetune: FinetuneConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            clip_norm: 5.0,
+            weight_decay: 0.01,
+            cache_dir: PathBuf::from("cache"),
+            waypoints: WaypointTrainConfig::default(),
+            pretrain: PretrainConfig::default(),
+            finetune: FinetuneConfig::default(),
+        }
+    }
+}
+
+/// `[train.waypoints]`: the waypoint predictor and the depth encoder, on the train houses'
+/// viewpoint graphs (CWP).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WaypointTrainConfig {
+    pub iterations: u64,
+    /// Panoramas per iteration.
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup: u64,
+    pub checkpoint_every: u64,
+    pub log_every: u64,
+    /// Viewpoints of the val_unseen houses the final report scores (0: all).
+    pub val_viewpoints: usize,
+    /// A ground-truth neighbour counts as matched when a candidate lies within this distance.
+    pub match_radius_m: f64,
+    pub seed: u64,
+}
+
+impl Default for WaypointTrainConfig {
+    fn default() -> Self {
+        WaypointTrainConfig {
+            iterations: 1500,
+            batch: 4,
+            lr: 5e-4,
+            warmup: 100,
+            checkpoint_every: 250,
+            log_every: 10,
+            val_viewpoints: 200,
+            match_radius_m: 1.0,
+            seed: 0,
+        }
+    }
+}
+
+/// `[train.pretrain]`: offline, on teacher-forced rollouts of train episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// Iterations; one iteration is one episode's rollout (all its decisions) on one task.
+    pub iterations: u64,
+    pub lr: f64,
+    pub warmup: u64,
+    pub checkpoint_every: u64,
+    pub log_every: u64,
+    /// Train episodes used (the first N of the split; 0: all).
+    pub episodes: usize,
+    /// Task sampling weights (SPEC §4).
+    pub mlm: f64,
+    pub hsap: f64,
+    pub gahp: f64,
+    /// Train the text encoder (else it is frozen and MLM must be 0).
+    pub train_text: bool,
+    pub seed: u64,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig {
+            iterations: 3000,
+            lr: 1e-4,
+            warmup: 100,
+            checkpoint_every: 250,
+            log_every: 10,
+            episodes: 0,
+            mlm: 1.0,
+            hsap: 1.0,
+            gahp: 1.0,
+            train_text: true,
+            seed: 0,
+        }
+    }
+}
+
+/// `[train.finetune]`: online in the simulator, teacher forcing → student forcing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneConfig {
+    /// Iterations; one iteration is one episode in the simulator.
+    pub iterations: u64,
+    pub lr: f64,
+    pub warmup: u64,
+    pub checkpoint_every: u64,
+    pub log_every: u64,
+    /// The sample ratio's interval: r = 0.75^(⌊it / interval⌋ + 1) (ETPNav: 3000).
+    pub teacher_interval: u64,
+    /// Validate every this many iterations on the first `val_episodes` of val_unseen (0: never).
+    pub val_every: u64,
+    pub val_episodes: usize,
+    /// Train episodes used (0: all).
+    pub episodes: usize,
+    pub train_text: bool,
+    pub seed: u64,
+}
+
+impl Default for FinetuneConfig {
+    fn default() -> Self {
+        FinetuneConfig {
+            iterations: 1000,
+            lr: 2e-5,
+            warmup: 50,
+            checkpoint_every: 50,
+            log_every: 5,
+            teacher_interval: 3000,
+            val_every: 200,
+            val_episodes: 30,
+            episodes: 0,
+            train_text: true,
+            seed: 0,
+        }
+    }
+}

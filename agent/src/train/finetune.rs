@@ -1,0 +1,293 @@
+//! `stbooster finetune` (SPEC §4): online in the simulator. One iteration is one train episode:
+//! at every decision HSAP against the teacher (computed on the live map with the simulator's
+//! geodesics), and the action executed is the teacher's with probability
+//! r = 0.75^(⌊it / interval⌋ + 1), a sample of the policy's fused distribution otherwise
+//! (teacher forcing → student forcing). The GAH's stage runs during fine-tuning only when
+//! `model.gah_use = "also_finetune"`. Every `val_every` iterations the eval loop runs on the first
+//! `val_episodes` of val_unseen; the best SR's weights go to `DIR/best.safetensors`.
+
+use std::time::Instant;
+
+use candle_core::D;
+use rand::Rng;
+use stbooster_scenes::episodes::Episode;
+use stbooster_simbridge::{BridgeSimulator, Panorama, Simulator};
+
+use super::config::TrainConfig;
+use super::losses;
+use super::optim::{teacher_ratio, LrSchedule};
+use super::pretrain::{encode_text, policy_vars};
+use super::rollout::{teacher_choice, walk_to};
+use super::state::{poison_for_test, Result, RunSpec, TrainError, Trainer};
+use crate::eval::record::Summary;
+use crate::eval::run::{oracle_candidates, CandidateSource, EvalConfig, Runner};
+use crate::model::agent::Agent;
+use crate::model::booster::{DecideOptions, GahUse, Observation};
+use crate::model::nn::softmax;
+use crate::model::topo_map::STOP;
+
+/// Validation episodes with their dense references.
+pub struct Validation<'a> {
+    pub runner: Runner<'a>,
+    pub episodes: Vec<(&'a Episode, Vec<[f64; 3]>)>,
+}
+
+impl Validation<'_> {
+    pub fn run(&mut self) -> Summary {
+        let recs: Vec<_> = self
+            .episodes
+            .iter()
+            .map(|(ep, r)| self.runner.run_episode(ep, r))
+            .collect();
+        Summary::of("val_unseen", "stbooster", &recs)
+    }
+}
+
+/// Frozen encoder outputs cut from the graph, so that backward does not walk the depth encoder.
+fn detached(mut o: Observation) -> Observation {
+    o.depth = o.depth.detach();
+    o.rgb_global = o.rgb_global.detach();
+    o
+}
+
+/// What one online episode gave.
+struct EpisodeOut {
+    loss: Option<candle_core::Tensor>,
+    correct: usize,
+    decisions: usize,
+    success: bool,
+    sim_s: f64,
+    encode_s: f64,
+}
+
+#[allow(clippy::too_many_arguments)] // the episode, the machinery and the schedule's state
+fn run_episode(
+    agent: &Agent,
+    sim: &mut BridgeSimulator,
+    pano: &mut Panorama,
+    ep: &Episode,
+    ecfg: &EvalConfig,
+    train_text: bool,
+    ratio: f64,
+    rng: &mut rand_chacha::ChaCha8Rng,
+    graphs: &mut std::collections::BTreeMap<String, stbooster_scenes::viewpoints::ViewpointGraph>,
+    data: &std::path::Path,
+) -> std::result::Result<EpisodeOut, String> {
+    let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
+    let mut sim_s = 0.0;
+    let mut encode_s = 0.0;
+    let t = Instant::now();
+    sim.reset(ep).map_err(|e| e.to_string())?;
+    sim_s += t.elapsed().as_secs_f64();
+    let text = encode_text(agent, &ep.instruction.instruction_text, train_text)
+        .map_err(|e| e.to_string())?;
+    let mut mem = agent.net.memory();
+    let use_gah = agent.model_cfg.gah_use == GahUse::AlsoFinetune;
+    let (mut terms, mut correct, mut decisions, mut actions) = (vec![], 0, 0, 0usize);
+    let mut stopped = false;
+    for step in 0..ecfg.max_decisions {
+        let t = Instant::now();
+        let pose = sim.pose().map_err(|e| e.to_string())?;
+        sim.panorama(pano).map_err(|e| e.to_string())?;
+        sim_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let obs = detached(agent.observe(pano, pose).map_err(|e| e.to_string())?);
+        encode_s += t.elapsed().as_secs_f64();
+        let given = match ecfg.candidates {
+            CandidateSource::Predictor => None,
+            CandidateSource::Oracle => {
+                if !graphs.contains_key(&ep.scene_id) {
+                    let g = super::waypoints::load_graphs(data, std::slice::from_ref(&ep.scene_id))
+                        .map_err(|e| e.to_string())?;
+                    graphs.extend(g);
+                }
+                Some(oracle_candidates(
+                    &graphs[&ep.scene_id],
+                    &pose,
+                    &agent.model_cfg.waypoint,
+                )?)
+            }
+        };
+        let (_, out) = agent
+            .net
+            .decide_with(
+                &mut mem,
+                &text,
+                &obs,
+                DecideOptions {
+                    use_gah: use_gah && given.is_none(),
+                    given: given.as_deref(),
+                    ..Default::default()
+                },
+            )
+            .map_err(|e| e.to_string())?;
+        let t = Instant::now();
+        let last = step + 1 == ecfg.max_decisions;
+        let teacher = if last {
+            None
+        } else {
+            teacher_choice(sim, &mem.topo, pose.position, goal, ecfg.teacher_stop_m)
+                .map_err(|e| e.to_string())?
+        };
+        sim_s += t.elapsed().as_secs_f64();
+        decisions += 1;
+        if let Some((l, ok)) = losses::hsap(&out, teacher).map_err(|e| e.to_string())? {
+            terms.push(l);
+            correct += ok as usize;
+        }
+        // the executed action: the teacher's with probability r, else a sample of the policy
+        let executed = if last {
+            None
+        } else if rng.gen_bool(ratio.clamp(0.0, 1.0)) {
+            teacher
+        } else {
+            let p: Vec<f32> = softmax(&out.logits.fused.detach(), D::Minus1)
+                .and_then(|p| p.to_vec1())
+                .map_err(|e| e.to_string())?;
+            let mut x: f32 = rng.gen();
+            let mut k = p.len() - 1;
+            for (i, v) in p.iter().enumerate() {
+                if x < *v {
+                    k = i;
+                    break;
+                }
+                x -= v;
+            }
+            match out.tokens[k] {
+                STOP => None,
+                id => Some(id).filter(|&id| {
+                    mem.topo
+                        .node(id)
+                        .is_some_and(|n| n.kind == crate::model::topo_map::NodeKind::Ghost)
+                }),
+            }
+        };
+        let t = Instant::now();
+        let Some(g) = executed else {
+            stopped = true;
+            break;
+        };
+        let out_of_budget = walk_to(sim, &mut mem.topo, g, ecfg.max_actions, &mut actions)?;
+        sim_s += t.elapsed().as_secs_f64();
+        if out_of_budget {
+            break;
+        }
+    }
+    let t = Instant::now();
+    let end = sim.pose().map_err(|e| e.to_string())?.position;
+    let success = stopped
+        && sim
+            .geodesic_distance(end, goal)
+            .map_err(|e| e.to_string())?
+            < 3.0;
+    sim_s += t.elapsed().as_secs_f64();
+    Ok(EpisodeOut {
+        loss: losses::mean(&terms).map_err(|e| e.to_string())?,
+        correct,
+        decisions,
+        success,
+        sim_s,
+        encode_s,
+    })
+}
+
+/// The online fine-tuning loop; returns the trainer (its checkpoint written).
+#[allow(clippy::too_many_arguments)] // the run's parts
+pub fn finetune(
+    agent: &Agent,
+    tcfg: &TrainConfig,
+    ecfg: &EvalConfig,
+    sim: &mut BridgeSimulator,
+    episodes: &[&Episode],
+    data: &std::path::Path,
+    dir: &std::path::Path,
+    resume: bool,
+    mut val: Option<Validation>,
+    mut progress: impl FnMut(u64, &serde_json::Value),
+) -> Result<Trainer> {
+    let fc = &tcfg.finetune;
+    if episodes.is_empty() {
+        return Err(TrainError::Invalid("finetune: no train episodes".into()));
+    }
+    let cfg_json = agent.config_json();
+    let mut tr = Trainer::open(
+        RunSpec {
+            stage: "finetune",
+            dir,
+            resume,
+            schedule: LrSchedule {
+                peak: fc.lr,
+                warmup: fc.warmup,
+                total: fc.iterations,
+                floor: 0.1,
+            },
+            clip: tcfg.clip_norm,
+            weight_decay: tcfg.weight_decay,
+            seed: fc.seed,
+            config_json: &cfg_json,
+        },
+        &agent.vars,
+        policy_vars(agent, fc.train_text),
+    )?;
+    let mut pano = Panorama::new(sim.config());
+    let mut graphs = std::collections::BTreeMap::new();
+    while tr.iteration < fc.iterations {
+        let t0 = Instant::now();
+        let ep = episodes[tr.rng.gen_range(0..episodes.len())];
+        let ratio = teacher_ratio(tr.iteration, fc.teacher_interval);
+        let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
+        let out = run_episode(
+            agent,
+            sim,
+            &mut pano,
+            ep,
+            ecfg,
+            fc.train_text,
+            ratio,
+            &mut tr.rng,
+            &mut graphs,
+            data,
+        )
+        .map_err(|e| TrainError::Invalid(format!("{batch}: {e}")))?;
+        let forward_s = t0.elapsed().as_secs_f64() - out.sim_s - out.encode_s;
+        let Some(loss) = out.loss else { continue };
+        let loss = poison_for_test(loss, tr.iteration)?;
+        let s = tr.step(&loss, &batch)?;
+        let mut rec = serde_json::json!({
+            "loss": s.loss, "loss_hsap": s.loss,
+            "hsap_acc": out.correct as f64 / out.decisions.max(1) as f64,
+            "teacher_ratio": ratio, "episode_success": out.success as u8 as f64,
+            "decisions": out.decisions, "lr": s.lr, "grad_norm": s.grad_norm,
+            "episode": ep.episode_id.to_string(),
+            "sim_s": out.sim_s, "encode_s": out.encode_s, "forward_s": forward_s,
+            "backward_s": s.backward_s, "optim_s": s.optim_s,
+            "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
+        });
+        let validate =
+            fc.val_every > 0 && (tr.iteration % fc.val_every == 0 || tr.iteration == fc.iterations);
+        if let (true, Some(v)) = (validate, val.as_mut()) {
+            let sm = v.run();
+            let best = tr
+                .extra
+                .get("best_SR")
+                .and_then(|b| b.as_f64())
+                .unwrap_or(-1.0);
+            if sm.SR > best {
+                agent
+                    .save_checkpoint(&tr.dir.join("best.safetensors"))
+                    .map_err(|e| TrainError::Invalid(e.to_string()))?;
+                tr.extra = serde_json::json!({ "best_SR": sm.SR, "best_iteration": tr.iteration });
+            }
+            if let Some(o) = rec.as_object_mut() {
+                o.insert("val_SR".into(), sm.SR.into());
+                o.insert("val_SPL".into(), sm.SPL.into());
+            }
+        }
+        tr.log(rec.clone())?;
+        if tr.iteration % fc.checkpoint_every.max(1) == 0 || tr.iteration == fc.iterations {
+            tr.checkpoint(&agent.vars)?;
+        }
+        progress(tr.iteration, &rec);
+    }
+    Ok(tr)
+}

@@ -1,0 +1,257 @@
+//! `stbooster pretrain` (SPEC §4): offline training on teacher-forced rollouts of train episodes
+//! whose encoder features are cached on disk once ([`super::rollout`]). One iteration takes one
+//! episode (drawn by the run's RNG) and one task drawn by the configured weights: MLM on its
+//! instruction, HSAP (cross-entropy of the fused logits against the teacher at every decision of
+//! the rollout) or GAHP (MSE of the GAH against the next reference waypoint's bump).
+//! The waypoint predictor and the depth encoder are frozen (trained by `train-waypoints`; the
+//! cached candidates and features depend on them); the RGB encoder is frozen always.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::Rng;
+
+use super::config::TrainConfig;
+use super::losses;
+use super::mlm::mlm_loss;
+use super::optim::LrSchedule;
+use super::rollout::{FeatureCache, Rollout};
+use super::state::{poison_for_test, select_vars, Result, RunSpec, TrainError, Trainer};
+use crate::model::agent::Agent;
+use crate::model::booster::{DecideOptions, EncodedText};
+
+/// The pretraining tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Task {
+    Mlm,
+    Hsap,
+    Gahp,
+}
+
+impl Task {
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Mlm => "mlm",
+            Task::Hsap => "hsap",
+            Task::Gahp => "gahp",
+        }
+    }
+}
+
+/// Draws a task by the configured weights.
+pub fn draw_task(weights: [f64; 3], rng: &mut impl Rng) -> Task {
+    let total: f64 = weights.iter().sum();
+    let mut x = rng.gen::<f64>() * total;
+    for (w, t) in weights.iter().zip([Task::Mlm, Task::Hsap, Task::Gahp]) {
+        if x < *w {
+            return t;
+        }
+        x -= w;
+    }
+    Task::Gahp
+}
+
+/// The trainable variables of pretraining and fine-tuning: ST-Booster without the waypoint
+/// predictor, the MLM head, and the text encoder when it trains.
+pub fn policy_vars(agent: &Agent, train_text: bool) -> Vec<(String, candle_core::Var)> {
+    let mut inc = vec!["booster.", "mlm."];
+    if train_text {
+        inc.push("text.");
+    }
+    select_vars(&agent.vars, &inc, &["booster.waypoint."])
+}
+
+/// The encoded instruction, cut from the graph when the text encoder is frozen.
+pub fn encode_text(agent: &Agent, instruction: &str, train_text: bool) -> Result<EncodedText> {
+    let t = agent
+        .encode_instruction(instruction)
+        .map_err(|e| TrainError::Invalid(e.to_string()))?;
+    Ok(if train_text {
+        t
+    } else {
+        EncodedText {
+            tokens: t.tokens.detach(),
+            mask: t.mask,
+        }
+    })
+}
+
+/// What one rollout's pass gave: the loss and the teacher-agreement counts.
+#[derive(Debug)]
+pub struct RolloutLoss {
+    pub loss: Option<candle_core::Tensor>,
+    pub correct: usize,
+    pub decisions: usize,
+}
+
+/// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved).
+pub fn rollout_loss(
+    agent: &Agent,
+    cache: &FeatureCache,
+    r: &Rollout,
+    text: &EncodedText,
+    task: Task,
+) -> Result<RolloutLoss> {
+    let net = &agent.net;
+    let mut mem = net.memory();
+    let mut terms = vec![];
+    let mut correct = 0;
+    for s in &r.steps {
+        let obs = cache.get(&r.scene_id, s.pose(), &agent.device)?;
+        let (_, out) = net.decide_with(
+            &mut mem,
+            text,
+            &obs,
+            DecideOptions {
+                given: Some(&s.candidates),
+                ..Default::default()
+            },
+        )?;
+        match task {
+            Task::Hsap => {
+                if let Some((l, ok)) = losses::hsap(&out, s.teacher)? {
+                    terms.push(l);
+                    correct += ok as usize;
+                }
+            }
+            Task::Gahp => terms.push(losses::gahp(
+                &agent.model_cfg,
+                &out,
+                &obs.pose,
+                s.next_reference,
+            )?),
+            Task::Mlm => {}
+        }
+        if let Some(g) = s.teacher {
+            mem.topo.remove_ghost(g);
+        }
+    }
+    Ok(RolloutLoss {
+        loss: losses::mean(&terms)?,
+        correct,
+        decisions: r.steps.len(),
+    })
+}
+
+/// Where a pretraining run writes.
+#[derive(Debug, Clone)]
+pub struct PretrainRun {
+    pub dir: PathBuf,
+    pub resume: bool,
+}
+
+/// The training loop over prepared rollouts; `progress(iteration)` after each iteration.
+/// Returns the trainer at the end (its checkpoint written).
+pub fn pretrain(
+    agent: &Agent,
+    tcfg: &TrainConfig,
+    cache: &FeatureCache,
+    rollouts: &[Rollout],
+    run: &PretrainRun,
+    mut progress: impl FnMut(u64, &serde_json::Value),
+) -> Result<Trainer> {
+    let pc = &tcfg.pretrain;
+    if !pc.train_text && pc.mlm > 0.0 {
+        return Err(TrainError::Invalid(
+            "train.pretrain.mlm > 0 needs train.pretrain.train_text = true (MLM trains the text encoder)".into(),
+        ));
+    }
+    if pc.mlm + pc.hsap + pc.gahp <= 0.0 || [pc.mlm, pc.hsap, pc.gahp].iter().any(|w| *w < 0.0) {
+        return Err(TrainError::Invalid(format!(
+            "train.pretrain: task weights mlm = {}, hsap = {}, gahp = {} must be ≥ 0 and not all 0",
+            pc.mlm, pc.hsap, pc.gahp
+        )));
+    }
+    if rollouts.is_empty() {
+        return Err(TrainError::Invalid(
+            "pretrain: no rollouts to train on".into(),
+        ));
+    }
+    let cfg_json = agent.config_json();
+    let mut tr = Trainer::open(
+        RunSpec {
+            stage: "pretrain",
+            dir: &run.dir,
+            resume: run.resume,
+            schedule: LrSchedule {
+                peak: pc.lr,
+                warmup: pc.warmup,
+                total: pc.iterations,
+                floor: 0.1,
+            },
+            clip: tcfg.clip_norm,
+            weight_decay: tcfg.weight_decay,
+            seed: pc.seed,
+            config_json: &cfg_json,
+        },
+        &agent.vars,
+        policy_vars(agent, pc.train_text),
+    )?;
+    let weights = [pc.mlm, pc.hsap, pc.gahp];
+    while tr.iteration < pc.iterations {
+        let t0 = Instant::now();
+        let k = tr.rng.gen_range(0..rollouts.len());
+        let task = draw_task(weights, &mut tr.rng);
+        let r = &rollouts[k];
+        let batch = format!("episode {} ({})", r.episode_id, task.name());
+        let (loss, acc) = match task {
+            Task::Mlm => (
+                mlm_loss(agent, &r.instruction, &mut tr.rng)
+                    .map_err(|e| TrainError::Invalid(e.to_string()))?,
+                None,
+            ),
+            _ => {
+                let text = encode_text(agent, &r.instruction, pc.train_text)?;
+                let rl = rollout_loss(agent, cache, r, &text, task)?;
+                let acc = (task == Task::Hsap && rl.decisions > 0)
+                    .then(|| rl.correct as f64 / rl.decisions as f64);
+                (rl.loss, acc)
+            }
+        };
+        let forward_s = t0.elapsed().as_secs_f64();
+        let Some(loss) = loss else {
+            // nothing to learn from (no masked token): the draw still advanced the RNG
+            continue;
+        };
+        let loss = poison_for_test(loss, tr.iteration)?;
+        let s = tr.step(&loss, &batch)?;
+        let rec = serde_json::json!({
+            "task": task.name(),
+            "loss": s.loss,
+            format!("loss_{}", task.name()): s.loss,
+            "hsap_acc": acc,
+            "lr": s.lr,
+            "grad_norm": s.grad_norm,
+            "episode": r.episode_id,
+            "forward_s": forward_s,
+            "backward_s": s.backward_s,
+            "optim_s": s.optim_s,
+            "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
+        });
+        tr.log(rec.clone())?;
+        if tr.iteration % pc.checkpoint_every.max(1) == 0 || tr.iteration == pc.iterations {
+            tr.checkpoint(&agent.vars)?;
+        }
+        progress(tr.iteration, &rec);
+    }
+    Ok(tr)
+}
+
+/// The episodes a pretraining or fine-tuning run uses: the first `n` of the split (0: all).
+pub fn take_episodes<T>(all: &[T], n: usize) -> &[T] {
+    if n == 0 || n >= all.len() {
+        all
+    } else {
+        &all[..n]
+    }
+}
+
+/// `DIR/model.safetensors`: the weights alone (what `eval --checkpoint` and the shipped
+/// checkpoint use), written atomically.
+pub fn export_weights(agent: &Agent, dir: &Path) -> Result<PathBuf> {
+    let p = dir.join("model.safetensors");
+    agent
+        .save_checkpoint(&p)
+        .map_err(|e| TrainError::Invalid(e.to_string()))?;
+    Ok(p)
+}

@@ -1,0 +1,494 @@
+//! The teacher (SPEC §4), the GAHP target's next reference waypoint, and pretraining's data:
+//! teacher-forced rollouts of train episodes whose encoder outputs are cached on disk once.
+//!
+//! The cache lives under `cache_dir/<encoder key>/`: the key hashes the encoders' config, the
+//! simulator's camera config and the weights of every frozen encoder that feeds the features (the
+//! depth encoder and the waypoint predictor, which `train-waypoints` trains first), so a retrained
+//! depth encoder never reads stale features. `features/<scene>/<pose>.safetensors` holds one
+//! panorama's encoded observation (pose quantised to 1 mm and 10⁻⁴ rad), `rollouts/<split>.jsonl`
+//! one line per episode (its decisions: pose, the predictor's candidates, the teacher's choice, the
+//! next reference waypoint), appended as each episode is recorded, so an interrupted build resumes.
+
+use std::collections::{BTreeMap, HashSet};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use stbooster_scenes::episodes::{read_json, Episode};
+use stbooster_scenes::generate::scene_dir;
+use stbooster_scenes::viewpoints::ViewpointGraph;
+use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, SimError, Simulator};
+
+use super::state::{Result, TrainError};
+use crate::control::go_through;
+use crate::eval::run::{oracle_candidates, CandidateSource};
+use crate::model::agent::Agent;
+use crate::model::booster::Observation;
+use crate::model::grid_map::ego_to_world;
+use crate::model::topo_map::{NodeId, NodeKind, TopoMap};
+use crate::model::waypoint::{heatmap_probs, nms, Candidate};
+
+/// SPEC §4's teacher on map `topo` at `pos`: `None` (STOP) within `stop_m` geodesic metres of
+/// the goal, else the ghost whose position is geodesically nearest the goal (`None` when there is
+/// no ghost).
+pub fn teacher_choice(
+    sim: &mut dyn Simulator,
+    topo: &TopoMap,
+    pos: [f64; 3],
+    goal: [f64; 3],
+    stop_m: f64,
+) -> std::result::Result<Option<NodeId>, SimError> {
+    if sim.geodesic_distance(pos, goal)? < stop_m {
+        return Ok(None);
+    }
+    let mut best: Option<(f64, NodeId)> = None;
+    for g in topo.ghosts() {
+        let Some(p) = topo.node(g).map(|n| n.position) else {
+            continue;
+        };
+        let d = sim.geodesic_distance(p, goal)?;
+        if best.is_none_or(|b| d < b.0) {
+            best = Some((d, g));
+        }
+    }
+    Ok(best.map(|b| b.1))
+}
+
+/// The GAHP target's point: the reference point after the one nearest `pos` (the last point
+/// when the nearest is the last).
+pub fn next_reference_waypoint(reference: &[[f64; 3]], pos: [f64; 3]) -> Option<[f64; 3]> {
+    let d = |q: &[f64; 3]| (q[0] - pos[0]).hypot(q[2] - pos[2]);
+    let k = (0..reference.len()).min_by(|&a, &b| d(&reference[a]).total_cmp(&d(&reference[b])))?;
+    Some(reference[(k + 1).min(reference.len() - 1)])
+}
+
+/// One recorded decision of a teacher-forced rollout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutStep {
+    pub position: [f64; 3],
+    pub heading: f64,
+    /// The predictor's candidates at this pose.
+    pub candidates: Vec<Candidate>,
+    /// The teacher's ghost (a node id of the map the rollout builds), `None` = STOP.
+    pub teacher: Option<NodeId>,
+    /// The next reference waypoint (GAHP).
+    pub next_reference: [f64; 3],
+}
+
+impl RolloutStep {
+    pub fn pose(&self) -> Pose {
+        Pose {
+            position: self.position,
+            heading: self.heading,
+        }
+    }
+}
+
+/// One episode's teacher-forced rollout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rollout {
+    pub episode_id: String,
+    pub scene_id: String,
+    pub instruction: String,
+    pub steps: Vec<RolloutStep>,
+}
+
+/// FNV-1a over bytes.
+pub fn fnv(h: u64, bytes: &[u8]) -> u64 {
+    bytes
+        .iter()
+        .fold(h, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The cache key of an agent's frozen encoders on a simulator config.
+pub fn encoder_key(agent: &Agent, sim: &stbooster_simbridge::SimConfig) -> Result<String> {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let enc = serde_json::to_string(&agent.encoders_cfg.rgb).unwrap_or_default()
+        + &serde_json::to_string(&agent.encoders_cfg.depth).unwrap_or_default()
+        + &sim.bridge_json()
+        + &serde_json::to_string(&agent.model_cfg.waypoint).unwrap_or_default();
+    h = fnv(h, enc.as_bytes());
+    let data = agent.vars.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut names: Vec<&String> = data
+        .keys()
+        .filter(|n| n.starts_with("depth.") || n.starts_with("booster.waypoint."))
+        .collect();
+    names.sort();
+    for n in names {
+        h = fnv(h, n.as_bytes());
+        let v: Vec<f32> = data[n].as_tensor().flatten_all()?.to_vec1()?;
+        for x in v {
+            h = fnv(h, &x.to_le_bytes());
+        }
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// The on-disk feature cache and rollouts of one encoder key.
+#[derive(Debug, Clone)]
+pub struct FeatureCache {
+    pub root: PathBuf,
+}
+
+fn pose_key(p: &Pose) -> String {
+    format!(
+        "{}_{}_{}",
+        (p.position[0] * 1000.0).round() as i64,
+        (p.position[2] * 1000.0).round() as i64,
+        (p.heading * 1e4).round() as i64
+    )
+}
+
+impl FeatureCache {
+    pub fn new(cache_dir: &Path, key: &str) -> FeatureCache {
+        FeatureCache {
+            root: cache_dir.join(key),
+        }
+    }
+
+    fn feature_path(&self, scene: &str, pose: &Pose) -> PathBuf {
+        self.root
+            .join("features")
+            .join(scene)
+            .join(format!("{}.safetensors", pose_key(pose)))
+    }
+
+    pub fn rollouts_path(&self, split: &str) -> PathBuf {
+        self.root.join("rollouts").join(format!("{split}.jsonl"))
+    }
+
+    /// Stores an observation (atomically).
+    pub fn put(&self, scene: &str, obs: &Observation) -> Result<()> {
+        let path = self.feature_path(scene, &obs.pose);
+        let p = obs.patch_grid;
+        let (v, dp) = (12, obs.rgb_patches.len() / (12 * p * p).max(1));
+        let t = |x: candle_core::Result<Tensor>| x.map_err(TrainError::from);
+        let tensors: Vec<(String, Tensor)> = vec![
+            ("rgb_global".into(), obs.rgb_global.clone()),
+            (
+                "rgb_patches".into(),
+                t(Tensor::from_slice(
+                    &obs.rgb_patches,
+                    (v, p, p, dp),
+                    &Device::Cpu,
+                ))?,
+            ),
+            ("depth".into(), obs.depth.clone()),
+            (
+                "pooled_depth".into(),
+                t(Tensor::from_slice(
+                    &obs.pooled_depth,
+                    (v, p, p),
+                    &Device::Cpu,
+                ))?,
+            ),
+        ];
+        let mut owned = vec![];
+        for (n, t) in tensors {
+            let vals: Vec<f32> = t.flatten_all()?.to_vec1()?;
+            owned.push((
+                n,
+                t.dims().to_vec(),
+                vals.iter()
+                    .flat_map(|x| x.to_le_bytes())
+                    .collect::<Vec<u8>>(),
+            ));
+        }
+        let views: Vec<(String, safetensors::tensor::TensorView)> = owned
+            .iter()
+            .map(|(n, s, b)| {
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .map(|v| (n.clone(), v))
+                    .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
+            })
+            .collect::<Result<_>>()?;
+        let bytes = safetensors::serialize(views, None)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
+        stbooster_scenes::episodes::write_atomic(&path, &bytes)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
+    }
+
+    pub fn has(&self, scene: &str, pose: &Pose) -> bool {
+        self.feature_path(scene, pose).is_file()
+    }
+
+    /// Reads an observation back; a missing or damaged file is named.
+    pub fn get(&self, scene: &str, pose: Pose, device: &Device) -> Result<Observation> {
+        let path = self.feature_path(scene, &pose);
+        let bytes = std::fs::read(&path).map_err(|source| TrainError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
+        let read = |name: &str| -> Result<(Vec<f32>, Vec<usize>)> {
+            let v = st.tensor(name).map_err(|_| {
+                TrainError::Invalid(format!("{}: tensor `{name}` is missing", path.display()))
+            })?;
+            Ok((
+                v.data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+                v.shape().to_vec(),
+            ))
+        };
+        let (g, gs) = read("rgb_global")?;
+        let (patches, ps) = read("rgb_patches")?;
+        let (d, ds) = read("depth")?;
+        let (pooled, _) = read("pooled_depth")?;
+        Ok(Observation {
+            pose,
+            rgb_global: Tensor::from_vec(g, gs, device)?,
+            rgb_patches: patches,
+            patch_grid: ps.get(1).copied().unwrap_or(1),
+            depth: Tensor::from_vec(d, ds, device)?,
+            pooled_depth: pooled,
+        })
+    }
+
+    /// The rollouts recorded so far for `split`, by episode id.
+    pub fn rollouts(&self, split: &str) -> Result<BTreeMap<String, Rollout>> {
+        let path = self.rollouts_path(split);
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            return Ok(BTreeMap::new());
+        };
+        // a torn last line (a killed build) is dropped and recorded again
+        Ok(text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Rollout>(l).ok())
+            .map(|r| (r.episode_id.clone(), r))
+            .collect())
+    }
+
+    fn append(&self, split: &str, r: &Rollout) -> Result<()> {
+        let path = self.rollouts_path(split);
+        if let Some(d) = path.parent() {
+            std::fs::create_dir_all(d).map_err(|source| TrainError::Io {
+                path: d.to_path_buf(),
+                source,
+            })?;
+        }
+        // make sure a torn line from a killed build does not glue onto this one
+        let torn = std::fs::read(&path)
+            .map(|b| !b.is_empty() && b.last() != Some(&b'\n'))
+            .unwrap_or(false);
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|source| TrainError::Io {
+                path: path.clone(),
+                source,
+            })?;
+        let line = serde_json::to_string(r)
+            .map_err(|e| TrainError::Invalid(format!("rollout {}: {e}", r.episode_id)))?;
+        let io = |source| TrainError::Io {
+            path: path.clone(),
+            source,
+        };
+        if torn {
+            writeln!(f).map_err(io)?;
+        }
+        writeln!(f, "{line}").map_err(io)?;
+        f.flush().map_err(io)
+    }
+}
+
+/// The predictor's candidates for an observation (no gradient).
+pub fn predict_candidates(agent: &Agent, obs: &Observation) -> Result<Vec<Candidate>> {
+    let logits = agent.net.waypoint.forward(&obs.depth.unsqueeze(0)?)?;
+    let p: Vec<f32> = heatmap_probs(&logits)?.flatten_all()?.to_vec1()?;
+    Ok(nms(&p, &agent.model_cfg.waypoint))
+}
+
+/// Adds a decision's visited node and ghosts to a feature-less map, as [`crate::model::booster::StBooster::update`]
+/// does (same ids). Returns the current node.
+pub fn add_to_map(topo: &mut TopoMap, pose: &Pose, cands: &[Candidate], step: usize) -> NodeId {
+    let feat = vec![0.0; topo.feat_dim()];
+    let cur = topo.add_visited(pose.position, step, feat.clone());
+    for c in cands {
+        let (f, l) = c.ego();
+        topo.add_candidate(cur, ego_to_world(pose.position, pose.heading, f, l), &feat);
+    }
+    cur
+}
+
+/// Walks the map to `ghost` through the controller; returns whether the action budget ran out.
+pub fn walk_to(
+    sim: &mut dyn Simulator,
+    topo: &mut TopoMap,
+    ghost: NodeId,
+    budget: usize,
+    actions: &mut usize,
+) -> std::result::Result<bool, String> {
+    let cur = topo.current().ok_or("no current node")?;
+    let target = topo
+        .node(ghost)
+        .filter(|n| n.kind == NodeKind::Ghost)
+        .map(|n| n.position)
+        .ok_or("the chosen node is not a ghost")?;
+    let mut targets: Vec<[f64; 3]> = topo
+        .path(cur, ghost)
+        .unwrap_or_default()
+        .into_iter()
+        .skip(1)
+        .filter_map(|id| topo.node(id).map(|n| n.position))
+        .collect();
+    if targets.last() != Some(&target) {
+        targets.push(target);
+    }
+    let ex =
+        go_through(sim, &targets, budget.saturating_sub(*actions)).map_err(|e| e.to_string())?;
+    *actions += ex.actions.len();
+    topo.remove_ghost(ghost);
+    Ok(ex.out_of_budget)
+}
+
+/// What rollouts to record.
+#[derive(Debug, Clone)]
+pub struct RolloutSpec<'a> {
+    pub split: &'a str,
+    /// Candidates from the (frozen) predictor or the viewpoint graph.
+    pub source: CandidateSource,
+    /// The data directory (viewpoint graphs for oracle candidates).
+    pub data: &'a Path,
+    pub max_decisions: usize,
+    pub max_actions: usize,
+    pub teacher_stop_m: f64,
+}
+
+impl RolloutSpec<'_> {
+    fn file(&self) -> String {
+        match self.source {
+            CandidateSource::Predictor => self.split.to_string(),
+            CandidateSource::Oracle => format!("{}-oracle", self.split),
+        }
+    }
+}
+
+/// Records the teacher-forced rollouts of `episodes` that the cache lacks (rendering and encoding
+/// each decision's panorama once); `progress` is called after each episode. Returns the rollouts
+/// of all `episodes`, in their order.
+pub fn build_rollouts(
+    cache: &FeatureCache,
+    spec: &RolloutSpec,
+    episodes: &[&Episode],
+    agent: &Agent,
+    sim: &mut BridgeSimulator,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<Rollout>> {
+    let file = spec.file();
+    let mut have = cache.rollouts(&file)?;
+    let mut pano = Panorama::new(sim.config());
+    let mut graphs: BTreeMap<String, ViewpointGraph> = BTreeMap::new();
+    for (i, ep) in episodes.iter().enumerate() {
+        let id = ep.episode_id.to_string();
+        if have.contains_key(&id) {
+            progress(i + 1);
+            continue;
+        }
+        let graph = match spec.source {
+            CandidateSource::Predictor => None,
+            CandidateSource::Oracle => {
+                if !graphs.contains_key(&ep.scene_id) {
+                    let p = scene_dir(spec.data, &ep.scene_id).join("viewpoints.json");
+                    let g: ViewpointGraph = read_json(&p)
+                        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
+                    graphs.insert(ep.scene_id.clone(), g);
+                }
+                graphs.get(&ep.scene_id)
+            }
+        };
+        let r = record_rollout(cache, spec, ep, agent, sim, &mut pano, graph)
+            .map_err(|e| TrainError::Invalid(format!("episode {id}: {e}")))?;
+        cache.append(&file, &r)?;
+        have.insert(id, r);
+        progress(i + 1);
+    }
+    let wanted: HashSet<String> = episodes.iter().map(|e| e.episode_id.to_string()).collect();
+    let mut out: Vec<Rollout> = vec![];
+    for ep in episodes {
+        let id = ep.episode_id.to_string();
+        if let Some(r) = have.remove(&id).filter(|_| wanted.contains(&id)) {
+            out.push(r);
+        }
+    }
+    Ok(out)
+}
+
+fn record_rollout(
+    cache: &FeatureCache,
+    spec: &RolloutSpec,
+    ep: &Episode,
+    agent: &Agent,
+    sim: &mut BridgeSimulator,
+    pano: &mut Panorama,
+    graph: Option<&ViewpointGraph>,
+) -> std::result::Result<Rollout, String> {
+    let (max_decisions, max_actions, stop_m) =
+        (spec.max_decisions, spec.max_actions, spec.teacher_stop_m);
+    let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
+    sim.reset(ep).map_err(|e| e.to_string())?;
+    let mut topo = TopoMap::new(1);
+    let mut steps = vec![];
+    let mut actions = 0;
+    for t in 0..max_decisions {
+        let pose = sim.pose().map_err(|e| e.to_string())?;
+        let obs = if cache.has(&ep.scene_id, &pose) {
+            cache
+                .get(&ep.scene_id, pose, &agent.device)
+                .map_err(|e| e.to_string())?
+        } else {
+            sim.panorama(pano).map_err(|e| e.to_string())?;
+            let o = agent.observe(pano, pose).map_err(|e| e.to_string())?;
+            cache.put(&ep.scene_id, &o).map_err(|e| e.to_string())?;
+            o
+        };
+        let cands = match graph {
+            Some(g) => oracle_candidates(g, &pose, &agent.model_cfg.waypoint)?,
+            None => predict_candidates(agent, &obs).map_err(|e| e.to_string())?,
+        };
+        add_to_map(&mut topo, &pose, &cands, t);
+        let last = t + 1 == max_decisions;
+        let teacher = if last {
+            None
+        } else {
+            teacher_choice(sim, &topo, pose.position, goal, stop_m).map_err(|e| e.to_string())?
+        };
+        let next_reference =
+            next_reference_waypoint(&ep.reference_path, pose.position).unwrap_or(goal);
+        steps.push(RolloutStep {
+            position: pose.position,
+            heading: pose.heading,
+            candidates: cands,
+            teacher,
+            next_reference,
+        });
+        let Some(g) = teacher else { break };
+        if walk_to(sim, &mut topo, g, max_actions, &mut actions)? {
+            break;
+        }
+    }
+    Ok(Rollout {
+        episode_id: ep.episode_id.to_string(),
+        scene_id: ep.scene_id.clone(),
+        instruction: ep.instruction.instruction_text.clone(),
+        steps,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_next_reference_waypoint_is_the_one_after_the_nearest() {
+        let r = [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [4.0, 0.0, 0.0]];
+        assert_eq!(next_reference_waypoint(&r, [0.2, 0.0, 0.1]), Some(r[1]));
+        assert_eq!(next_reference_waypoint(&r, [2.4, 0.0, 0.0]), Some(r[2]));
+        assert_eq!(next_reference_waypoint(&r, [5.0, 0.0, 0.0]), Some(r[2]));
+        assert_eq!(next_reference_waypoint(&[], [0.0; 3]), None);
+    }
+}

@@ -1,0 +1,526 @@
+//! A training run on disk and its optimisation loop's state (SPEC §4 "Checkpoints"): one
+//! directory per run holding `checkpoint.safetensors` (every weight of the agent, the optimiser's
+//! moments under `optim.`, and in the metadata the iteration, the RNG state and the stage — one
+//! file written atomically, so that weights and optimiser can never disagree), `train.jsonl` (one
+//! line per logged iteration) and `plots/`. `--resume DIR` reloads all of it and continues exactly:
+//! the log is cut back to the checkpoint's iteration, and the data order comes from the restored
+//! RNG, so a resumed run and an uninterrupted one end with identical weights on CPU.
+//! A non-finite loss or gradient stops the run before the optimiser touches the weights, so the
+//! last checkpoint on disk stays the last good one; the error names the iteration and the batch.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Tensor, Var};
+use candle_nn::VarMap;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use crate::model::checkpoint::{self, CheckpointError};
+
+/// Metadata key of the training state.
+pub const TRAIN_KEY: &str = "stbooster.train";
+/// File names inside a run directory.
+pub const CHECKPOINT: &str = "checkpoint.safetensors";
+pub const LOG: &str = "train.jsonl";
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Invalid(String),
+    #[error("iteration {iteration}: the {what} is {value} on batch {batch}; the run stopped before updating the weights (the last checkpoint is intact: resume from it after fixing the cause)")]
+    NonFinite {
+        iteration: u64,
+        what: &'static str,
+        value: f64,
+        batch: String,
+    },
+    #[error("training: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Agent(#[from] crate::model::agent::AgentError),
+}
+
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// The RNG's state: seed, stream and position, so that a restored generator continues the
+/// same sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RngState {
+    pub seed: String,
+    pub stream: u64,
+    /// `u128` as a decimal string (JSON numbers stop at 2⁵³).
+    pub word_pos: String,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> RngState {
+        RngState {
+            seed: rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn restore(&self) -> std::result::Result<ChaCha8Rng, String> {
+        if self.seed.len() != 64 {
+            return Err(format!("rng seed `{}` is not 32 hex bytes", self.seed));
+        }
+        let mut seed = [0u8; 32];
+        for (i, b) in seed.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&self.seed[2 * i..2 * i + 2], 16)
+                .map_err(|e| format!("rng seed `{}`: {e}", self.seed))?;
+        }
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(
+            self.word_pos
+                .parse()
+                .map_err(|e| format!("rng word_pos `{}`: {e}", self.word_pos))?,
+        );
+        Ok(rng)
+    }
+}
+
+/// What the metadata records besides the config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainMeta {
+    /// `waypoints`, `pretrain` or `finetune`.
+    pub stage: String,
+    /// Iterations done.
+    pub iteration: u64,
+    /// AdamW's step count.
+    pub adam_step: u64,
+    pub rng: RngState,
+    /// Stage-specific state (the best validation score so far).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+/// Which variables train: those whose name starts with one of `include` and with none of
+/// `exclude`, sorted by name.
+pub fn select_vars(vars: &VarMap, include: &[&str], exclude: &[&str]) -> Vec<(String, Var)> {
+    let data = vars.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut out: Vec<(String, Var)> = data
+        .iter()
+        .filter(|(n, _)| include.iter().any(|p| n.starts_with(p)))
+        .filter(|(n, _)| !exclude.iter().any(|p| n.starts_with(p)))
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// What one optimiser step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    pub loss: f64,
+    pub grad_norm: f64,
+    pub lr: f64,
+    pub backward_s: f64,
+    pub optim_s: f64,
+}
+
+/// A training run: the directory, the optimiser, the schedule, the RNG and the iteration.
+#[derive(Debug)]
+pub struct Trainer {
+    pub dir: PathBuf,
+    pub stage: String,
+    pub opt: AdamW,
+    pub vars: Vec<(String, Var)>,
+    pub schedule: LrSchedule,
+    pub rng: ChaCha8Rng,
+    pub iteration: u64,
+    pub clip: f64,
+    pub extra: serde_json::Value,
+    /// The config JSON recorded in checkpoints (the agent's).
+    config_json: String,
+    log: std::fs::File,
+    pub started: Instant,
+}
+
+/// How to open a run.
+#[derive(Debug, Clone)]
+pub struct RunSpec<'a> {
+    pub stage: &'a str,
+    pub dir: &'a Path,
+    /// Continue the run in `dir` (else `dir` must not hold a run yet).
+    pub resume: bool,
+    pub schedule: LrSchedule,
+    pub clip: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+    pub config_json: &'a str,
+}
+
+impl Trainer {
+    /// Opens a run over `trainable` (a subset of `all`, the agent's whole variable map). With
+    /// `resume`, every variable of `all`, the moments, the iteration and the RNG come back from
+    /// `dir/checkpoint.safetensors`.
+    pub fn open(spec: RunSpec, all: &VarMap, trainable: Vec<(String, Var)>) -> Result<Trainer> {
+        let dir = spec.dir.to_path_buf();
+        let ck = dir.join(CHECKPOINT);
+        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        let mut opt = AdamW::new(
+            trainable.clone(),
+            AdamWConfig {
+                weight_decay: spec.weight_decay,
+                ..Default::default()
+            },
+        )?;
+        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+        let mut iteration = 0;
+        let mut extra = serde_json::Value::Null;
+        let log_path = dir.join(LOG);
+        if spec.resume {
+            if !ck.is_file() {
+                return Err(TrainError::Invalid(format!(
+                    "--resume {}: no {CHECKPOINT} there (a run writes it every `checkpoint_every` iterations)",
+                    dir.display()
+                )));
+            }
+            let meta = read_meta(&ck)?;
+            if meta.stage != spec.stage {
+                return Err(TrainError::Invalid(format!(
+                    "{}: a `{}` run, not `{}`",
+                    ck.display(),
+                    meta.stage,
+                    spec.stage
+                )));
+            }
+            checkpoint::load(all, &ck, Some(spec.config_json))?;
+            let state = checkpoint::read_prefixed(&ck, "optim.")?;
+            opt.restore(&state, meta.adam_step)
+                .map_err(|e| TrainError::Invalid(format!("{}: {e}", ck.display())))?;
+            rng = meta
+                .rng
+                .restore()
+                .map_err(|e| TrainError::Invalid(format!("{}: {e}", ck.display())))?;
+            iteration = meta.iteration;
+            extra = meta.extra;
+            truncate_log(&log_path, iteration)?;
+        } else if ck.exists() {
+            return Err(TrainError::Invalid(format!(
+                "{} already holds a run ({CHECKPOINT}); continue it with --resume {0}, or choose another --out",
+                dir.display()
+            )));
+        } else if log_path.exists() {
+            // a run that died before its first checkpoint: start over
+            std::fs::remove_file(&log_path).map_err(io_err(&log_path))?;
+        }
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .map_err(io_err(&log_path))?;
+        Ok(Trainer {
+            dir,
+            stage: spec.stage.to_string(),
+            opt,
+            vars: trainable,
+            schedule: spec.schedule,
+            rng,
+            iteration,
+            clip: spec.clip,
+            extra,
+            config_json: spec.config_json.to_string(),
+            log,
+            started: Instant::now(),
+        })
+    }
+
+    /// Backward, checks, clipping and one AdamW step on `loss`; `batch` names the batch in
+    /// errors. A non-finite loss or gradient norm leaves the weights untouched.
+    pub fn step(&mut self, loss: &Tensor, batch: &str) -> Result<StepStats> {
+        let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite {
+                iteration: self.iteration,
+                what: "loss",
+                value,
+                batch: batch.into(),
+            });
+        }
+        let t = Instant::now();
+        let mut grads = loss.backward()?;
+        let backward_s = t.elapsed().as_secs_f64();
+        let norm = clip_grad_norm(&mut grads, &self.vars, self.clip)?;
+        if !norm.is_finite() {
+            return Err(TrainError::NonFinite {
+                iteration: self.iteration,
+                what: "gradient norm",
+                value: norm,
+                batch: batch.into(),
+            });
+        }
+        let lr = self.schedule.at(self.iteration);
+        let t = Instant::now();
+        self.opt.step(&grads, lr)?;
+        self.iteration += 1;
+        Ok(StepStats {
+            loss: value,
+            grad_norm: norm,
+            lr,
+            backward_s,
+            optim_s: t.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Appends one record to `train.jsonl` (the iteration is added) and flushes it.
+    pub fn log(&mut self, mut record: serde_json::Value) -> Result<()> {
+        if let Some(o) = record.as_object_mut() {
+            o.insert("iteration".into(), self.iteration.into());
+        }
+        let path = self.dir.join(LOG);
+        writeln!(self.log, "{record}").map_err(io_err(&path))?;
+        self.log.flush().map_err(io_err(&path))
+    }
+
+    /// Writes `checkpoint.safetensors` atomically: every weight of `all`, the moments, the
+    /// iteration, the RNG, `extra`.
+    pub fn checkpoint(&self, all: &VarMap) -> Result<()> {
+        let meta = TrainMeta {
+            stage: self.stage.clone(),
+            iteration: self.iteration,
+            adam_step: self.opt.step,
+            rng: RngState::of(&self.rng),
+            extra: self.extra.clone(),
+        };
+        let extra: Vec<(String, Tensor)> = self
+            .opt
+            .state_tensors()
+            .into_iter()
+            .map(|(k, t)| (format!("optim.{k}"), t))
+            .collect();
+        let meta_json = serde_json::to_string(&meta)
+            .map_err(|e| TrainError::Invalid(format!("training state: {e}")))?;
+        checkpoint::save_with(
+            all,
+            &extra,
+            &[(TRAIN_KEY.to_string(), meta_json)],
+            &self.config_json,
+            &self.dir.join(CHECKPOINT),
+        )?;
+        Ok(())
+    }
+
+    /// Iterations per second since the run (or its resumption) started.
+    pub fn elapsed_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+}
+
+/// The training state in a checkpoint.
+pub fn read_meta(path: &Path) -> Result<TrainMeta> {
+    let s = checkpoint::read_metadata(path, TRAIN_KEY)?.ok_or_else(|| {
+        TrainError::Invalid(format!(
+            "{}: not a training checkpoint (no `{TRAIN_KEY}` metadata)",
+            path.display()
+        ))
+    })?;
+    serde_json::from_str(&s)
+        .map_err(|e| TrainError::Invalid(format!("{}: `{TRAIN_KEY}`: {e}", path.display())))
+}
+
+/// Keeps the log lines of iterations up to `iteration` (what the checkpoint has seen); a torn
+/// last line goes too. Rewritten atomically.
+fn truncate_log(path: &Path, iteration: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let mut kept = String::new();
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        if v.get("iteration")
+            .and_then(|i| i.as_u64())
+            .is_some_and(|i| i <= iteration)
+        {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    stbooster_scenes::episodes::write_atomic(path, kept.as_bytes())
+        .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
+}
+
+/// Reads `train.jsonl` back (for plots and tests).
+pub fn read_log(path: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect())
+}
+
+/// `STBOOSTER_TEST_NAN_AT=K`: the test hook that poisons the loss of iteration K (to prove a
+/// NaN stops the run cleanly).
+pub fn poison_for_test(loss: Tensor, iteration: u64) -> candle_core::Result<Tensor> {
+    match std::env::var("STBOOSTER_TEST_NAN_AT")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+    {
+        Some(k) if k == iteration => loss * f64::NAN,
+        _ => Ok(loss),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::{linear, Module, VarBuilder};
+    use rand::Rng;
+
+    #[test]
+    fn rng_state_round_trips_mid_stream() {
+        let mut a = ChaCha8Rng::seed_from_u64(42);
+        for _ in 0..13 {
+            let _: u32 = a.gen();
+        }
+        let mut b = RngState::of(&a).restore().unwrap();
+        let xa: Vec<u64> = (0..5).map(|_| a.gen()).collect();
+        let xb: Vec<u64> = (0..5).map(|_| b.gen()).collect();
+        assert_eq!(xa, xb);
+    }
+
+    fn run(dir: &Path, iters: u64, resume: bool) -> Vec<f32> {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let lin = linear(3, 1, vb.pp("head")).unwrap();
+        let vars = select_vars(&vm, &["head"], &[]);
+        let spec = RunSpec {
+            stage: "test",
+            dir,
+            resume,
+            schedule: LrSchedule {
+                peak: 0.05,
+                warmup: 2,
+                total: 10,
+                floor: 0.1,
+            },
+            clip: 5.0,
+            weight_decay: 0.01,
+            seed: 3,
+            config_json: "{}",
+        };
+        let mut tr = Trainer::open(spec, &vm, vars).unwrap();
+        while tr.iteration < iters {
+            let x: Vec<f32> = (0..6).map(|_| tr.rng.gen_range(-1.0..1.0)).collect();
+            let x = Tensor::from_vec(x, (2, 3), &Device::Cpu).unwrap();
+            let y = lin.forward(&x).unwrap();
+            let loss = (y - 1.0).unwrap().sqr().unwrap().mean_all().unwrap();
+            let loss = poison_for_test(loss, tr.iteration).unwrap();
+            let s = tr.step(&loss, "b").unwrap();
+            tr.log(serde_json::json!({ "loss": s.loss })).unwrap();
+            if tr.iteration.is_multiple_of(2) {
+                tr.checkpoint(&vm).unwrap();
+            }
+        }
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names
+            .iter()
+            .flat_map(|n| {
+                data[*n]
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_resumed_run_equals_an_uninterrupted_one() {
+        let d = tempfile::tempdir().unwrap();
+        let whole = run(&d.path().join("a"), 8, false);
+        run(&d.path().join("b"), 4, false);
+        let resumed = run(&d.path().join("b"), 8, true);
+        assert_eq!(whole, resumed);
+        let la = read_log(&d.path().join("a").join(LOG)).unwrap();
+        let lb = read_log(&d.path().join("b").join(LOG)).unwrap();
+        assert_eq!(la, lb);
+        // a second fresh run into a used directory is refused
+        let vm = VarMap::new();
+        let e = Trainer::open(
+            RunSpec {
+                stage: "test",
+                dir: &d.path().join("a"),
+                resume: false,
+                schedule: LrSchedule {
+                    peak: 0.1,
+                    warmup: 0,
+                    total: 1,
+                    floor: 0.0,
+                },
+                clip: 5.0,
+                weight_decay: 0.0,
+                seed: 0,
+                config_json: "{}",
+            },
+            &vm,
+            vec![],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("--resume"), "{e}");
+    }
+
+    #[test]
+    fn a_non_finite_loss_stops_before_the_update() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let lin = linear(3, 1, vb.pp("head")).unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let mut tr = Trainer::open(
+            RunSpec {
+                stage: "test",
+                dir: d.path(),
+                resume: false,
+                schedule: LrSchedule {
+                    peak: 0.1,
+                    warmup: 0,
+                    total: 10,
+                    floor: 0.0,
+                },
+                clip: 5.0,
+                weight_decay: 0.0,
+                seed: 0,
+                config_json: "{}",
+            },
+            &vm,
+            select_vars(&vm, &["head"], &[]),
+        )
+        .unwrap();
+        let before = lin.weight().to_vec2::<f32>().unwrap();
+        let x = Tensor::ones((1, 3), DType::F32, &Device::Cpu).unwrap();
+        let loss = (lin.forward(&x).unwrap().sum_all().unwrap() * f64::NAN).unwrap();
+        let e = tr.step(&loss, "episode 7").unwrap_err().to_string();
+        assert!(e.contains("episode 7") && e.contains("iteration 0"), "{e}");
+        assert_eq!(lin.weight().to_vec2::<f32>().unwrap(), before);
+        assert_eq!(tr.iteration, 0);
+    }
+}

@@ -1,0 +1,322 @@
+//! The training commands' front end: `train-waypoints`, `pretrain`, `finetune`.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::ProgressBar;
+use stbooster::config::{default_data_dir, Config};
+use stbooster::model::agent::{resolve, Agent};
+use stbooster::train::plot::write_plots;
+use stbooster::train::pretrain::{export_weights, take_episodes};
+use stbooster::train::state::CHECKPOINT;
+use stbooster_scenes::episodes::{load_ground_truth, load_split, Episode, EpisodeFile};
+use stbooster_scenes::generate::episodes_dir;
+use stbooster_simbridge::BridgeSimulator;
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Config file (default: configs/cpu.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory (default: runs/<command>); it must not hold a run yet.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in DIR exactly where its last checkpoint left it.
+    #[arg(long, conflicts_with = "out")]
+    pub resume: Option<PathBuf>,
+    /// Start from these weights (a model or training checkpoint made with the same config).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Data directory (default: the `data/` that ./scripts/setup generates).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Iterations (overrides the config's).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Use only the first N train episodes (overrides the config's; pretrain and finetune).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+}
+
+struct Setup {
+    cfg: Config,
+    data: PathBuf,
+    dir: PathBuf,
+    resume: bool,
+    agent: Agent,
+}
+
+fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
+    let cfg = match &a.config {
+        Some(p) => Config::load(p)?,
+        None => Config::cpu_default(),
+    };
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let (dir, resume) = match (&a.resume, &a.out) {
+        (Some(d), _) => (d.clone(), true),
+        (None, Some(d)) => (d.clone(), false),
+        (None, None) => (PathBuf::from("runs").join(stage), false),
+    };
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
+    if let (Some(init), false) = (&a.init, resume) {
+        let init = resolve(init);
+        agent
+            .load_checkpoint(&init)
+            .with_context(|| format!("--init {}", init.display()))?;
+        tracing::info!("initialised from {}", init.display());
+    }
+    Ok(Setup {
+        cfg,
+        data,
+        dir,
+        resume,
+        agent,
+    })
+}
+
+fn split(data: &Path, name: &str) -> Result<EpisodeFile> {
+    load_split(&episodes_dir(data), name)
+        .with_context(|| format!("loading split {name} from {}", data.display()))
+}
+
+fn scenes_of(file: &EpisodeFile) -> Vec<String> {
+    let s: BTreeSet<String> = file.episodes.iter().map(|e| e.scene_id.clone()).collect();
+    s.into_iter().collect()
+}
+
+fn bar(len: u64, what: &str, done: u64) -> ProgressBar {
+    let pb = crate::progress_bar(len, what);
+    pb.set_position(done);
+    pb
+}
+
+/// Progress: the bar on a terminal, a log line every `every` iterations otherwise.
+fn reporter<'a>(
+    pb: &'a ProgressBar,
+    every: u64,
+    keys: &'a [&'a str],
+) -> impl FnMut(u64, &serde_json::Value) + 'a {
+    move |it, rec| {
+        let msg: Vec<String> = keys
+            .iter()
+            .filter_map(|k| {
+                rec.get(*k)
+                    .and_then(|v| v.as_f64())
+                    .map(|v| format!("{k} {v:.4}"))
+            })
+            .collect();
+        pb.set_position(it);
+        pb.set_message(msg.join(" "));
+        if pb.is_hidden() && it % every.max(1) == 0 {
+            tracing::info!("iteration {it}: {}", msg.join(", "));
+        }
+    }
+}
+
+fn finish(agent: &Agent, dir: &Path) -> Result<()> {
+    let model = export_weights(agent, dir)?;
+    let plots = write_plots(dir)?;
+    println!(
+        "wrote {} (weights), {} (weights + optimiser + RNG: --resume {}), {} plots in {}",
+        model.display(),
+        dir.join(CHECKPOINT).display(),
+        dir.display(),
+        plots.len(),
+        dir.join("plots").display()
+    );
+    Ok(())
+}
+
+pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
+    use stbooster::train::waypoints::{evaluate, load_graphs, train_waypoints};
+    let mut s = setup(&a, "waypoints")?;
+    if let Some(n) = a.iterations {
+        s.cfg.train.waypoints.iterations = n;
+    }
+    let wc = s.cfg.train.waypoints.clone();
+    let train = load_graphs(&s.data, &scenes_of(&split(&s.data, "train")?))?;
+    let val = load_graphs(&s.data, &scenes_of(&split(&s.data, "val_unseen")?))?;
+    let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
+    let before = evaluate(
+        &s.agent,
+        &mut sim,
+        &val,
+        wc.val_viewpoints,
+        wc.match_radius_m,
+    )?;
+    let pb = bar(wc.iterations, "train-waypoints", 0);
+    let keys = ["loss", "lr"];
+    let tr = train_waypoints(
+        &s.agent,
+        &s.cfg.train,
+        &mut sim,
+        &train,
+        &s.dir,
+        s.resume,
+        reporter(&pb, wc.log_every, &keys),
+    )?;
+    pb.finish_and_clear();
+    let after = evaluate(
+        &s.agent,
+        &mut sim,
+        &val,
+        wc.val_viewpoints,
+        wc.match_radius_m,
+    )?;
+    let report = serde_json::json!({
+        "split": "val_unseen", "iterations": tr.iteration, "wall_s": tr.elapsed_s(),
+        "at_start": before, "trained": after,
+    });
+    stbooster_scenes::episodes::write_atomic(
+        &s.dir.join("waypoints.json"),
+        (serde_json::to_string_pretty(&report)? + "\n").as_bytes(),
+    )?;
+    println!(
+        "val_unseen ({} viewpoints): ground-truth neighbours matched within {} m: {:.1}% (at the start of this run: {:.1}%), candidate precision {:.1}%, {:.2} candidates per viewpoint",
+        after.viewpoints,
+        after.match_radius_m,
+        100.0 * after.matched,
+        100.0 * before.matched,
+        100.0 * after.precision,
+        after.candidates_per_viewpoint
+    );
+    finish(&s.agent, &s.dir)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn selected(file: &EpisodeFile, n: usize) -> Vec<&Episode> {
+    take_episodes(&file.episodes, n).iter().collect()
+}
+
+pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
+    use stbooster::train::pretrain::{pretrain, PretrainRun};
+    use stbooster::train::rollout::{build_rollouts, encoder_key, FeatureCache, RolloutSpec};
+    let mut s = setup(&a, "pretrain")?;
+    if let Some(n) = a.iterations {
+        s.cfg.train.pretrain.iterations = n;
+    }
+    if let Some(n) = a.episodes {
+        s.cfg.train.pretrain.episodes = n;
+    }
+    if a.init.is_none() && !s.resume {
+        tracing::warn!("no --init: the waypoint predictor is untrained (run train-waypoints first and pass its model.safetensors)");
+    }
+    let pc = s.cfg.train.pretrain.clone();
+    let file = split(&s.data, "train")?;
+    let eps = selected(&file, pc.episodes);
+    let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
+    let key = encoder_key(&s.agent, &s.cfg.sim)?;
+    let cache = FeatureCache::new(&resolve(&s.cfg.train.cache_dir), &key);
+    tracing::info!("feature cache {}", cache.root.display());
+    let spec = RolloutSpec {
+        split: "train",
+        source: s.cfg.eval.candidates,
+        data: &s.data,
+        max_decisions: s.cfg.eval.max_decisions,
+        max_actions: s.cfg.eval.max_actions,
+        teacher_stop_m: s.cfg.eval.teacher_stop_m,
+    };
+    let pb = bar(eps.len() as u64, "teacher rollouts (cached once)", 0);
+    let rollouts = build_rollouts(&cache, &spec, &eps, &s.agent, &mut sim, |i| {
+        pb.set_position(i as u64)
+    })?;
+    pb.finish_and_clear();
+    let decisions: usize = rollouts.iter().map(|r| r.steps.len()).sum();
+    tracing::info!("{} rollouts, {decisions} decisions", rollouts.len());
+    let pb = bar(pc.iterations, "pretrain", 0);
+    let keys = ["loss_mlm", "loss_hsap", "loss_gahp", "hsap_acc"];
+    let tr = pretrain(
+        &s.agent,
+        &s.cfg.train,
+        &cache,
+        &rollouts,
+        &PretrainRun {
+            dir: s.dir.clone(),
+            resume: s.resume,
+        },
+        reporter(&pb, pc.log_every, &keys),
+    )?;
+    pb.finish_and_clear();
+    println!(
+        "pretrain: {} iterations in {:.0} s this session",
+        tr.iteration,
+        tr.elapsed_s()
+    );
+    finish(&s.agent, &s.dir)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
+    use stbooster::eval::run::{AgentKind, Runner};
+    use stbooster::train::finetune::{finetune, Validation};
+    let mut s = setup(&a, "finetune")?;
+    if let Some(n) = a.iterations {
+        s.cfg.train.finetune.iterations = n;
+    }
+    if let Some(n) = a.episodes {
+        s.cfg.train.finetune.episodes = n;
+    }
+    let fc = s.cfg.train.finetune.clone();
+    if a.init.is_none() && !s.resume {
+        tracing::warn!("no --init: fine-tuning from the untrained model");
+    }
+    let file = split(&s.data, "train")?;
+    let eps = selected(&file, fc.episodes);
+    let val_file;
+    let gt;
+    let val = if fc.val_every > 0 && fc.val_episodes > 0 {
+        val_file = split(&s.data, "val_unseen")?;
+        gt = load_ground_truth(&episodes_dir(&s.data), "val_unseen").ok();
+        let vsim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
+        let mut ecfg = s.cfg.eval.clone();
+        ecfg.seed = fc.seed;
+        let runner = Runner::new(vsim, Some(&s.agent), AgentKind::Stbooster, ecfg, &s.data)?;
+        let episodes = take_episodes(&val_file.episodes, fc.val_episodes)
+            .iter()
+            .map(|e| {
+                let id = e.episode_id.to_string();
+                let r = gt
+                    .as_ref()
+                    .and_then(|g| g.get(&id))
+                    .map(|g| g.locations.clone())
+                    .unwrap_or_default();
+                (e, r)
+            })
+            .collect();
+        Some(Validation { runner, episodes })
+    } else {
+        None
+    };
+    let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
+    let pb = bar(fc.iterations, "finetune", 0);
+    let keys = ["loss_hsap", "teacher_ratio", "val_SR"];
+    let tr = finetune(
+        &s.agent,
+        &s.cfg.train,
+        &s.cfg.eval,
+        &mut sim,
+        &eps,
+        &s.data,
+        &s.dir,
+        s.resume,
+        val,
+        reporter(&pb, fc.log_every, &keys),
+    )?;
+    pb.finish_and_clear();
+    println!(
+        "finetune: {} iterations in {:.0} s this session; best val SR {}",
+        tr.iteration,
+        tr.elapsed_s(),
+        tr.extra
+            .get("best_SR")
+            .map_or("—".to_string(), |v| v.to_string())
+    );
+    finish(&s.agent, &s.dir)?;
+    if tr.iteration == 0 {
+        bail!("finetune: no iteration ran");
+    }
+    Ok(ExitCode::SUCCESS)
+}

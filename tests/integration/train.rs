@@ -1,0 +1,349 @@
+//! The training commands end to end on the tiny config and the small generated set: a tiny model
+//! overfits a handful of episodes and then navigates them; a run killed mid-way and resumed ends
+//! with the same weights as an uninterrupted one; a NaN stops the run with its last checkpoint
+//! intact; the waypoint and fine-tuning commands run, log and checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use stbooster::eval::record::Summary;
+use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
+
+use crate::common::{repo, small_data};
+
+fn stbooster() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_stbooster"))
+}
+
+/// `configs/tiny.toml` plus `extra` (the `[eval]` and `[train]` tables), written into `dir`. The
+/// feature cache goes into `dir` too.
+fn tiny_config(dir: &Path, extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(repo().join("configs/tiny.toml")).unwrap();
+    let p = dir.join("tiny-train.toml");
+    let cache = dir.join("cache");
+    std::fs::write(
+        &p,
+        format!(
+            "{base}\n[train]\ncache_dir = \"{}\"\n{extra}",
+            cache.display()
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn run(cmd: &str, config: &Path, args: &[&str]) -> std::process::Output {
+    stbooster()
+        .arg(cmd)
+        .arg("--config")
+        .arg(config)
+        .arg("--data")
+        .arg(small_data())
+        .args(args)
+        .args(["--log", "warn"])
+        .output()
+        .unwrap()
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn weights(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut out: Vec<(String, Vec<f32>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| {
+            (
+                n,
+                v.data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            )
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+const OVERFIT: &str = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 120
+lr = 2e-3
+warmup = 5
+checkpoint_every = 40
+mlm = 0.0
+hsap = 1.0
+gahp = 0.0
+train_text = false
+"#;
+
+/// HSAP loss falls by ≥ 90% on the small set's train episodes, and the agent then succeeds on them.
+#[test]
+fn a_tiny_config_overfits_a_handful_of_episodes_and_then_navigates_them() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), OVERFIT);
+    let out = d.path().join("run");
+    ok(&run("pretrain", &cfg, &["--out", out.to_str().unwrap()]));
+    let log = read_log(&out.join(LOG)).unwrap();
+    assert_eq!(log.len(), 120);
+    let loss: Vec<f64> = log
+        .iter()
+        .map(|r| r["loss_hsap"].as_f64().unwrap())
+        .collect();
+    let first: f64 = loss[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = loss[loss.len() - 10..].iter().sum::<f64>() / 10.0;
+    assert!(last <= 0.1 * first, "HSAP loss {first:.3} → {last:.3}");
+    assert!(out.join("plots/loss_hsap.png").is_file());
+    let ev = d.path().join("eval");
+    let o = stbooster()
+        .args([
+            "eval",
+            "--split",
+            "train",
+            "--agent",
+            "stbooster",
+            "--candidates",
+            "oracle",
+        ])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--data")
+        .arg(small_data())
+        .arg("--checkpoint")
+        .arg(out.join("model.safetensors"))
+        .arg("--out")
+        .arg(&ev)
+        .args(["--log", "warn"])
+        .output()
+        .unwrap();
+    ok(&o);
+    let s: Summary =
+        serde_json::from_str(&std::fs::read_to_string(ev.join("metrics.json")).unwrap()).unwrap();
+    assert!(
+        s.SR >= 0.99,
+        "SR on the episodes it was trained on: {}",
+        s.SR
+    );
+}
+
+const SHORT: &str = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 12
+lr = 1e-3
+warmup = 2
+checkpoint_every = 1
+mlm = 1.0
+hsap = 1.0
+gahp = 1.0
+"#;
+
+/// A pretraining run killed with SIGKILL mid-way and resumed ends with the weights of an
+/// uninterrupted run, bit for bit, and the same log.
+#[test]
+fn a_killed_and_resumed_pretraining_run_equals_an_uninterrupted_one() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), SHORT);
+    let whole = d.path().join("whole");
+    ok(&run("pretrain", &cfg, &["--out", whole.to_str().unwrap()]));
+    let cut = d.path().join("cut");
+    let mut child = stbooster()
+        .arg("pretrain")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--data")
+        .arg(small_data())
+        .arg("--out")
+        .arg(&cut)
+        .args(["--log", "warn"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    // kill it once a few iterations are checkpointed (every iteration is)
+    loop {
+        let it = read_meta(&cut.join(CHECKPOINT))
+            .map(|m| m.iteration)
+            .unwrap_or(0);
+        if it >= 4 || t.elapsed() > Duration::from_secs(300) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let at = read_meta(&cut.join(CHECKPOINT)).unwrap().iteration;
+    assert!(at < 12, "the run finished before it was killed ({at})");
+    ok(&run("pretrain", &cfg, &["--resume", cut.to_str().unwrap()]));
+    let (a, b) = (
+        weights(&whole.join("model.safetensors")),
+        weights(&cut.join("model.safetensors")),
+    );
+    assert_eq!(a.len(), b.len());
+    let differ: Vec<&String> = a
+        .iter()
+        .zip(&b)
+        .filter(|(x, y)| x != y)
+        .map(|(x, _)| &x.0)
+        .collect();
+    assert!(differ.is_empty(), "resumed weights differ in {differ:?}");
+    let strip = |v: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
+        v.into_iter()
+            .map(|mut r| {
+                let o = r.as_object_mut().unwrap();
+                for k in ["forward_s", "backward_s", "optim_s", "it_s"] {
+                    o.remove(k);
+                }
+                r
+            })
+            .collect()
+    };
+    assert_eq!(
+        strip(read_log(&whole.join(LOG)).unwrap()),
+        strip(read_log(&cut.join(LOG)).unwrap())
+    );
+}
+
+/// A NaN in one batch stops the run, names the batch, and leaves the last checkpoint loadable
+/// at the iteration before it; resuming then finishes the run.
+#[test]
+fn a_nan_stops_the_run_without_corrupting_the_last_checkpoint() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), SHORT);
+    let out = d.path().join("run");
+    let o = stbooster()
+        .arg("pretrain")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--data")
+        .arg(small_data())
+        .arg("--out")
+        .arg(&out)
+        .args(["--log", "warn"])
+        .env("STBOOSTER_TEST_NAN_AT", "5")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("iteration 5") && err.contains("episode") && err.contains("loss is NaN"),
+        "{err}"
+    );
+    let meta = read_meta(&out.join(CHECKPOINT)).unwrap();
+    assert_eq!(meta.iteration, 5);
+    let w = weights(&out.join(CHECKPOINT));
+    assert!(w.iter().all(|(_, v)| v.iter().all(|x| x.is_finite())));
+    ok(&run("pretrain", &cfg, &["--resume", out.to_str().unwrap()]));
+    assert_eq!(read_meta(&out.join(CHECKPOINT)).unwrap().iteration, 12);
+}
+
+/// A checkpoint of another config is refused by `--init`, naming the field.
+#[test]
+fn init_from_another_config_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), SHORT);
+    let other = tiny_config(
+        &{
+            let p = d.path().join("o");
+            std::fs::create_dir_all(&p).unwrap();
+            p
+        },
+        SHORT,
+    );
+    let text = std::fs::read_to_string(&other)
+        .unwrap()
+        .replacen("hidden = 32", "hidden = 48", 1);
+    std::fs::write(&other, text).unwrap();
+    let ck = d.path().join("other.safetensors");
+    ok(&stbooster()
+        .arg("init-checkpoint")
+        .arg("--config")
+        .arg(&other)
+        .arg("--out")
+        .arg(&ck)
+        .output()
+        .unwrap());
+    let o = run(
+        "pretrain",
+        &cfg,
+        &[
+            "--init",
+            ck.to_str().unwrap(),
+            "--out",
+            d.path().join("r").to_str().unwrap(),
+        ],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("another config") && err.contains("hidden"),
+        "{err}"
+    );
+}
+
+/// `train-waypoints` trains, reports the matched fraction, and writes its files.
+#[test]
+fn train_waypoints_runs_and_reports_the_matched_fraction() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(
+        d.path(),
+        "[train.waypoints]\niterations = 6\nbatch = 2\ncheckpoint_every = 3\nval_viewpoints = 10\n",
+    );
+    let out = d.path().join("wp");
+    let o = run("train-waypoints", &cfg, &["--out", out.to_str().unwrap()]);
+    ok(&o);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("matched within 1 m"), "{stdout}");
+    let rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("waypoints.json")).unwrap())
+            .unwrap();
+    let m = rep["trained"]["matched"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&m));
+    assert_eq!(rep["trained"]["viewpoints"].as_u64(), Some(10));
+    let log = read_log(&out.join(LOG)).unwrap();
+    assert_eq!(log.len(), 6);
+    assert!(log
+        .iter()
+        .all(|r| r["loss_waypoint"].as_f64().unwrap().is_finite()));
+    assert_eq!(read_meta(&out.join(CHECKPOINT)).unwrap().stage, "waypoints");
+}
+
+/// `finetune` runs online with the sample-ratio schedule, validates and keeps the best weights.
+#[test]
+fn finetune_runs_online_validates_and_keeps_the_best() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(
+        d.path(),
+        "[eval]\ncandidates = \"oracle\"\n[train.finetune]\niterations = 4\nteacher_interval = 2\nval_every = 2\nval_episodes = 1\ncheckpoint_every = 2\ntrain_text = false\n",
+    );
+    let out = d.path().join("ft");
+    ok(&run("finetune", &cfg, &["--out", out.to_str().unwrap()]));
+    let log = read_log(&out.join(LOG)).unwrap();
+    assert_eq!(log.len(), 4);
+    let ratios: Vec<f64> = log
+        .iter()
+        .map(|r| r["teacher_ratio"].as_f64().unwrap())
+        .collect();
+    assert_eq!(ratios, vec![0.75, 0.75, 0.5625, 0.5625]);
+    assert!(log[1]["val_SR"].is_number() && log[3]["val_SR"].is_number());
+    assert!(out.join("best.safetensors").is_file());
+    assert_eq!(read_meta(&out.join(CHECKPOINT)).unwrap().stage, "finetune");
+    // resuming a finished run adds nothing and succeeds
+    ok(&run("finetune", &cfg, &["--resume", out.to_str().unwrap()]));
+    assert_eq!(read_log(&out.join(LOG)).unwrap().len(), 4);
+    // a pretraining run cannot resume a fine-tuning directory
+    let o = run("pretrain", &cfg, &["--resume", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("a `finetune` run"));
+}
