@@ -154,6 +154,12 @@ struct EvalArgs {
     /// Candidate waypoints: `predictor` or `oracle` (overrides `[eval] candidates`).
     #[arg(long)]
     candidates: Option<String>,
+    /// Which expert decides (overrides `[eval] expert`): the expert ablation, LSR / GSR.
+    #[arg(long, value_enum)]
+    expert: Option<stbooster::model::policy::Expert>,
+    /// The GAH at evaluation (overrides `[eval] gah`): model, off, on, only, noise.
+    #[arg(long, value_enum)]
+    gah: Option<stbooster::eval::run::GahEval>,
     #[arg(long, default_value = "out/eval")]
     out: PathBuf,
     #[arg(long)]
@@ -666,16 +672,26 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             other => bail!("--candidates {other}: expected `predictor` or `oracle`"),
         };
     }
+    if let Some(e) = a.expert {
+        cfg.eval.expert = e;
+    }
+    if let Some(g) = a.gah {
+        cfg.eval.gah = g;
+    }
     for kv in &a.set {
         let (k, v) = kv
             .split_once('=')
             .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
-        let key = k
-            .strip_prefix("disturb.")
-            .with_context(|| format!("--set {kv}: only disturb.* can be set"))?;
         let v: f64 = v
             .parse()
             .with_context(|| format!("--set {kv}: `{v}` is not a number"))?;
+        if k == "eval.gah_delta" {
+            cfg.eval.gah_delta = Some(v);
+            continue;
+        }
+        let key = k
+            .strip_prefix("disturb.")
+            .with_context(|| format!("--set {kv}: only disturb.* and eval.gah_delta can be set"))?;
         cfg.disturb
             .set(key, v)
             .map_err(|e| anyhow::anyhow!("--set: {e}"))?;
@@ -875,6 +891,13 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
             a.checkpoint.as_ref().map(|c| c.display().to_string()),
         );
         opt("--candidates", a.candidates.clone());
+        fn value<V: clap::ValueEnum>(v: &Option<V>) -> Option<String> {
+            v.as_ref()
+                .and_then(|v| v.to_possible_value())
+                .map(|p| p.get_name().to_string())
+        }
+        opt("--expert", value(&a.expert));
+        opt("--gah", value(&a.gah));
         opt("--seed", Some(p.cfg.eval.seed.to_string()));
         opt("--data", Some(p.data.display().to_string()));
         for kv in &a.set {
@@ -904,7 +927,7 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let order: Vec<String> = eps.iter().map(|e| e.episode_id.to_string()).collect();
     run.rewrite_in_order(&order)?;
     let (s, recs) = run.write_metrics(&a.split, a.agent.name(), &order)?;
-    stbooster::eval::report::write_report(&a.out, &s, &recs)?;
+    stbooster::eval::report::write_report(&a.out, &s, &recs, p.cfg.eval.expert)?;
     // pictures: one top-down render per scene
     let mut tops: std::collections::HashMap<String, stbooster_simbridge::TopDown> =
         Default::default();
@@ -1033,6 +1056,8 @@ fn regress(a: RegressArgs) -> Result<ExitCode> {
             checkpoint: case.checkpoint.as_ref().map(|c| resolve(c)),
             agent,
             candidates: case.candidates.clone(),
+            expert: None,
+            gah: None,
             out: tmp.path().join(&case.name),
             data: a.data.clone(),
             seed: Some(case.seed),

@@ -9,6 +9,7 @@
 //! the episodes without an error, clipped to the metric's range (rates to [0, 100] %, lengths to
 //! ≥ 0). With fewer than two episodes there is no interval ("—").
 
+use crate::model::policy::Expert;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -305,6 +306,16 @@ fn shown_opt(v: Option<f64>, rate: bool) -> String {
 /// `report.md`: the metrics of `summary` with confidence intervals over the error-free
 /// `records`, the episodes with errors, and the analysis breakdowns.
 pub fn render_report(summary: &Summary, records: &[EpisodeRecord]) -> String {
+    render_report_expert(summary, records, Expert::Hybrid)
+}
+
+/// [`render_report`] for a run whose decisions `expert` made: a grid-expert run's SR is the LSR,
+/// a graph-expert run's the GSR.
+pub fn render_report_expert(
+    summary: &Summary,
+    records: &[EpisodeRecord],
+    expert: Expert,
+) -> String {
     let ok: Vec<&EpisodeRecord> = records.iter().filter(|r| r.error.is_none()).collect();
     let failed: Vec<&EpisodeRecord> = records.iter().filter(|r| r.error.is_some()).collect();
     let mut out = String::new();
@@ -416,22 +427,38 @@ pub fn render_report(summary: &Summary, records: &[EpisodeRecord]) -> String {
     let (gel, n) = expert_agreement(records);
     let _ = writeln!(out, "| LSR (%) | GSR (%) | GEL (%) |");
     let _ = writeln!(out, "|---:|---:|---:|");
-    let _ = writeln!(out, "| — | — | {} |\n", shown_opt(gel, true));
+    let lsr = (expert == Expert::Grid).then_some(summary.SR);
+    let gsr = (expert == Expert::Graph).then_some(summary.SR);
+    let _ = writeln!(
+        out,
+        "| {} | {} | {} |\n",
+        shown_opt(lsr, true),
+        shown_opt(gsr, true),
+        shown_opt(gel, true)
+    );
     let _ = writeln!(
         out,
         "GEL: the fraction of decisions at which the graph expert's and the grid expert's best \
          actions agree, over the {n} decisions where both chose (none for model-free agents). \
          LSR / GSR (success of the grid / graph expert alone) come from runs with that expert \
-         forced (a later `eval` option); \"—\" here, as this run does not force one."
+         forced (`eval --expert grid|graph`); \"—\" where this run did not force it."
     );
     out
 }
 
 /// Writes `dir/report.md` atomically and returns its path.
-pub fn write_report(dir: &Path, summary: &Summary, records: &[EpisodeRecord]) -> Result<PathBuf> {
+pub fn write_report(
+    dir: &Path,
+    summary: &Summary,
+    records: &[EpisodeRecord],
+    expert: Expert,
+) -> Result<PathBuf> {
     let path = dir.join("report.md");
-    write_atomic(&path, render_report(summary, records).as_bytes())
-        .with_context(|| format!("writing {}", path.display()))?;
+    write_atomic(
+        &path,
+        render_report_expert(summary, records, expert).as_bytes(),
+    )
+    .with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
 
@@ -640,7 +667,15 @@ mod tests {
     fn writes_report_md() {
         let dir = tempfile::tempdir().unwrap();
         let records = [record("1", "a", true, 1.0, 2.0)];
-        let path = write_report(dir.path(), &Summary::of("s", "a", &records), &records).unwrap();
+        let path = write_report(
+            dir.path(),
+            &Summary::of("s", "a", &records),
+            &records,
+            Expert::Hybrid,
+        )
+        .unwrap();
+        let md = render_report_expert(&Summary::of("s", "a", &records), &records, Expert::Grid);
+        assert!(md.contains("| LSR (%) | GSR (%) | GEL (%) |"));
         assert_eq!(path, dir.path().join("report.md"));
         let text = std::fs::read_to_string(path).unwrap();
         assert!(text.starts_with("# Evaluation report"));

@@ -89,6 +89,31 @@ pub struct EvalConfig {
     /// Seed of the random agent (per episode, mixed with the episode id).
     #[serde(default)]
     pub seed: u64,
+    /// Which expert decides (`hybrid`, `graph`, `grid`): the expert ablation, LSR and GSR.
+    #[serde(default)]
+    pub expert: crate::model::policy::Expert,
+    /// The GAH at evaluation (the GAH analysis): as the model config says, off, on, GAH-only
+    /// decisions, or a noise map of the same magnitude in its place.
+    #[serde(default)]
+    pub gah: GahEval,
+    /// δ instead of the model config's (the GAH-weight analysis).
+    #[serde(default)]
+    pub gah_delta: Option<f64>,
+}
+
+/// `[eval] gah`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum GahEval {
+    /// `model.gah_use` decides (on unless `off`).
+    #[default]
+    Model,
+    Off,
+    On,
+    /// Choose the top waypoint of Ĥ instead of the policy.
+    Only,
+    /// The GAH's values shuffled over its cells before fusion (same magnitude, no layout).
+    Noise,
 }
 
 impl Default for EvalConfig {
@@ -99,6 +124,9 @@ impl Default for EvalConfig {
             candidates: CandidateSource::default(),
             teacher_stop_m: default_teacher_stop(),
             seed: 0,
+            expert: Default::default(),
+            gah: GahEval::Model,
+            gah_delta: None,
         }
     }
 }
@@ -174,8 +202,13 @@ impl<'a> Runner<'a> {
         let wp = agent
             .map(|a| a.model_cfg.waypoint.clone())
             .unwrap_or_default();
-        let use_gah =
-            agent.is_some_and(|a| a.model_cfg.gah_use != crate::model::booster::GahUse::Off);
+        let use_gah = match cfg.gah {
+            GahEval::Model => {
+                agent.is_some_and(|a| a.model_cfg.gah_use != crate::model::booster::GahUse::Off)
+            }
+            GahEval::Off => false,
+            GahEval::On | GahEval::Only | GahEval::Noise => true,
+        };
         let pano = Panorama::new(sim.config());
         Ok(Runner {
             sim,
@@ -328,9 +361,14 @@ impl<'a> Runner<'a> {
                             pose,
                             crate::model::booster::DecideOptions {
                                 use_gah: self.use_gah,
-                                gah_only: false,
+                                gah_only: self.cfg.gah == GahEval::Only,
                                 given: oracle.as_deref(),
                                 perturb,
+                                expert: self.cfg.expert,
+                                gah_delta: self.cfg.gah_delta,
+                                gah_noise: (self.cfg.gah == GahEval::Noise).then(|| {
+                                    self.cfg.seed ^ fxhash(&rec.episode_id) ^ ((t as u64) << 32)
+                                }),
                             },
                         )
                         .map_err(|e| e.to_string())?;

@@ -20,9 +20,7 @@ use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
 use super::nn::{additive_mask, softmax, LinearLn};
 use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
 use super::pano::PanoEncoder;
-use super::policy::{
-    decide as fuse_rule, ActionLayout, ActionLogits, NodeKind as TokenKind, Policy,
-};
+use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
 use super::topo_map::{NodeId, NodeKind, TopoMap, STOP};
 use super::waypoint::{heatmap_probs, nms, Candidate, WaypointPredictor};
 use super::ModelConfig;
@@ -42,6 +40,13 @@ pub struct DecideOptions<'a> {
     pub given: Option<&'a [Candidate]>,
     /// Applied to the final candidates before they enter the map.
     pub perturb: Option<Perturb<'a>>,
+    /// Which expert decides (the paper's rule over both by default).
+    pub expert: super::policy::Expert,
+    /// The fusion weight δ instead of the config's (the GAH-weight analysis).
+    pub gah_delta: Option<f64>,
+    /// Replace the GAH by a noise map of the same magnitude (its values shuffled over the cells
+    /// by this seed) before fusion: the GAH analysis' control.
+    pub gah_noise: Option<u64>,
 }
 
 /// Where the GAH is used (SPEC §3 config switches).
@@ -441,6 +446,9 @@ impl StBooster {
             gah_only,
             given,
             perturb,
+            expert,
+            gah_delta,
+            gah_noise,
         } = opts;
         let (views, p) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
@@ -469,9 +477,14 @@ impl StBooster {
                 &views,
                 text,
             )?;
-            let h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
+            let mut h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
+            if let Some(seed) = gah_noise {
+                use rand::seq::SliceRandom;
+                use rand::SeedableRng;
+                h.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+            }
             let polar = polar_resample(&h, &self.gah_grid, &self.cfg.waypoint);
-            let hat = fuse(&polar, &p_v, self.cfg.gah.delta);
+            let hat = fuse(&polar, &p_v, gah_delta.unwrap_or(self.cfg.gah.delta));
             (nms(&hat, &self.cfg.waypoint), Some(h))
         } else {
             (w.clone(), None)
@@ -503,7 +516,7 @@ impl StBooster {
                 .map(|&id| out.tokens.iter().position(|&t| t == id).unwrap_or(0))
                 .unwrap_or(0)
         } else {
-            fuse_rule(&out.logits, &out.layout)?
+            super::policy::decide_expert(&out.logits, &out.layout, expert)?
         };
         let choice = match out.tokens[chosen] {
             STOP => Choice::Stop,

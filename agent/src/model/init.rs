@@ -113,10 +113,19 @@ mod tests {
         let (a, b, c) = (build(1), build(1), build(2));
         assert_eq!(a, b);
         assert_ne!(a, c);
-        // candle's linear: Kaiming uniform, fan-in 64, ReLU gain √2 → bound √3·√2/8
-        let bound = (3f64.sqrt() * 2f64.sqrt() / 8.0) as f32;
-        assert!(a.iter().all(|x| x.abs() <= bound));
-        assert!(a.iter().any(|x| x.abs() > 0.8 * bound));
+        // candle's linear weight: Kaiming normal, fan-in 64, ReLU gain √2 → σ = √2/8
+        let std = |v: &[f32]| {
+            (v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+        };
+        assert!((std(&a) - 2f64.sqrt() / 8.0).abs() < 0.02, "{}", std(&a));
+        // uniform draws stay inside their bounds
+        let u = draw(
+            Init::Uniform { lo: -0.5, up: 0.25 },
+            &Shape::from(4000),
+            "u",
+            0,
+        );
+        assert!(u.iter().all(|x| (-0.5..0.25).contains(x)) && u.iter().any(|x| *x < -0.45));
         let s = KAIMING_NORMAL;
         let v = draw(s, &Shape::from((1000, 100)), "n", 0);
         let std = (v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();

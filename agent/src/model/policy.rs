@@ -134,6 +134,52 @@ impl Policy {
     }
 }
 
+/// Which expert decides at inference (the paper's expert ablation; LSR and GSR).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Expert {
+    /// The paper's rule over both experts ([`decide`]).
+    #[default]
+    Hybrid,
+    /// The graph expert alone: the best of a^G over STOP and every ghost.
+    Graph,
+    /// The grid expert alone: the best of a^M over STOP (the centre cell) and the current
+    /// candidates' cells.
+    Grid,
+}
+
+/// The chosen node index under `expert`.
+pub fn decide_expert(
+    logits: &ActionLogits,
+    layout: &ActionLayout,
+    expert: Expert,
+) -> Result<usize> {
+    match expert {
+        Expert::Hybrid => decide(logits, layout),
+        Expert::Graph => Ok(argmax(&logits.graph.to_vec1::<f32>()?)),
+        Expert::Grid => {
+            let a_m: Vec<f32> = logits.grid.to_vec1()?;
+            let mut best = (a_m[layout.centre_cell], 0usize);
+            for &(node, cell) in &layout.current {
+                if a_m[cell] > best.0 {
+                    best = (a_m[cell], node);
+                }
+            }
+            Ok(best.1)
+        }
+    }
+}
+
 /// The paper's inference rule; returns the chosen node index (0 = stop).
 pub fn decide(logits: &ActionLogits, layout: &ActionLayout) -> Result<usize> {
     let g: Vec<f32> = logits.graph.to_vec1()?;
@@ -210,5 +256,21 @@ mod tests {
         // graph expert: stop; fused prefers the current candidate (the far ghost is not eligible)
         let l = logits(vec![1.0, MASKED, 0.5, 0.2], vec![0.0, MASKED, 1.0, 5.0]);
         assert_eq!(decide(&l, &layout()).unwrap(), 2);
+    }
+
+    #[test]
+    fn a_forced_expert_decides_alone() {
+        let mut l = logits(vec![0.1, MASKED, 0.5, 2.0], vec![0.0, MASKED, 3.0, 1.0]);
+        assert_eq!(decide_expert(&l, &layout(), Expert::Graph).unwrap(), 3);
+        assert_eq!(decide_expert(&l, &layout(), Expert::Hybrid).unwrap(), 3);
+        // the grid expert sees only stop (centre cell 4) and the current candidate (cell 5)
+        let mut grid = vec![0f32; 9];
+        grid[5] = 1.0;
+        grid[8] = 9.0; // not a candidate's cell: ignored
+        l.grid = Tensor::from_vec(grid.clone(), 9, &Device::Cpu).unwrap();
+        assert_eq!(decide_expert(&l, &layout(), Expert::Grid).unwrap(), 2);
+        grid[4] = 2.0;
+        l.grid = Tensor::from_vec(grid, 9, &Device::Cpu).unwrap();
+        assert_eq!(decide_expert(&l, &layout(), Expert::Grid).unwrap(), 0);
     }
 }

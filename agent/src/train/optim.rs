@@ -81,8 +81,11 @@ impl AdamW {
                 .v
                 .get(name)
                 .ok_or_else(|| candle_core::Error::Msg(format!("no moment for {name}")))?;
-            let m = ((m * b1)? + (g * (1.0 - b1))?)?;
-            let v = ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            // detached: a stored moment must not keep this step's graph (and through it every
+            // earlier step's) alive
+            let g = g.detach();
+            let m = ((m * b1)? + (&g * (1.0 - b1))?)?.detach();
+            let v = ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
             let decayed = (var.as_tensor() * (1.0 - lr * self.cfg.weight_decay))?;
             var.set(&(decayed - (update * lr)?)?)?;
@@ -123,7 +126,7 @@ impl AdamW {
                         var.dims()
                     );
                 }
-                map.insert(name.clone(), t.clone());
+                map.insert(name.clone(), t.detach());
             }
         }
         self.step = step;

@@ -406,7 +406,7 @@ mod tests {
 
     fn run(dir: &Path, iters: u64, resume: bool) -> Vec<f32> {
         let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
         let lin = linear(3, 1, vb.pp("head")).unwrap();
         let vars = select_vars(&vm, &["head"], &[]);
         let spec = RunSpec {
