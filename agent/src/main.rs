@@ -70,6 +70,18 @@ enum Command {
     Pretrain(train_cli::TrainArgs),
     /// Online fine-tuning in the simulator: HSAP against the teacher, teacher → student forcing.
     Finetune(train_cli::TrainArgs),
+    /// Write a compact checkpoint for shipping: F16, without the parts equal to the pretrained
+    /// encoder files they were loaded from (a frozen text encoder).
+    ExportCheckpoint {
+        /// Config file (default: configs/cpu.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// A model or training checkpoint of that config.
+        #[arg(long)]
+        from: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
     #[command(hide = true)]
     EvalWorker(EvalArgs),
@@ -252,6 +264,56 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::EvalWorker(a) => eval_worker(a),
+        Command::ExportCheckpoint { config, from, out } => {
+            let cfg = load_config(config.as_deref())?;
+            let agent = stbooster::model::agent::Agent::new(
+                &cfg.model,
+                &cfg.encoders,
+                &candle_core::Device::Cpu,
+            )?;
+            let snapshot = |prefix: &str| -> Result<Vec<(String, Vec<f32>)>> {
+                let data = agent
+                    .vars
+                    .data()
+                    .lock()
+                    .map_err(|_| anyhow::anyhow!("lock"))?;
+                let mut v: Vec<(String, Vec<f32>)> = vec![];
+                for (n, t) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
+                    v.push((n.clone(), t.as_tensor().flatten_all()?.to_vec1()?));
+                }
+                v.sort_by(|a, b| a.0.cmp(&b.0));
+                Ok(v)
+            };
+            let pretrained = snapshot("text.")?;
+            agent
+                .load_checkpoint(&from)
+                .with_context(|| format!("--from {}", from.display()))?;
+            let omit: Vec<String> = if snapshot("text.")? == pretrained {
+                vec!["text.".into()]
+            } else {
+                vec![]
+            };
+            stbooster::model::checkpoint::save_compact(
+                &agent.vars,
+                &omit,
+                &agent.config_json(),
+                &out,
+            )?;
+            println!(
+                "wrote {} ({:.1} MB, F16{})",
+                out.display(),
+                std::fs::metadata(&out)?.len() as f64 / 1e6,
+                if omit.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "; left out, as equal to the pretrained files: {}",
+                        omit.join(", ")
+                    )
+                }
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::TrainWaypoints(a) => train_cli::train_waypoints(a),
         Command::Pretrain(a) => train_cli::pretrain(a),
         Command::Finetune(a) => train_cli::finetune(a),

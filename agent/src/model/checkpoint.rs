@@ -32,7 +32,7 @@ pub enum CheckpointError {
         got: Vec<usize>,
         expected: Vec<usize>,
     },
-    #[error("{path}: tensor `{tensor}` has dtype {got}, expected F32")]
+    #[error("{path}: tensor `{tensor}` has dtype {got}, expected F32 or F16")]
     Dtype {
         path: PathBuf,
         tensor: String,
@@ -97,6 +97,93 @@ pub fn save_with(
     let mut meta: HashMap<String, String> =
         [(CONFIG_KEY.to_string(), config_json.to_string())].into();
     meta.extend(extra_meta.iter().cloned());
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e.to_string()),
+    })
+}
+
+/// Metadata key listing the variable-name prefixes a compact checkpoint leaves out.
+pub const OMITTED_KEY: &str = "stbooster.omitted";
+
+/// A tensor's values as f32 (F32 or F16 storage); `None` for other dtypes.
+fn values(view: &TensorView) -> Option<Vec<f32>> {
+    match view.dtype() {
+        Dtype::F32 => Some(
+            view.data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        ),
+        Dtype::F16 => Some(
+            view.data()
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+        ),
+        _ => None,
+    }
+}
+
+fn omitted_prefixes(path: &Path) -> Result<Vec<String>> {
+    match read_metadata(path, OMITTED_KEY)? {
+        None => Ok(vec![]),
+        Some(s) => serde_json::from_str(&s).map_err(|e| CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: format!("`{OMITTED_KEY}`: {e}"),
+        }),
+    }
+}
+
+/// A compact checkpoint for shipping: the variables under `omit` prefixes are left out (they
+/// are loaded from the pretrained encoder files instead, e.g. a frozen text encoder), the rest
+/// stored as F16. Loading converts back to F32; the file records what it omits.
+pub fn save_compact(vars: &VarMap, omit: &[String], config_json: &str, path: &Path) -> Result<()> {
+    let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
+        path: path.to_path_buf(),
+        message: "variable map lock poisoned".into(),
+    })?;
+    let mut names: Vec<&String> = data
+        .keys()
+        .filter(|n| !omit.iter().any(|p| n.starts_with(p.as_str())))
+        .collect();
+    names.sort();
+    let terr = |e: candle_core::Error| CheckpointError::Tensor {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = vec![];
+    for name in names {
+        let t = data[name].as_tensor();
+        let v: Vec<f32> = t.flatten_all().and_then(|f| f.to_vec1()).map_err(terr)?;
+        let bytes: Vec<u8> = v
+            .iter()
+            .flat_map(|x| half::f16::from_f32(*x).to_le_bytes())
+            .collect();
+        owned.push((name.clone(), t.dims().to_vec(), bytes));
+    }
+    drop(data);
+    let views: Vec<(String, TensorView)> = owned
+        .iter()
+        .map(|(n, s, b)| {
+            TensorView::new(Dtype::F16, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| CheckpointError::Tensor {
+                    path: path.to_path_buf(),
+                    message: e.to_string(),
+                })
+        })
+        .collect::<Result<_>>()?;
+    let omit_json = serde_json::to_string(omit).unwrap_or_else(|_| "[]".into());
+    let meta: HashMap<String, String> = [
+        (CONFIG_KEY.to_string(), config_json.to_string()),
+        (OMITTED_KEY.to_string(), omit_json),
+    ]
+    .into();
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -205,6 +292,7 @@ pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result
         }
     }
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(fmt)?;
+    let omitted = omitted_prefixes(path)?;
     let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
         path: path.to_path_buf(),
         message: "variable map lock poisoned".into(),
@@ -213,6 +301,10 @@ pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result
     names.sort();
     for name in names {
         let var = &data[name];
+        if omitted.iter().any(|p| name.starts_with(p.as_str())) {
+            // a compact checkpoint leaves out what equals the pretrained encoder it came from
+            continue;
+        }
         let view = st.tensor(name).map_err(|_| CheckpointError::Missing {
             path: path.to_path_buf(),
             tensor: name.clone(),
@@ -225,18 +317,11 @@ pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result
                 expected: var.dims().to_vec(),
             });
         }
-        if view.dtype() != Dtype::F32 {
-            return Err(CheckpointError::Dtype {
-                path: path.to_path_buf(),
-                tensor: name.clone(),
-                got: format!("{:?}", view.dtype()),
-            });
-        }
-        let vals: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let vals = values(&view).ok_or_else(|| CheckpointError::Dtype {
+            path: path.to_path_buf(),
+            tensor: name.clone(),
+            got: format!("{:?}", view.dtype()),
+        })?;
         let t = Tensor::from_vec(vals, view.shape(), &Device::Cpu)
             .and_then(|t| t.to_device(var.device()))
             .map_err(|e| CheckpointError::Tensor {
@@ -338,5 +423,38 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("`hidden`") && e.contains('8'), "{e}");
+    }
+
+    #[test]
+    fn a_compact_checkpoint_omits_what_it_says_and_stores_f16() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = VarMap::new();
+        let vb = VarBuilder::from_varmap(&a, DType::F32, &Device::Cpu);
+        linear(4, 3, vb.pp("head")).unwrap();
+        linear(4, 2, vb.pp("text")).unwrap();
+        let p = dir.path().join("c.safetensors");
+        save_compact(&a, &["text.".to_string()], "{}", &p).unwrap();
+        let b = VarMap::new();
+        let vb = VarBuilder::from_varmap(&b, DType::F32, &Device::Cpu);
+        linear(4, 3, vb.pp("head")).unwrap();
+        let text_b = linear(4, 2, vb.pp("text")).unwrap();
+        let before = text_b.weight().to_vec2::<f32>().unwrap();
+        load(&b, &p, Some("{}")).unwrap();
+        // the omitted part keeps what it had; the rest is the f16 rounding of the original
+        assert_eq!(text_b.weight().to_vec2::<f32>().unwrap(), before);
+        let get = |m: &VarMap| {
+            m.data().lock().unwrap()["head.weight"]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        for (x, y) in get(&a).iter().zip(get(&b)) {
+            assert_eq!(half::f16::from_f32(*x).to_f32(), y);
+        }
+        let bytes = std::fs::read(&p).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        assert!(st.tensor("text.weight").is_err());
     }
 }

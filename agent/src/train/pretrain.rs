@@ -188,6 +188,7 @@ pub fn pretrain(
         policy_vars(agent, pc.train_text),
     )?;
     let weights = [pc.mlm, pc.hsap, pc.gahp];
+    let mut texts: std::collections::HashMap<String, EncodedText> = Default::default();
     while tr.iteration < pc.iterations {
         let t0 = Instant::now();
         let k = tr.rng.gen_range(0..rollouts.len());
@@ -201,7 +202,17 @@ pub fn pretrain(
                 None,
             ),
             _ => {
-                let text = encode_text(agent, &r.instruction, pc.train_text)?;
+                // a frozen text encoder gives the same tokens every time: encode each once
+                let text = match texts.get(&r.instruction) {
+                    Some(t) => t.clone(),
+                    None => {
+                        let t = encode_text(agent, &r.instruction, pc.train_text)?;
+                        if !pc.train_text {
+                            texts.insert(r.instruction.clone(), t.clone());
+                        }
+                        t
+                    }
+                };
                 let rl = rollout_loss(agent, cache, r, &text, task)?;
                 let acc = (task == Task::Hsap && rl.decisions > 0)
                     .then(|| rl.correct as f64 / rl.decisions as f64);
