@@ -84,7 +84,9 @@ class LazyTensor:
         return np.ascontiguousarray(view)
 
 
-def _rebuild_tensor_v2(storage, offset, size, stride, requires_grad=False, hooks=None, *rest):
+def _rebuild_tensor_v2(
+    storage, offset, size, stride, requires_grad=False, hooks=None, *rest
+):
     return LazyTensor(storage, offset, size, stride)
 
 
@@ -113,7 +115,9 @@ class Unpickler(pickle.Unpickler):
             raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
         _, kind, key, _location, numel, view = pid
         if view is not None:
-            raise pickle.UnpicklingError(f"storage views are not supported (storage {key})")
+            raise pickle.UnpicklingError(
+                f"storage views are not supported (storage {key})"
+            )
         if key not in self.storages:
             self.storages[key] = Storage(kind, key, int(numel))
         return self.storages[key]
@@ -140,7 +144,9 @@ def load_legacy(path: Path) -> dict[str, np.ndarray]:
             (numel,) = struct.unpack("<q", f.read(8))
             st = storages[key]
             if numel != st.numel:
-                raise ValueError(f"{path}: storage {key} has {numel} elements, expected {st.numel}")
+                raise ValueError(
+                    f"{path}: storage {key} has {numel} elements, expected {st.numel}"
+                )
             nbytes = numel * np.dtype(st.kind.dtype).itemsize
             buf = f.read(nbytes)
             if len(buf) != nbytes:
@@ -156,12 +162,16 @@ def load_legacy(path: Path) -> dict[str, np.ndarray]:
 
 
 def write_safetensors(tensors: dict[str, np.ndarray], path: Path) -> None:
-    header: dict[str, object] = {"__metadata__": {"format": "pt", "source": "convert_pth.py"}}
+    header: dict[str, object] = {
+        "__metadata__": {"format": "pt", "source": "convert_pth.py"}
+    }
     offset = 0
     blobs = []
     for name in sorted(tensors):
         arr = tensors[name]
-        st_dtype = next(v[1] for v in STORAGE_TYPES.values() if np.dtype(v[0]) == arr.dtype)
+        st_dtype = next(
+            v[1] for v in STORAGE_TYPES.values() if np.dtype(v[0]) == arr.dtype
+        )
         raw = arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes()
         header[name] = {
             "dtype": st_dtype,

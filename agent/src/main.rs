@@ -248,12 +248,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Eval(a) => eval(a),
         Command::Regress(a) => regress(a),
         Command::InitCheckpoint { config, out } => {
-            let cfg = load_config(config.as_deref())?;
-            let agent = stbooster::model::agent::Agent::new(
-                &cfg.model,
-                &cfg.encoders,
-                &candle_core::Device::Cpu,
-            )?;
+            let agent = load_agent(config.as_deref())?;
             agent.save_checkpoint(&out)?;
             let n: usize = agent.vars.all_vars().iter().map(|v| v.elem_count()).sum();
             println!(
@@ -264,56 +259,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::EvalWorker(a) => eval_worker(a),
-        Command::ExportCheckpoint { config, from, out } => {
-            let cfg = load_config(config.as_deref())?;
-            let agent = stbooster::model::agent::Agent::new(
-                &cfg.model,
-                &cfg.encoders,
-                &candle_core::Device::Cpu,
-            )?;
-            let snapshot = |prefix: &str| -> Result<Vec<(String, Vec<f32>)>> {
-                let data = agent
-                    .vars
-                    .data()
-                    .lock()
-                    .map_err(|_| anyhow::anyhow!("lock"))?;
-                let mut v: Vec<(String, Vec<f32>)> = vec![];
-                for (n, t) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
-                    v.push((n.clone(), t.as_tensor().flatten_all()?.to_vec1()?));
-                }
-                v.sort_by(|a, b| a.0.cmp(&b.0));
-                Ok(v)
-            };
-            let pretrained = snapshot("text.")?;
-            agent
-                .load_checkpoint(&from)
-                .with_context(|| format!("--from {}", from.display()))?;
-            let omit: Vec<String> = if snapshot("text.")? == pretrained {
-                vec!["text.".into()]
-            } else {
-                vec![]
-            };
-            stbooster::model::checkpoint::save_compact(
-                &agent.vars,
-                &omit,
-                &agent.config_json(),
-                &out,
-            )?;
-            println!(
-                "wrote {} ({:.1} MB, F16{})",
-                out.display(),
-                std::fs::metadata(&out)?.len() as f64 / 1e6,
-                if omit.is_empty() {
-                    String::new()
-                } else {
-                    format!(
-                        "; left out, as equal to the pretrained files: {}",
-                        omit.join(", ")
-                    )
-                }
-            );
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::ExportCheckpoint { config, from, out } => export_checkpoint(config, &from, &out),
         Command::TrainWaypoints(a) => train_cli::train_waypoints(a),
         Command::Pretrain(a) => train_cli::pretrain(a),
         Command::Finetune(a) => train_cli::finetune(a),
@@ -337,6 +283,58 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `export-checkpoint`: F16, leaving out the tensors equal to the pretrained text encoder.
+fn export_checkpoint(config: Option<PathBuf>, from: &Path, out: &Path) -> Result<ExitCode> {
+    let agent = load_agent(config.as_deref())?;
+    let snapshot = |prefix: &str| -> Result<Vec<(String, Vec<f32>)>> {
+        let data = agent
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("lock"))?;
+        let mut v: Vec<(String, Vec<f32>)> = vec![];
+        for (n, t) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
+            v.push((n.clone(), t.as_tensor().flatten_all()?.to_vec1()?));
+        }
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(v)
+    };
+    let pretrained = snapshot("text.")?;
+    agent
+        .load_checkpoint(from)
+        .with_context(|| format!("--from {}", from.display()))?;
+    let omit: Vec<String> = if snapshot("text.")? == pretrained {
+        vec!["text.".into()]
+    } else {
+        vec![]
+    };
+    stbooster::model::checkpoint::save_compact(&agent.vars, &omit, &agent.config_json(), out)?;
+    println!(
+        "wrote {} ({:.1} MB, F16{})",
+        out.display(),
+        std::fs::metadata(out)?.len() as f64 / 1e6,
+        if omit.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "; left out, as equal to the pretrained files: {}",
+                omit.join(", ")
+            )
+        }
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The agent of a config (default: the CPU default), with its pretrained encoders.
+fn load_agent(config: Option<&Path>) -> Result<stbooster::model::agent::Agent> {
+    let cfg = load_config(config)?;
+    Ok(stbooster::model::agent::Agent::new(
+        &cfg.model,
+        &cfg.encoders,
+        &candle_core::Device::Cpu,
+    )?)
 }
 
 fn progress_bar(len: u64, what: &str) -> ProgressBar {

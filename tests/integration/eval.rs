@@ -434,3 +434,59 @@ fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
         .join(format!("{}.png", recs[0].episode_id))
         .is_file());
 }
+
+/// The shipped checkpoint: its waypoint predictor gives the teacher a high SR, and the agent
+/// itself navigates unseen houses far above the random agent (docs/RESULTS.md has the full
+/// numbers). The first 16 val_unseen episodes, with the expert and GAH switches exercised.
+#[test]
+fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
+    let data = default_data();
+    let ck = crate::common::repo().join("checkpoints/cpu.safetensors");
+    let ckp = ck.to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let t = dir.path().join("teacher");
+    eval(
+        &[
+            "--agent",
+            "teacher",
+            "--candidates",
+            "predictor",
+            "--checkpoint",
+            ckp,
+            "--episodes",
+            "16",
+        ],
+        &data,
+        &t,
+    );
+    let teacher = summary(&t);
+    assert!(
+        teacher.SR >= 0.8,
+        "teacher with predicted waypoints: SR {}",
+        teacher.SR
+    );
+    let a = dir.path().join("agent");
+    eval(&["--episodes", "16"], &data, &a);
+    let agent = summary(&a);
+    assert!(
+        agent.SR >= SHIPPED_MIN_SR,
+        "the shipped checkpoint on 16 val_unseen episodes: SR {}",
+        agent.SR
+    );
+    let g = dir.path().join("grid");
+    eval(
+        &["--episodes", "2", "--expert", "grid", "--gah", "noise"],
+        &data,
+        &g,
+    );
+    let md = std::fs::read_to_string(g.join("report.md")).unwrap();
+    assert!(
+        !md.contains("| — | — |"),
+        "a grid-expert run reports its LSR:\n{md}"
+    );
+}
+
+/// What the shipped checkpoint must reach on the first 16 val_unseen episodes: far above the
+/// random agent (≈ 4%); set from its measured SR (docs/RESULTS.md) with a margin, so that a
+/// checkpoint that navigates worse fails.
+const SHIPPED_MIN_SR: f64 = 0.25;

@@ -61,16 +61,71 @@ pub fn save_with(
     config_json: &str,
     path: &Path,
 ) -> Result<()> {
+    let mut all = var_tensors(vars, &[], path)?;
+    all.extend(extra.iter().cloned());
+    let mut meta = vec![(CONFIG_KEY.to_string(), config_json.to_string())];
+    meta.extend(extra_meta.iter().cloned());
+    write_tensors(all, Dtype::F32, meta, path)
+}
+
+/// The variables of `vars` outside the `omit` prefixes, by name.
+fn var_tensors(vars: &VarMap, omit: &[String], path: &Path) -> Result<Vec<(String, Tensor)>> {
     let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
         path: path.to_path_buf(),
         message: "variable map lock poisoned".into(),
     })?;
-    let mut all: Vec<(String, Tensor)> = data
+    Ok(data
         .iter()
+        .filter(|(n, _)| !omit.iter().any(|p| n.starts_with(p.as_str())))
         .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
-        .collect();
-    drop(data);
-    all.extend(extra.iter().cloned());
+        .collect())
+}
+
+/// safetensors writes its header's maps in hash order, so two saves of the same tensors and
+/// metadata differ in bytes; this rewrites the header with every map sorted by key (the same
+/// characters, so the same length and offsets). Unchanged when anything does not fit.
+fn canonical_header(mut bytes: Vec<u8>) -> Vec<u8> {
+    use std::collections::BTreeMap;
+    let Some(n) = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
+    else {
+        return bytes;
+    };
+    let end = 8 + n as usize;
+    let Some(header) = bytes.get(8..end).and_then(|h| std::str::from_utf8(h).ok()) else {
+        return bytes;
+    };
+    let trimmed = header.trim_end();
+    let Ok(top) = serde_json::from_str::<BTreeMap<String, serde_json::Value>>(trimmed) else {
+        return bytes;
+    };
+    let mut sorted: BTreeMap<String, serde_json::Value> = BTreeMap::new();
+    for (k, v) in top {
+        let v = match serde_json::from_value::<BTreeMap<String, serde_json::Value>>(v.clone()) {
+            Ok(m) if k == "__metadata__" => serde_json::to_value(m).unwrap_or(v),
+            _ => v,
+        };
+        sorted.insert(k, v);
+    }
+    let Ok(text) = serde_json::to_string(&sorted) else {
+        return bytes;
+    };
+    if text.len() != trimmed.len() {
+        return bytes;
+    }
+    bytes[8..8 + text.len()].copy_from_slice(text.as_bytes());
+    bytes
+}
+
+/// Writes named tensors, sorted by name, as `dtype` (F32 or F16) with `meta`, atomically.
+fn write_tensors(
+    mut all: Vec<(String, Tensor)>,
+    dtype: Dtype,
+    meta: Vec<(String, String)>,
+    path: &Path,
+) -> Result<()> {
     all.sort_by(|a, b| a.0.cmp(&b.0));
     let terr = |e: candle_core::Error| CheckpointError::Tensor {
         path: path.to_path_buf(),
@@ -80,13 +135,19 @@ pub fn save_with(
     for (name, t) in all {
         let t = t.to_dtype(DType::F32).map_err(terr)?;
         let v: Vec<f32> = t.flatten_all().and_then(|f| f.to_vec1()).map_err(terr)?;
-        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let bytes: Vec<u8> = match dtype {
+            Dtype::F16 => v
+                .iter()
+                .flat_map(|x| half::f16::from_f32(*x).to_le_bytes())
+                .collect(),
+            _ => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        };
         owned.push((name, t.dims().to_vec(), bytes));
     }
     let views: Vec<(String, TensorView)> = owned
         .iter()
         .map(|(n, s, b)| {
-            TensorView::new(Dtype::F32, s.clone(), b)
+            TensorView::new(dtype, s.clone(), b)
                 .map(|v| (n.clone(), v))
                 .map_err(|e| CheckpointError::Tensor {
                     path: path.to_path_buf(),
@@ -94,13 +155,12 @@ pub fn save_with(
                 })
         })
         .collect::<Result<_>>()?;
-    let mut meta: HashMap<String, String> =
-        [(CONFIG_KEY.to_string(), config_json.to_string())].into();
-    meta.extend(extra_meta.iter().cloned());
+    let meta: HashMap<String, String> = meta.into_iter().collect();
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
+    let bytes = canonical_header(bytes);
     stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
         path: path.to_path_buf(),
         source: std::io::Error::other(e.to_string()),
@@ -143,55 +203,13 @@ fn omitted_prefixes(path: &Path) -> Result<Vec<String>> {
 /// are loaded from the pretrained encoder files instead, e.g. a frozen text encoder), the rest
 /// stored as F16. Loading converts back to F32; the file records what it omits.
 pub fn save_compact(vars: &VarMap, omit: &[String], config_json: &str, path: &Path) -> Result<()> {
-    let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
-        path: path.to_path_buf(),
-        message: "variable map lock poisoned".into(),
-    })?;
-    let mut names: Vec<&String> = data
-        .keys()
-        .filter(|n| !omit.iter().any(|p| n.starts_with(p.as_str())))
-        .collect();
-    names.sort();
-    let terr = |e: candle_core::Error| CheckpointError::Tensor {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = vec![];
-    for name in names {
-        let t = data[name].as_tensor();
-        let v: Vec<f32> = t.flatten_all().and_then(|f| f.to_vec1()).map_err(terr)?;
-        let bytes: Vec<u8> = v
-            .iter()
-            .flat_map(|x| half::f16::from_f32(*x).to_le_bytes())
-            .collect();
-        owned.push((name.clone(), t.dims().to_vec(), bytes));
-    }
-    drop(data);
-    let views: Vec<(String, TensorView)> = owned
-        .iter()
-        .map(|(n, s, b)| {
-            TensorView::new(Dtype::F16, s.clone(), b)
-                .map(|v| (n.clone(), v))
-                .map_err(|e| CheckpointError::Tensor {
-                    path: path.to_path_buf(),
-                    message: e.to_string(),
-                })
-        })
-        .collect::<Result<_>>()?;
+    let all = var_tensors(vars, omit, path)?;
     let omit_json = serde_json::to_string(omit).unwrap_or_else(|_| "[]".into());
-    let meta: HashMap<String, String> = [
+    let meta = vec![
         (CONFIG_KEY.to_string(), config_json.to_string()),
         (OMITTED_KEY.to_string(), omit_json),
-    ]
-    .into();
-    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
-        path: path.to_path_buf(),
-        source: std::io::Error::other(e.to_string()),
-    })
+    ];
+    write_tensors(all, Dtype::F16, meta, path)
 }
 
 /// One metadata entry of a checkpoint (`None` when absent).
