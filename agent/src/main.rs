@@ -82,6 +82,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Redraw a training run's plots (`DIR/plots/*.png`) from its `train.jsonl` (a run that was
+    /// stopped draws none itself).
+    Plot {
+        #[arg(long)]
+        run: PathBuf,
+    },
     /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
     #[command(hide = true)]
     EvalWorker(EvalArgs),
@@ -259,6 +265,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::EvalWorker(a) => eval_worker(a),
+        Command::Plot { run } => {
+            let files = stbooster::train::plot::write_plots(&run)?;
+            println!(
+                "wrote {} plots in {}",
+                files.len(),
+                run.join("plots").display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::ExportCheckpoint { config, from, out } => export_checkpoint(config, &from, &out),
         Command::TrainWaypoints(a) => train_cli::train_waypoints(a),
         Command::Pretrain(a) => train_cli::pretrain(a),
