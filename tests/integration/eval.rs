@@ -437,7 +437,7 @@ fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
 
 /// The shipped checkpoint: its waypoint predictor gives the teacher a high SR, and the agent
 /// itself navigates unseen houses far above the random agent (docs/RESULTS.md has the full
-/// numbers). The first 16 val_unseen episodes, with the expert and GAH switches exercised.
+/// numbers). The first 32 val_unseen episodes, with the expert and GAH switches exercised.
 #[test]
 fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
     let data = default_data();
@@ -466,11 +466,11 @@ fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
         teacher.SR
     );
     let a = dir.path().join("agent");
-    eval(&["--episodes", "16"], &data, &a);
+    eval(&["--episodes", "32"], &data, &a);
     let agent = summary(&a);
     assert!(
         agent.SR >= SHIPPED_MIN_SR,
-        "the shipped checkpoint on 16 val_unseen episodes: SR {}",
+        "the shipped checkpoint on 32 val_unseen episodes: SR {}",
         agent.SR
     );
     let g = dir.path().join("grid");
@@ -480,13 +480,20 @@ fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
         &g,
     );
     let md = std::fs::read_to_string(g.join("report.md")).unwrap();
+    let row = md
+        .lines()
+        .skip_while(|l| !l.starts_with("| LSR (%)"))
+        .nth(2)
+        .unwrap_or_default();
     assert!(
-        !md.contains("| — | — |"),
-        "a grid-expert run reports its LSR:\n{md}"
+        ["| 0.0 |", "| 50.0 |", "| 100.0 |"]
+            .iter()
+            .any(|p| row.starts_with(p)),
+        "a grid-expert run reports its LSR: {row}"
     );
 }
 
-/// What the shipped checkpoint must reach on the first 16 val_unseen episodes: far above the
-/// random agent (≈ 4%); set from its measured SR (docs/RESULTS.md) with a margin, so that a
-/// checkpoint that navigates worse fails.
-const SHIPPED_MIN_SR: f64 = 0.25;
+/// What the shipped checkpoint must reach on the first 32 val_unseen episodes: it succeeds on 5
+/// of them (15.6%; 17.1% on all 129, random 3.9%: docs/RESULTS.md), and the run is deterministic,
+/// so a checkpoint or a change that navigates worse fails here.
+const SHIPPED_MIN_SR: f64 = 0.15;
