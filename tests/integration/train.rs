@@ -112,6 +112,10 @@ fn a_tiny_config_overfits_a_handful_of_episodes_and_then_navigates_them() {
             "stbooster",
             "--candidates",
             "oracle",
+            // the fused logits' argmax, which HSAP trains: the paper's inference rule (the graph
+            // expert first) can differ from it where the graph expert alone prefers an old ghost
+            "--expert",
+            "fused",
         ])
         .arg("--config")
         .arg(&cfg)

@@ -156,6 +156,8 @@ pub enum Expert {
     /// The grid expert alone: the best of a^M over STOP (the centre cell) and the current
     /// candidates' cells.
     Grid,
+    /// The argmax of the fused logits that HSAP trains (BEVBert's training-time action).
+    Fused,
 }
 
 /// The chosen node index under `expert`.
@@ -167,6 +169,7 @@ pub fn decide_expert(
     match expert {
         Expert::Hybrid => decide(logits, layout),
         Expert::Graph => Ok(argmax(&logits.graph.to_vec1::<f32>()?)),
+        Expert::Fused => Ok(argmax(&logits.fused.to_vec1::<f32>()?)),
         Expert::Grid => {
             let a_m: Vec<f32> = logits.grid.to_vec1()?;
             let mut best = (a_m[layout.centre_cell], 0usize);
