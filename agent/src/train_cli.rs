@@ -36,7 +36,7 @@ pub struct TrainArgs {
     /// Iterations (overrides the config's).
     #[arg(long)]
     pub iterations: Option<u64>,
-    /// Use only the first N train episodes (overrides the config's; pretrain and finetune).
+    /// Use N train episodes spread over the split, 0 for all (overrides the config's; pretrain and finetune).
     #[arg(long)]
     pub episodes: Option<usize>,
 }
@@ -187,20 +187,26 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// `--iterations` and `--episodes` over the stage's config.
+fn overrides(a: &TrainArgs, iterations: &mut u64, episodes: &mut usize) {
+    if let Some(n) = a.iterations {
+        *iterations = n;
+    }
+    if let Some(n) = a.episodes {
+        *episodes = n;
+    }
+}
+
 fn selected(file: &EpisodeFile, n: usize) -> Vec<&Episode> {
-    take_episodes(&file.episodes, n).iter().collect()
+    take_episodes(&file.episodes, n)
 }
 
 pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     use stbooster::train::pretrain::{pretrain, PretrainRun};
     use stbooster::train::rollout::{build_rollouts, encoder_key, FeatureCache, RolloutSpec};
     let mut s = setup(&a, "pretrain")?;
-    if let Some(n) = a.iterations {
-        s.cfg.train.pretrain.iterations = n;
-    }
-    if let Some(n) = a.episodes {
-        s.cfg.train.pretrain.episodes = n;
-    }
+    let t = &mut s.cfg.train.pretrain;
+    overrides(&a, &mut t.iterations, &mut t.episodes);
     if a.init.is_none() && !s.resume {
         tracing::warn!("no --init: the waypoint predictor is untrained (run train-waypoints first and pass its model.safetensors)");
     }
@@ -253,12 +259,8 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     use stbooster::eval::run::{AgentKind, Runner};
     use stbooster::train::finetune::{finetune, Validation};
     let mut s = setup(&a, "finetune")?;
-    if let Some(n) = a.iterations {
-        s.cfg.train.finetune.iterations = n;
-    }
-    if let Some(n) = a.episodes {
-        s.cfg.train.finetune.episodes = n;
-    }
+    let t = &mut s.cfg.train.finetune;
+    overrides(&a, &mut t.iterations, &mut t.episodes);
     let fc = s.cfg.train.finetune.clone();
     if a.init.is_none() && !s.resume {
         tracing::warn!("no --init: fine-tuning from the untrained model");
@@ -275,7 +277,7 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
         ecfg.seed = fc.seed;
         let runner = Runner::new(vsim, Some(&s.agent), AgentKind::Stbooster, ecfg, &s.data)?;
         let episodes = take_episodes(&val_file.episodes, fc.val_episodes)
-            .iter()
+            .into_iter()
             .map(|e| {
                 let id = e.episode_id.to_string();
                 let r = gt

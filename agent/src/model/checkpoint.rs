@@ -156,10 +156,7 @@ fn write_tensors(
         })
         .collect::<Result<_>>()?;
     let meta: HashMap<String, String> = meta.into_iter().collect();
-    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| format_error(path, e))?;
     let bytes = canonical_header(bytes);
     stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
         path: path.to_path_buf(),
@@ -192,10 +189,8 @@ fn values(view: &TensorView) -> Option<Vec<f32>> {
 fn omitted_prefixes(path: &Path) -> Result<Vec<String>> {
     match read_metadata(path, OMITTED_KEY)? {
         None => Ok(vec![]),
-        Some(s) => serde_json::from_str(&s).map_err(|e| CheckpointError::Format {
-            path: path.to_path_buf(),
-            message: format!("`{OMITTED_KEY}`: {e}"),
-        }),
+        Some(s) => serde_json::from_str(&s)
+            .map_err(|e| format_error(path, format!("`{OMITTED_KEY}`: {e}"))),
     }
 }
 
@@ -212,17 +207,25 @@ pub fn save_compact(vars: &VarMap, omit: &[String], config_json: &str, path: &Pa
     write_tensors(all, Dtype::F16, meta, path)
 }
 
-/// One metadata entry of a checkpoint (`None` when absent).
-pub fn read_metadata(path: &Path, key: &str) -> Result<Option<String>> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| CheckpointError::Io {
         path: path.to_path_buf(),
         source,
-    })?;
+    })
+}
+
+fn format_error(path: &Path, e: impl std::fmt::Display) -> CheckpointError {
+    CheckpointError::Format {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// One metadata entry of a checkpoint (`None` when absent).
+pub fn read_metadata(path: &Path, key: &str) -> Result<Option<String>> {
+    let bytes = read_bytes(path)?;
     let (_, meta) =
-        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| CheckpointError::Format {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| format_error(path, e))?;
     Ok(meta.metadata().as_ref().and_then(|m| m.get(key).cloned()))
 }
 
@@ -231,15 +234,8 @@ pub fn read_prefixed(
     path: &Path,
     prefix: &str,
 ) -> Result<std::collections::BTreeMap<String, Tensor>> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let st =
-        safetensors::SafeTensors::deserialize(&bytes).map_err(|e| CheckpointError::Format {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+    let bytes = read_bytes(path)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format_error(path, e))?;
     let mut out = std::collections::BTreeMap::new();
     for (name, view) in st.tensors() {
         let Some(short) = name.strip_prefix(prefix) else {
@@ -252,11 +248,7 @@ pub fn read_prefixed(
                 got: format!("{:?}", view.dtype()),
             });
         }
-        let vals: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let vals = values(&view).unwrap_or_default();
         let t = Tensor::from_vec(vals, view.shape(), &Device::Cpu).map_err(|e| {
             CheckpointError::Tensor {
                 path: path.to_path_buf(),
@@ -270,35 +262,14 @@ pub fn read_prefixed(
 
 /// Reads the config JSON stored in a checkpoint.
 pub fn read_config(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let (_, meta) =
-        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| CheckpointError::Format {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-    meta.metadata()
-        .as_ref()
-        .and_then(|m| m.get(CONFIG_KEY).cloned())
-        .ok_or_else(|| CheckpointError::Format {
-            path: path.to_path_buf(),
-            message: format!("no `{CONFIG_KEY}` in the metadata"),
-        })
+    read_metadata(path, CONFIG_KEY)?
+        .ok_or_else(|| format_error(path, format!("no `{CONFIG_KEY}` in the metadata")))
 }
 
 /// Loads a checkpoint into `vars` (which the model built): every variable must be in the file
 /// with its shape; when `expected_config` is given the stored config must equal it.
 pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result<()> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let fmt = |e: safetensors::SafeTensorError| CheckpointError::Format {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
+    let bytes = read_bytes(path)?;
     if let Some(want) = expected_config {
         let got = read_config(path)?;
         let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s).ok();
@@ -309,7 +280,7 @@ pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result
             });
         }
     }
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(fmt)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format_error(path, e))?;
     let omitted = omitted_prefixes(path)?;
     let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
         path: path.to_path_buf(),

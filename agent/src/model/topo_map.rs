@@ -317,11 +317,7 @@ impl TopoMap {
         if Some(id) == self.current || !self.node(id).is_some_and(|n| n.kind == NodeKind::Visited) {
             return false;
         }
-        self.nodes[id] = None;
-        let nbrs = std::mem::take(&mut self.adj[id]);
-        for v in nbrs {
-            self.adj[v].remove(&id);
-        }
+        self.detach(id);
         true
     }
 
@@ -330,12 +326,16 @@ impl TopoMap {
         if !self.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) {
             return false;
         }
+        self.detach(id);
+        true
+    }
+
+    /// Drops node `id` and every edge to it.
+    fn detach(&mut self, id: NodeId) {
         self.nodes[id] = None;
-        let nbrs = std::mem::take(&mut self.adj[id]);
-        for v in nbrs {
+        for v in std::mem::take(&mut self.adj[id]) {
             self.adj[v].remove(&id);
         }
-        true
     }
 
     /// All-pairs shortest paths: Floyd–Warshall over the edges with only visited nodes allowed as

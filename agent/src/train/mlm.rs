@@ -181,22 +181,16 @@ mod tests {
         assert!((random as f64 / c - 0.1).abs() < 0.02 && (kept as f64 / c - 0.1).abs() < 0.02);
         // reproducible
         let ids: Vec<u32> = (2000..2030).collect();
-        let a = mask_tokens(
-            &ids,
-            &[],
-            mask,
-            999,
-            30522,
-            &mut ChaCha8Rng::seed_from_u64(1),
-        );
-        let b = mask_tokens(
-            &ids,
-            &[],
-            mask,
-            999,
-            30522,
-            &mut ChaCha8Rng::seed_from_u64(1),
-        );
-        assert_eq!(a, b);
+        let draw = || {
+            mask_tokens(
+                &ids,
+                &[],
+                mask,
+                999,
+                30522,
+                &mut ChaCha8Rng::seed_from_u64(1),
+            )
+        };
+        assert_eq!(draw(), draw());
     }
 }

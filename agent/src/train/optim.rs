@@ -199,20 +199,24 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
+    /// The gradients of Σ x².
+    fn sum_sq_grad(x: &Var) -> GradStore {
+        x.as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+    }
+
     #[test]
     fn adamw_matches_a_hand_computed_first_step_and_minimises_a_quadratic() {
         let dev = Device::Cpu;
         let x = Var::from_vec(vec![1.0f32, -2.0], 2, &dev).unwrap();
         let mut opt = AdamW::new(vec![("x".into(), x.clone())], AdamWConfig::default()).unwrap();
         // loss = Σ x², gradient 2x; the first Adam step moves each coordinate by lr·sign(g)
-        let g = x
-            .as_tensor()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g = sum_sq_grad(&x);
         opt.step(&g, 0.1).unwrap();
         let v: Vec<f32> = x.as_tensor().to_vec1().unwrap();
         let want = [
@@ -223,14 +227,7 @@ mod tests {
             assert!((*a as f64 - b).abs() < 1e-5, "{v:?} vs {want:?}");
         }
         for _ in 0..300 {
-            let g = x
-                .as_tensor()
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g = sum_sq_grad(&x);
             opt.step(&g, 0.05).unwrap();
         }
         let n: f32 = x
@@ -263,14 +260,7 @@ mod tests {
                     opt.restore(&state, step).unwrap();
                     return (y, opt, i);
                 }
-                let g = x
-                    .as_tensor()
-                    .sqr()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .backward()
-                    .unwrap();
+                let g = sum_sq_grad(&x);
                 opt.step(&g, 0.01).unwrap();
             }
             (x, opt, 20)

@@ -248,12 +248,14 @@ pub fn pretrain(
     Ok(tr)
 }
 
-/// The episodes a pretraining or fine-tuning run uses: the first `n` of the split (0: all).
-pub fn take_episodes<T>(all: &[T], n: usize) -> &[T] {
+/// The episodes a pretraining or fine-tuning run (or its validation) uses: `n` of the split spread
+/// evenly over it (the episode at `⌊i·len/n⌋` for i < n), so that a subset covers every house of a
+/// split ordered by house; 0 (or n ≥ len): all of them, in order.
+pub fn take_episodes<T>(all: &[T], n: usize) -> Vec<&T> {
     if n == 0 || n >= all.len() {
-        all
+        all.iter().collect()
     } else {
-        &all[..n]
+        (0..n).map(|i| &all[i * all.len() / n]).collect()
     }
 }
 
@@ -265,4 +267,18 @@ pub fn export_weights(agent: &Agent, dir: &Path) -> Result<PathBuf> {
         .save_checkpoint(&p)
         .map_err(|e| TrainError::Invalid(e.to_string()))?;
     Ok(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::take_episodes;
+
+    #[test]
+    fn a_subset_of_episodes_spreads_over_the_split() {
+        let all: Vec<usize> = (0..10).collect();
+        assert_eq!(take_episodes(&all, 3), vec![&0, &3, &6]);
+        assert_eq!(take_episodes(&all, 5), vec![&0, &2, &4, &6, &8]);
+        assert_eq!(take_episodes(&all, 0).len(), 10);
+        assert_eq!(take_episodes(&all, 99).len(), 10);
+    }
 }

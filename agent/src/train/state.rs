@@ -404,6 +404,25 @@ mod tests {
         assert_eq!(xa, xb);
     }
 
+    /// A fresh run at a constant rate 0.1, without weight decay.
+    fn plain_spec(dir: &Path, total: u64) -> RunSpec<'_> {
+        RunSpec {
+            stage: "test",
+            dir,
+            resume: false,
+            schedule: LrSchedule {
+                peak: 0.1,
+                warmup: 0,
+                total,
+                floor: 0.0,
+            },
+            clip: 5.0,
+            weight_decay: 0.0,
+            seed: 0,
+            config_json: "{}",
+        }
+    }
+
     fn run(dir: &Path, iters: u64, resume: bool) -> Vec<f32> {
         let vm = VarMap::new();
         let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
@@ -465,27 +484,9 @@ mod tests {
         assert_eq!(la, lb);
         // a second fresh run into a used directory is refused
         let vm = VarMap::new();
-        let e = Trainer::open(
-            RunSpec {
-                stage: "test",
-                dir: &d.path().join("a"),
-                resume: false,
-                schedule: LrSchedule {
-                    peak: 0.1,
-                    warmup: 0,
-                    total: 1,
-                    floor: 0.0,
-                },
-                clip: 5.0,
-                weight_decay: 0.0,
-                seed: 0,
-                config_json: "{}",
-            },
-            &vm,
-            vec![],
-        )
-        .unwrap_err()
-        .to_string();
+        let e = Trainer::open(plain_spec(&d.path().join("a"), 1), &vm, vec![])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("--resume"), "{e}");
     }
 
@@ -496,21 +497,7 @@ mod tests {
         let lin = linear(3, 1, vb.pp("head")).unwrap();
         let d = tempfile::tempdir().unwrap();
         let mut tr = Trainer::open(
-            RunSpec {
-                stage: "test",
-                dir: d.path(),
-                resume: false,
-                schedule: LrSchedule {
-                    peak: 0.1,
-                    warmup: 0,
-                    total: 10,
-                    floor: 0.0,
-                },
-                clip: 5.0,
-                weight_decay: 0.0,
-                seed: 0,
-                config_json: "{}",
-            },
+            plain_spec(d.path(), 10),
             &vm,
             select_vars(&vm, &["head"], &[]),
         )
