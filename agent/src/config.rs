@@ -103,6 +103,60 @@ impl Config {
     }
 }
 
+impl Config {
+    /// The config at `path` (the CPU default when `None`) with `KEY=VALUE` overrides applied
+    /// before it is validated: `model.ablation.expert=graph`, `train.pretrain.gahp=0`. A value
+    /// is read as TOML (a number, a boolean, `"text"`, `[1, 2]`), else as a bare string.
+    pub fn load_with(path: Option<&Path>, sets: &[String]) -> Result<Config, ConfigError> {
+        let (text, path) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).map_err(|source| ConfigError::Io {
+                    path: p.to_path_buf(),
+                    source,
+                })?,
+                p.to_path_buf(),
+            ),
+            None => (
+                CPU_DEFAULT_TOML.to_string(),
+                PathBuf::from("configs/cpu.toml"),
+            ),
+        };
+        if sets.is_empty() {
+            return Config::parse(&text, &path);
+        }
+        let bad = |message: String| ConfigError::Parse {
+            path: path.clone(),
+            message,
+        };
+        let mut table: toml::Table = text.parse().map_err(|e| bad(format!("{e}")))?;
+        for kv in sets {
+            let (key, value) = kv
+                .split_once('=')
+                .ok_or_else(|| bad(format!("--set {kv}: expected KEY=VALUE")))?;
+            let value = format!("v = {value}")
+                .parse::<toml::Table>()
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_string()));
+            let mut parts: Vec<&str> = key.trim().split('.').collect();
+            let last = parts.pop().filter(|k| !k.is_empty());
+            let mut node = &mut table;
+            for p in parts {
+                let entry = node
+                    .entry(p.to_string())
+                    .or_insert_with(|| toml::Value::Table(Default::default()));
+                node = entry
+                    .as_table_mut()
+                    .ok_or_else(|| bad(format!("--set {kv}: `{p}` is not a table")))?;
+            }
+            let last = last.ok_or_else(|| bad(format!("--set {kv}: empty key")))?;
+            node.insert(last.to_string(), value);
+        }
+        let text = toml::to_string(&table).map_err(|e| bad(format!("--set: {e}")))?;
+        Config::parse(&text, &path)
+    }
+}
+
 /// The CPU default preset, compiled in so that it is found from any working directory.
 pub const CPU_DEFAULT_TOML: &str = include_str!("../../configs/cpu.toml");
 
@@ -146,6 +200,44 @@ mod tests {
     use super::*;
 
     const GOOD: &str = include_str!("../../configs/tiny.toml");
+
+    #[test]
+    fn set_overrides_nested_values_before_validation() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("c.toml");
+        std::fs::write(&p, GOOD).unwrap();
+        let sets = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let c = Config::load_with(
+            Some(&p),
+            &sets(&[
+                "model.ablation.expert=graph",
+                "model.ablation.mgaf=false",
+                "train.pretrain.gahp=0",
+                "model.gah_use=also_finetune",
+            ]),
+        )
+        .unwrap();
+        assert_eq!(
+            c.model.ablation.expert,
+            crate::model::policy::TrainedExpert::Graph
+        );
+        assert!(!c.model.ablation.mgaf);
+        assert_eq!(c.train.pretrain.gahp, 0.0);
+        assert_eq!(c.model.gah_use, crate::model::booster::GahUse::AlsoFinetune);
+        // a wrong key or value is refused with the field's name, as in a file
+        let e = Config::load_with(Some(&p), &sets(&["model.ablation.expret=graph"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("expret"), "{e}");
+        let e = Config::load_with(Some(&p), &sets(&["model.ablation.expert=both"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model.ablation.expert"), "{e}");
+        let e = Config::load_with(Some(&p), &sets(&["model.hidden"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("KEY=VALUE"), "{e}");
+    }
 
     #[test]
     fn parses_a_good_config() {

@@ -39,6 +39,10 @@ pub struct TrainArgs {
     /// Use N train episodes spread over the split, 0 for all (overrides the config's; pretrain and finetune).
     #[arg(long)]
     pub episodes: Option<usize>,
+    /// Override a config value (repeatable): `--set model.ablation.expert=graph`,
+    /// `--set model.gah_use=also_finetune`, `--set train.pretrain.gahp=0`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
 struct Setup {
@@ -50,10 +54,7 @@ struct Setup {
 }
 
 fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
-    let cfg = match &a.config {
-        Some(p) => Config::load(p)?,
-        None => Config::cpu_default(),
-    };
+    let cfg = Config::load_with(a.config.as_deref(), &a.set)?;
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let (dir, resume) = match (&a.resume, &a.out) {
         (Some(d), _) => (d.clone(), true),
@@ -64,7 +65,7 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
     if let (Some(init), false) = (&a.init, resume) {
         let init = resolve(init);
         agent
-            .load_checkpoint(&init)
+            .init_from(&init)
             .with_context(|| format!("--init {}", init.display()))?;
         tracing::info!("initialised from {}", init.display());
     }

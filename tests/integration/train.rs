@@ -138,7 +138,11 @@ fn a_tiny_config_overfits_a_handful_of_episodes_and_then_navigates_them() {
     );
 }
 
+// feature dropout and the experts' losses on: the masks come from the run's RNG, so resume
+// must restore it exactly
 const SHORT: &str = r#"
+feat_dropout = 0.3
+expert_loss = 1.0
 [eval]
 candidates = "oracle"
 
@@ -294,6 +298,39 @@ fn init_from_another_config_is_refused() {
         err.contains("another config") && err.contains("hidden"),
         "{err}"
     );
+    // an ablation variant (`--set model.ablation.*`) starts from the full model's checkpoint
+    let full = d.path().join("full.safetensors");
+    ok(&stbooster()
+        .arg("init-checkpoint")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&full)
+        .output()
+        .unwrap());
+    let variant = d.path().join("graph-only");
+    ok(&run(
+        "pretrain",
+        &cfg,
+        &[
+            "--init",
+            full.to_str().unwrap(),
+            "--set",
+            "model.ablation.expert=graph",
+            "--set",
+            "model.ablation.mgaf=false",
+            "--iterations",
+            "2",
+            "--out",
+            variant.to_str().unwrap(),
+        ],
+    ));
+    let meta =
+        stbooster::model::checkpoint::read_config(&variant.join("model.safetensors")).unwrap();
+    assert!(
+        meta.contains(r#""ablation":{"expert":"graph","mgaf":false}"#),
+        "{meta}"
+    );
 }
 
 /// `train-waypoints` trains, reports the matched fraction, and writes its files.
@@ -329,7 +366,7 @@ fn finetune_runs_online_validates_and_keeps_the_best() {
     let d = tempfile::tempdir().unwrap();
     let cfg = tiny_config(
         d.path(),
-        "[eval]\ncandidates = \"oracle\"\n[train.finetune]\niterations = 4\nteacher_interval = 2\nval_every = 2\nval_episodes = 1\ncheckpoint_every = 2\ntrain_text = false\n",
+        "feat_dropout = 0.3\nexpert_loss = 1.0\n[eval]\ncandidates = \"oracle\"\n[train.finetune]\niterations = 4\nteacher_interval = 2\nval_every = 2\nval_episodes = 1\ncheckpoint_every = 2\ntrain_text = false\n",
     );
     let out = d.path().join("ft");
     ok(&run("finetune", &cfg, &["--out", out.to_str().unwrap()]));

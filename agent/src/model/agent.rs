@@ -246,12 +246,27 @@ impl Agent {
         Ok(checkpoint::save(&self.vars, &self.config_json(), path)?)
     }
 
-    /// Loads trained weights; refuses a checkpoint made with another config.
+    /// Loads trained weights; refuses a checkpoint made with another config. `model.gah_use`
+    /// is not compared: it says whether fine-tuning ran the GAH, and evaluation uses it either
+    /// way (`eval --gah` decides).
     pub fn load_checkpoint(&self, path: &Path) -> Result<()> {
-        Ok(checkpoint::load(
+        Ok(checkpoint::load_matching(
             &self.vars,
             path,
             Some(&self.config_json()),
+            &["model.gah_use"],
+        )?)
+    }
+
+    /// Loads the weights a training run starts from (`--init`): as [`Self::load_checkpoint`],
+    /// and the ablation switches (`model.ablation`) may differ too, so that every variant of the
+    /// ablation starts from the same trained waypoint predictor or pretraining.
+    pub fn init_from(&self, path: &Path) -> Result<()> {
+        Ok(checkpoint::load_matching(
+            &self.vars,
+            path,
+            Some(&self.config_json()),
+            &["model.gah_use", "model.ablation"],
         )?)
     }
 

@@ -21,6 +21,7 @@ use super::nn::{additive_mask, softmax, LinearLn};
 use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
 use super::pano::PanoEncoder;
 use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
+use super::policy::{Expert, TrainedExpert};
 use super::topo_map::{NodeId, NodeKind, TopoMap, STOP};
 use super::waypoint::{heatmap_probs, nms, Candidate, WaypointPredictor};
 use super::ModelConfig;
@@ -516,6 +517,12 @@ impl StBooster {
                 .map(|&id| out.tokens.iter().position(|&t| t == id).unwrap_or(0))
                 .unwrap_or(0)
         } else {
+            // a model trained with one expert acts by the fused logits it was trained on
+            // (γ fixed: they are that expert's), unless another expert is asked for
+            let expert = match (self.cfg.ablation.expert, expert) {
+                (TrainedExpert::Hybrid, e) | (_, e @ (Expert::Graph | Expert::Grid)) => e,
+                _ => Expert::Fused,
+            };
             super::policy::decide_expert(&out.logits, &out.layout, expert)?
         };
         let choice = match out.tokens[chosen] {
@@ -639,6 +646,51 @@ mod tests {
             .decide(&mut m0, &t, &obs(0.0, 0.0, 0.0, 1, &c0), true, false)
             .unwrap();
         assert_eq!(d.candidates, d.fused_candidates);
+    }
+
+    /// The trained ablation's switches: a fixed gate makes the fused logits one expert's, and
+    /// without MGAF no gradient reaches GF or MF (the maps are not fused).
+    #[test]
+    fn the_ablation_switches_fix_the_gate_and_cut_the_fusion() {
+        use crate::model::policy::TrainedExpert;
+        let run = |expert: TrainedExpert, mgaf: bool| {
+            let mut cfg = ModelConfig::tiny();
+            cfg.ablation = crate::model::Ablation { expert, mgaf };
+            let vm = VarMap::new();
+            let vb = crate::model::init::seeded_builder(&vm, 3, DType::F32, &Device::Cpu);
+            let net = StBooster::new(vb, &cfg).unwrap();
+            let mut mem = net.memory();
+            let t = text(&cfg);
+            net.decide(&mut mem, &t, &obs(0.0, 0.0, 0.0, 1, &cfg), false, false)
+                .unwrap();
+            let (d, out) = net
+                .decide(&mut mem, &t, &obs(0.0, -1.0, 0.2, 2, &cfg), false, false)
+                .unwrap();
+            let grads = out.logits.fused.sum_all().unwrap().backward().unwrap();
+            let reached = |part: &str| {
+                vm.data()
+                    .lock()
+                    .unwrap()
+                    .iter()
+                    .filter(|(n, _)| n.contains(part))
+                    .any(|(_, v)| grads.get(v.as_tensor()).is_some())
+            };
+            (d, out, reached("mgaf.gf."), reached("mgaf.mf."))
+        };
+        let (d, out, gf, mf) = run(TrainedExpert::Graph, true);
+        assert_eq!(d.gamma, 1.0);
+        assert_eq!(
+            out.logits.fused.to_vec1::<f32>().unwrap(),
+            out.logits.graph.to_vec1::<f32>().unwrap()
+        );
+        assert!(gf && mf, "with MGAF both fusions are trained");
+        let (d, out, _, _) = run(TrainedExpert::Grid, true);
+        assert_eq!(d.gamma, 0.0);
+        let fused: Vec<f32> = out.logits.fused.to_vec1().unwrap();
+        let grid: Vec<f32> = out.logits.grid.to_vec1().unwrap();
+        assert_eq!(fused[0], grid[out.layout.centre_cell]);
+        let (_, _, gf, mf) = run(TrainedExpert::Hybrid, false);
+        assert!(!gf && !mf, "without MGAF neither GF nor MF takes part");
     }
 
     #[test]

@@ -269,14 +269,31 @@ pub fn read_config(path: &Path) -> Result<String> {
 /// Loads a checkpoint into `vars` (which the model built): every variable must be in the file
 /// with its shape; when `expected_config` is given the stored config must equal it.
 pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result<()> {
+    load_matching(vars, path, expected_config, &[])
+}
+
+/// [`load`], the config compared without the fields at the dotted paths in `ignore` (switches
+/// that change what runs, not which weights exist, e.g. `model.gah_use`).
+pub fn load_matching(
+    vars: &VarMap,
+    path: &Path,
+    expected_config: Option<&str>,
+    ignore: &[&str],
+) -> Result<()> {
     let bytes = read_bytes(path)?;
     if let Some(want) = expected_config {
         let got = read_config(path)?;
-        let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s).ok();
-        if parse(&got) != parse(want) {
+        let parse = |s: &str| {
+            serde_json::from_str::<serde_json::Value>(s)
+                .ok()
+                .map(|v| without(v, ignore))
+        };
+        let (g, w) = (parse(&got), parse(want));
+        if g != w {
+            let text = |v: Option<serde_json::Value>| v.map(|v| v.to_string()).unwrap_or_default();
             return Err(CheckpointError::ConfigMismatch {
                 path: path.to_path_buf(),
-                detail: first_difference(&got, want),
+                detail: first_difference(&text(g), &text(w)),
             });
         }
     }
@@ -323,6 +340,19 @@ pub fn load(vars: &VarMap, path: &Path, expected_config: Option<&str>) -> Result
         })?;
     }
     Ok(())
+}
+
+/// `v` without the fields at the dotted paths `ignore`.
+fn without(mut v: serde_json::Value, ignore: &[&str]) -> serde_json::Value {
+    for p in ignore {
+        let mut keys: Vec<&str> = p.split('.').collect();
+        let Some(last) = keys.pop() else { continue };
+        let parent = keys.into_iter().try_fold(&mut v, |node, k| node.get_mut(k));
+        if let Some(serde_json::Value::Object(m)) = parent {
+            m.remove(last);
+        }
+    }
+    v
 }
 
 /// The first top-level config field whose value differs, for the mismatch message.
@@ -412,6 +442,33 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("`hidden`") && e.contains('8'), "{e}");
+    }
+
+    #[test]
+    fn switches_named_in_ignore_may_differ_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = VarMap::new();
+        model(&a, 3);
+        let p = dir.path().join("a.safetensors");
+        save(&a, r#"{"model": {"hidden": 4, "gah_use": "off"}}"#, &p).unwrap();
+        let other =
+            r#"{"model": {"hidden": 4, "gah_use": "eval_only", "ablation": {"mgaf": false}}}"#;
+        let e = load(&a, &p, Some(other)).unwrap_err().to_string();
+        assert!(e.contains("`model.ablation`"), "{e}");
+        let e = load_matching(&a, &p, Some(other), &["model.ablation"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`model.gah_use`"), "{e}");
+        load_matching(&a, &p, Some(other), &["model.ablation", "model.gah_use"]).unwrap();
+        let e = load_matching(
+            &a,
+            &p,
+            Some(r#"{"model": {"hidden": 8, "gah_use": "off"}}"#),
+            &["model.ablation", "model.gah_use"],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("`model.hidden`"), "{e}");
     }
 
     #[test]

@@ -6,6 +6,10 @@
 //! 4. GCMT: `M̃ = GCMT(CE(M_t), I)`;
 //! 5. Node2Cell: `M̃^f = MF([Σ_i D_i ⊙ ñ_i ; M̃])` with `MF = LN(Linear(2h → h))`.
 //!
+//! `model.ablation.mgaf = false` (the paper's "w/o MGAF") skips steps 2's fusion and 5: the nodes
+//! enter TCMT with their own features and GCMT's output is the grid's. Cell2Node still gives the
+//! current node's cell feature, which the map stores.
+//!
 //! With more than one pass, a pass's outputs are the next pass's `G` and `M` (NE and CE, the
 //! embeddings, are added in the first pass only).
 
@@ -66,6 +70,8 @@ pub struct Mgaf {
     gcmt: Gcmt,
     mf: LinearLn,
     passes: usize,
+    /// `model.ablation.mgaf`: Cell2Node → GF and Node2Cell → MF on (else skipped).
+    fuse: bool,
 }
 
 impl Mgaf {
@@ -80,6 +86,7 @@ impl Mgaf {
             gcmt: Gcmt::new(vb.pp("gcmt"), cfg)?,
             mf: LinearLn::new(vb.pp("mf"), 2 * h, h, eps)?,
             passes: cfg.mgaf_passes.max(1),
+            fuse: cfg.ablation.mgaf,
         })
     }
 
@@ -95,10 +102,13 @@ impl Mgaf {
             if pass == 0 {
                 current = cur;
             }
-            // 2. GF
-            let gf = self
-                .gf
-                .forward(&Tensor::cat(&[&g_prime.unsqueeze(0)?, &g], 2)?)?;
+            // 2. GF (without MGAF the nodes keep their own features)
+            let gf = if self.fuse {
+                self.gf
+                    .forward(&Tensor::cat(&[&g_prime.unsqueeze(0)?, &g], 2)?)?
+            } else {
+                g.clone()
+            };
             // 3. TCMT
             let gf = if pass == 0 {
                 self.ne.forward(&gf, x.steps, &x.positions)?
@@ -116,8 +126,12 @@ impl Mgaf {
             };
             let m_tilde = self.gcmt.forward(&me, &x.text, x.text_mask.as_ref())?;
             // 5. Node2Cell + MF
-            let projected = x.node_to_cell.matmul(&g_tilde.squeeze(0)?)?.unsqueeze(0)?;
-            m = self.mf.forward(&Tensor::cat(&[&projected, &m_tilde], 2)?)?;
+            m = if self.fuse {
+                let projected = x.node_to_cell.matmul(&g_tilde.squeeze(0)?)?.unsqueeze(0)?;
+                self.mf.forward(&Tensor::cat(&[&projected, &m_tilde], 2)?)?
+            } else {
+                m_tilde
+            };
             g = g_tilde;
         }
         Ok(MgafOutputs {

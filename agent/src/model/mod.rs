@@ -51,6 +51,40 @@ pub struct ModelConfig {
     /// Where the GAH is used.
     #[serde(default)]
     pub gah_use: booster::GahUse,
+    /// The paper's trained ablation (its "MGAF × VGWG × expert" table): which expert acts and
+    /// whether MGAF fuses the two maps. Left out of a checkpoint's config at its default, so
+    /// the full model's checkpoints read the same as before the switches existed.
+    #[serde(default, skip_serializing_if = "Ablation::is_full")]
+    pub ablation: Ablation,
+}
+
+/// `[model.ablation]`: switches that change what runs, not which weights exist.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Ablation {
+    /// The expert that acts, in training and at inference: `hybrid` (both, fused by the gate),
+    /// `graph` (the gate fixed at γ = 1: topological-only) or `grid` (γ = 0: grid-only, the
+    /// backtrack logit standing for far ghosts).
+    pub expert: policy::TrainedExpert,
+    /// MGAF's fusion of the two granularities; `false`: no Cell2Node into the nodes and no
+    /// Node2Cell into the grid (TCMT and GCMT see only their own map).
+    pub mgaf: bool,
+}
+
+impl Default for Ablation {
+    fn default() -> Self {
+        Ablation {
+            expert: policy::TrainedExpert::Hybrid,
+            mgaf: true,
+        }
+    }
+}
+
+impl Ablation {
+    /// The full model (every part on).
+    pub fn is_full(&self) -> bool {
+        *self == Ablation::default()
+    }
 }
 
 impl ModelConfig {
@@ -80,6 +114,7 @@ impl ModelConfig {
             grid: grid_map::GridConfig::default(),
             gah: gah::GahConfig::default(),
             gah_use: booster::GahUse::EvalOnly,
+            ablation: Ablation::default(),
         }
     }
 }

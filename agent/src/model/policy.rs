@@ -52,11 +52,33 @@ pub struct ActionLogits {
     pub fused: Tensor,
 }
 
+/// The expert a model is trained and run with (`model.ablation.expert`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainedExpert {
+    #[default]
+    Hybrid,
+    Graph,
+    Grid,
+}
+
+impl TrainedExpert {
+    /// The gate's fixed value (`None`: learned).
+    pub fn fixed_gate(self) -> Option<f64> {
+        match self {
+            TrainedExpert::Hybrid => None,
+            TrainedExpert::Graph => Some(1.0),
+            TrainedExpert::Grid => Some(0.0),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Policy {
     graph: Head,
     grid: Head,
     gate: Head,
+    fixed_gate: Option<f64>,
 }
 
 impl Policy {
@@ -66,6 +88,7 @@ impl Policy {
             graph: Head::new(vb.pp("graph_expert"), h, h, 1, eps)?,
             grid: Head::new(vb.pp("grid_expert"), h, h, 1, eps)?,
             gate: Head::new(vb.pp("gate"), 2 * h, h, 1, eps)?,
+            fixed_gate: cfg.ablation.expert.fixed_gate(),
         })
     }
 
@@ -94,12 +117,15 @@ impl Policy {
         let a_m = self.grid.forward(grid)?.squeeze(0)?.squeeze(D::Minus1)?;
         let stop_tok = graph.get(0)?.get(0)?;
         let centre = grid.get(0)?.get(layout.centre_cell)?;
-        let gamma = candle_nn::ops::sigmoid(
-            &self
-                .gate
-                .forward(&Tensor::cat(&[&stop_tok, &centre], 0)?.unsqueeze(0)?)?
-                .squeeze(0)?,
-        )?;
+        let gamma = match self.fixed_gate {
+            Some(g) => Tensor::full(g as f32, 1, dev)?,
+            None => candle_nn::ops::sigmoid(
+                &self
+                    .gate
+                    .forward(&Tensor::cat(&[&stop_tok, &centre], 0)?.unsqueeze(0)?)?
+                    .squeeze(0)?,
+            )?,
+        };
         // local logit per node: stop → centre cell, current candidates → their cell,
         // other ghosts → the backtrack logit, visited → 0 (masked anyway)
         let mut cell_of_node: Vec<Option<usize>> = vec![None; n];

@@ -15,6 +15,11 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// Where `pretrain` caches encoder features (keyed by encoder, scene and pose).
     pub cache_dir: PathBuf,
+    /// Dropout on the RGB features in pretraining and fine-tuning (DUET/ETPNav: 0.4; 0: off).
+    pub feat_dropout: f64,
+    /// Weight of the experts' own cross-entropies added to HSAP's fused one (0: the fused loss
+    /// alone, as SPEC §4 states HSAP; DUET's pretraining sums all three).
+    pub expert_loss: f64,
     pub waypoints: WaypointTrainConfig,
     pub pretrain: PretrainConfig,
     pub finetune: FinetuneConfig,
@@ -26,10 +31,31 @@ impl Default for TrainConfig {
             clip_norm: 5.0,
             weight_decay: 0.01,
             cache_dir: PathBuf::from("cache"),
+            feat_dropout: 0.0,
+            expert_loss: 0.0,
             waypoints: WaypointTrainConfig::default(),
             pretrain: PretrainConfig::default(),
             finetune: FinetuneConfig::default(),
         }
+    }
+}
+
+impl TrainConfig {
+    /// The shared settings' ranges, as an error naming the field.
+    pub fn check(&self) -> Result<(), String> {
+        if !(0.0..1.0).contains(&self.feat_dropout) {
+            return Err(format!(
+                "train.feat_dropout = {} must be in [0, 1)",
+                self.feat_dropout
+            ));
+        }
+        if !(self.expert_loss >= 0.0 && self.expert_loss.is_finite()) {
+            return Err(format!(
+                "train.expert_loss = {} must be ≥ 0",
+                self.expert_loss
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -143,5 +169,23 @@ impl Default for FinetuneConfig {
             train_text: true,
             seed: 0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TrainConfig;
+
+    #[test]
+    fn out_of_range_regularisers_are_refused_by_name() {
+        assert!(TrainConfig::default().check().is_ok());
+        let mut c = TrainConfig {
+            feat_dropout: 1.0,
+            ..Default::default()
+        };
+        assert!(c.check().unwrap_err().contains("train.feat_dropout = 1"));
+        c.feat_dropout = 0.4;
+        c.expert_loss = -1.0;
+        assert!(c.check().unwrap_err().contains("train.expert_loss = -1"));
     }
 }

@@ -14,6 +14,7 @@ use stbooster_scenes::episodes::Episode;
 use stbooster_simbridge::{BridgeSimulator, Panorama, Simulator};
 
 use super::config::TrainConfig;
+use super::dropout::feature_dropout;
 use super::losses;
 use super::optim::{teacher_ratio, LrSchedule};
 use super::pretrain::{encode_text, policy_vars};
@@ -67,7 +68,7 @@ fn run_episode(
     pano: &mut Panorama,
     ep: &Episode,
     ecfg: &EvalConfig,
-    train_text: bool,
+    tcfg: &TrainConfig,
     ratio: f64,
     rng: &mut rand_chacha::ChaCha8Rng,
     graphs: &mut std::collections::BTreeMap<String, stbooster_scenes::viewpoints::ViewpointGraph>,
@@ -79,8 +80,12 @@ fn run_episode(
     let t = Instant::now();
     sim.reset(ep).map_err(|e| e.to_string())?;
     sim_s += t.elapsed().as_secs_f64();
-    let text = encode_text(agent, &ep.instruction.instruction_text, train_text)
-        .map_err(|e| e.to_string())?;
+    let text = encode_text(
+        agent,
+        &ep.instruction.instruction_text,
+        tcfg.finetune.train_text,
+    )
+    .map_err(|e| e.to_string())?;
     let mut mem = agent.net.memory();
     let use_gah = agent.model_cfg.gah_use == GahUse::AlsoFinetune;
     let (mut terms, mut correct, mut decisions, mut actions) = (vec![], 0, 0, 0usize);
@@ -92,6 +97,7 @@ fn run_episode(
         sim_s += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let obs = detached(agent.observe(pano, pose).map_err(|e| e.to_string())?);
+        let obs = feature_dropout(&obs, tcfg.feat_dropout, rng).map_err(|e| e.to_string())?;
         encode_s += t.elapsed().as_secs_f64();
         let given = match ecfg.candidates {
             CandidateSource::Predictor => None,
@@ -131,7 +137,9 @@ fn run_episode(
         };
         sim_s += t.elapsed().as_secs_f64();
         decisions += 1;
-        if let Some((l, ok)) = losses::hsap(&out, teacher).map_err(|e| e.to_string())? {
+        if let Some((l, ok)) =
+            losses::hsap(&out, teacher, tcfg.expert_loss).map_err(|e| e.to_string())?
+        {
             terms.push(l);
             correct += ok as usize;
         }
@@ -206,6 +214,7 @@ pub fn finetune(
     mut progress: impl FnMut(u64, &serde_json::Value),
 ) -> Result<Trainer> {
     let fc = &tcfg.finetune;
+    tcfg.check().map_err(TrainError::Invalid)?;
     if episodes.is_empty() {
         return Err(TrainError::Invalid("finetune: no train episodes".into()));
     }
@@ -242,7 +251,7 @@ pub fn finetune(
             &mut pano,
             ep,
             ecfg,
-            fc.train_text,
+            tcfg,
             ratio,
             &mut tr.rng,
             &mut graphs,

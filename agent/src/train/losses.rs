@@ -9,15 +9,18 @@ use crate::model::booster::PassOutput;
 use crate::model::gah::{gah_loss, gah_target, GahGrid};
 use crate::model::grid_map::world_to_ego;
 use crate::model::nn::log_softmax;
-use crate::model::policy::argmax;
+use crate::model::policy::{argmax, ActionLayout, ActionLogits};
 use crate::model::topo_map::{NodeId, STOP};
 use crate::model::ModelConfig;
 
 /// HSAP on a pass: `target` is the teacher's ghost (`None` = STOP). Returns the loss and whether
 /// the fused logits' argmax already picks it; `None` when the target is not among the tokens.
+/// With `expert_weight` > 0 the experts' own cross-entropies are added, times that weight
+/// ([`expert_terms`]).
 pub fn hsap(
     out: &PassOutput,
     target: Option<NodeId>,
+    expert_weight: f64,
 ) -> candle_core::Result<Option<(Tensor, bool)>> {
     let id = target.unwrap_or(STOP);
     let Some(k) = out.tokens.iter().position(|&t| t == id) else {
@@ -25,7 +28,45 @@ pub fn hsap(
     };
     let logp = log_softmax(&out.logits.fused, D::Minus1)?;
     let fused: Vec<f32> = out.logits.fused.to_vec1()?;
-    Ok(Some((logp.get(k)?.neg()?, argmax(&fused) == k)))
+    let mut loss = logp.get(k)?.neg()?;
+    if expert_weight > 0.0 {
+        loss = (loss + (expert_terms(&out.logits, &out.layout, k)? * expert_weight)?)?;
+    }
+    Ok(Some((loss, argmax(&fused) == k)))
+}
+
+/// The experts' own cross-entropies against the teacher's token `k` (DUET's pretraining adds
+/// its global and local action losses to the fused one the same way): the graph expert `a^G`
+/// over `[stop; visited (masked); ghosts]`, and, when the target is stop or a current
+/// candidate, the grid expert over its local choices `[centre cell; current candidates' cells]`.
+/// The inference rule reads `argmax a^G` first, which the fused loss alone does not train.
+pub fn expert_terms(
+    logits: &ActionLogits,
+    layout: &ActionLayout,
+    k: usize,
+) -> candle_core::Result<Tensor> {
+    let graph = log_softmax(&logits.graph, D::Minus1)?.get(k)?.neg()?;
+    let local_k = if k == 0 {
+        Some(0)
+    } else {
+        layout
+            .current
+            .iter()
+            .position(|&(node, _)| node == k)
+            .map(|i| i + 1)
+    };
+    let Some(j) = local_k else {
+        return Ok(graph);
+    };
+    let cells: Vec<u32> = std::iter::once(layout.centre_cell)
+        .chain(layout.current.iter().map(|&(_, c)| c))
+        .map(|c| c as u32)
+        .collect();
+    let n = cells.len();
+    let idx = Tensor::from_vec(cells, n, logits.grid.device())?;
+    let local = logits.grid.index_select(&idx, 0)?;
+    let grid = log_softmax(&local, D::Minus1)?.get(j)?.neg()?;
+    graph + grid
 }
 
 /// `H*_t` for `next_reference` seen from `pose`, `[1, rows, cols]`.
@@ -63,6 +104,7 @@ pub fn mean(losses: &[Tensor]) -> candle_core::Result<Option<Tensor>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::policy::NodeKind;
 
     /// The GAHP target for a known next waypoint peaks at its cell with ρ = 10.
     #[test]
@@ -86,5 +128,44 @@ mod tests {
             "peak at ({f}, {l})"
         );
         assert!((v[k] - cfg.gah.rho as f32).abs() < 1e-4, "peak {}", v[k]);
+    }
+
+    fn logits(graph: Vec<f32>, grid: Vec<f32>) -> ActionLogits {
+        let dev = Device::Cpu;
+        let n = graph.len();
+        ActionLogits {
+            graph: Tensor::from_vec(graph, n, &dev).unwrap(),
+            fused: Tensor::zeros(n, candle_core::DType::F32, &dev).unwrap(),
+            grid: Tensor::from_vec(grid.clone(), grid.len(), &dev).unwrap(),
+            gamma: Tensor::new(&[0.5f32], &dev).unwrap(),
+        }
+    }
+
+    /// The graph expert's cross-entropy always; the grid expert's over [centre; current cells]
+    /// only when the target is stop or a current candidate.
+    #[test]
+    fn the_expert_terms_are_each_experts_cross_entropy() {
+        use NodeKind::*;
+        let layout = ActionLayout {
+            kinds: vec![Stop, Visited, Ghost, Ghost],
+            current: vec![(3, 2)],
+            visited_cells: vec![],
+            centre_cell: 1,
+        };
+        let l = logits(vec![0.0, -1e4, 1.0, 2.0], vec![5.0, 0.5, 1.5, 9.0]);
+        let lse = |v: &[f64]| v.iter().map(|x| x.exp()).sum::<f64>().ln();
+        let ce_graph = |k: usize| lse(&[0.0, 1.0, 2.0]) - [0.0, 0.0, 1.0, 2.0][k];
+        let ce_grid = |j: usize| lse(&[0.5, 1.5]) - [0.5, 1.5][j];
+        let got = |k| {
+            expert_terms(&l, &layout, k)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        // a ghost that is not a current candidate: the graph term alone
+        assert!((got(2) - ce_graph(2)).abs() < 1e-5);
+        // the current candidate at cell 2: both, the grid over cells [1, 2]
+        assert!((got(3) - ce_graph(3) - ce_grid(1)).abs() < 1e-5);
+        assert!((got(0) - ce_graph(0) - ce_grid(0)).abs() < 1e-5);
     }
 }

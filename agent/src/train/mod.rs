@@ -3,6 +3,7 @@
 //! → student forcing), on one run-directory format with exact resume ([`state`]).
 
 pub mod config;
+pub mod dropout;
 pub mod finetune;
 pub mod losses;
 pub mod mlm;

@@ -12,6 +12,7 @@ use std::time::Instant;
 use rand::Rng;
 
 use super::config::TrainConfig;
+use super::dropout::feature_dropout;
 use super::losses;
 use super::mlm::mlm_loss;
 use super::optim::LrSchedule;
@@ -91,13 +92,19 @@ pub fn rollout_loss(
     r: &Rollout,
     text: &EncodedText,
     task: Task,
+    tcfg: &TrainConfig,
+    rng: &mut impl Rng,
 ) -> Result<RolloutLoss> {
     let net = &agent.net;
     let mut mem = net.memory();
     let mut terms = vec![];
     let mut correct = 0;
     for s in &r.steps {
-        let obs = cache.get(&r.scene_id, s.pose(), &agent.device)?;
+        let obs = feature_dropout(
+            &cache.get(&r.scene_id, s.pose(), &agent.device)?,
+            tcfg.feat_dropout,
+            rng,
+        )?;
         let (_, out) = net.decide_with(
             &mut mem,
             text,
@@ -109,7 +116,7 @@ pub fn rollout_loss(
         )?;
         match task {
             Task::Hsap => {
-                if let Some((l, ok)) = losses::hsap(&out, s.teacher)? {
+                if let Some((l, ok)) = losses::hsap(&out, s.teacher, tcfg.expert_loss)? {
                     terms.push(l);
                     correct += ok as usize;
                 }
@@ -151,6 +158,7 @@ pub fn pretrain(
     mut progress: impl FnMut(u64, &serde_json::Value),
 ) -> Result<Trainer> {
     let pc = &tcfg.pretrain;
+    tcfg.check().map_err(TrainError::Invalid)?;
     if !pc.train_text && pc.mlm > 0.0 {
         return Err(TrainError::Invalid(
             "train.pretrain.mlm > 0 needs train.pretrain.train_text = true (MLM trains the text encoder)".into(),
@@ -213,7 +221,7 @@ pub fn pretrain(
                         t
                     }
                 };
-                let rl = rollout_loss(agent, cache, r, &text, task)?;
+                let rl = rollout_loss(agent, cache, r, &text, task, tcfg, &mut tr.rng)?;
                 let acc = (task == Task::Hsap && rl.decisions > 0)
                     .then(|| rl.correct as f64 / rl.decisions as f64);
                 (rl.loss, acc)
