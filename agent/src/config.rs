@@ -153,7 +153,8 @@ impl Config {
             node.insert(last.to_string(), value);
         }
         let text = toml::to_string(&table).map_err(|e| bad(format!("--set: {e}")))?;
-        Config::parse(&text, &path)
+        // messages name the file and say that --set edited it (line numbers are the edited text's)
+        Config::parse(&text, Path::new(&format!("{} with --set", path.display())))
     }
 }
 

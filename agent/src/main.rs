@@ -191,7 +191,8 @@ struct EvalArgs {
     /// A worker silent for longer than this on one episode is killed and restarted.
     #[arg(long, default_value_t = 900)]
     episode_timeout_s: u64,
-    /// Set a disturbance (repeatable): `--set disturb.noise_level=0.3`.
+    /// Override a config value (repeatable): `--set disturb.noise_level=0.3`,
+    /// `--set eval.gah_delta=1e-4`, `--set model.ablation.expert=graph` (an ablation variant).
     #[arg(long = "set")]
     set: Vec<String>,
     /// Sweep a disturbance: `--sweep disturb.waypoint_ratio=0,0.1,0.2`; a run per level under
@@ -736,7 +737,14 @@ impl Prepared {
 
 fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     use stbooster::eval::run::{AgentKind, CandidateSource};
-    let mut cfg = load_config(a.config.as_deref())?;
+    // disturb.* and eval.gah_delta are checked here; any other key edits the config file's
+    // text before validation (e.g. model.ablation.expert=graph for an ablation variant)
+    let (special, rest): (Vec<String>, Vec<String>) = a
+        .set
+        .iter()
+        .cloned()
+        .partition(|kv| kv.starts_with("disturb.") || kv.starts_with("eval.gah_delta="));
+    let mut cfg = Config::load_with(a.config.as_deref(), &rest)?;
     if let Some(seed) = a.seed {
         cfg.eval.seed = seed;
     }
@@ -753,7 +761,7 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     if let Some(g) = a.gah {
         cfg.eval.gah = g;
     }
-    for kv in &a.set {
+    for kv in &special {
         let (k, v) = kv
             .split_once('=')
             .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
@@ -764,9 +772,7 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             cfg.eval.gah_delta = Some(v);
             continue;
         }
-        let key = k
-            .strip_prefix("disturb.")
-            .with_context(|| format!("--set {kv}: only disturb.* and eval.gah_delta can be set"))?;
+        let key = k.strip_prefix("disturb.").unwrap_or(k);
         cfg.disturb
             .set(key, v)
             .map_err(|e| anyhow::anyhow!("--set: {e}"))?;
