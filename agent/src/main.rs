@@ -723,6 +723,8 @@ struct Prepared {
     /// Indices into `file.episodes` of the selected episodes, in split order.
     selected: Vec<usize>,
     agent: Option<stbooster::model::agent::Agent>,
+    /// FNV-1a of the checkpoint file when the run uses it.
+    checkpoint_fnv: Option<String>,
 }
 
 impl Prepared {
@@ -802,6 +804,23 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     let needs_model = a.agent == AgentKind::Stbooster
         || (a.agent != AgentKind::ShortestPath
             && cfg.eval.candidates == CandidateSource::Predictor);
+    // the weights' content, so that a rerun into a run directory with a retrained checkpoint at
+    // the same path is refused instead of resuming the old weights' episodes
+    let checkpoint_fnv = if needs_model {
+        let ck = stbooster::model::agent::resolve(
+            a.checkpoint
+                .as_deref()
+                .unwrap_or(Path::new("checkpoints/cpu.safetensors")),
+        );
+        std::fs::read(&ck).ok().map(|b| {
+            format!(
+                "{:016x}",
+                stbooster::train::rollout::fnv(0xcbf2_9ce4_8422_2325, &b)
+            )
+        })
+    } else {
+        None
+    };
     let agent = if needs_model && load_model {
         let ck = a
             .checkpoint
@@ -834,6 +853,7 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
         gt,
         selected,
         agent,
+        checkpoint_fnv,
     })
 }
 
@@ -870,18 +890,24 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
     runner.set_disturb(p.cfg.disturb.clone());
     // what this run is: a rerun into the same directory must be the same run to resume it
+    // (the config without `[train]`, which an evaluation does not read)
+    let mut config = serde_json::to_value(&p.cfg)?;
+    if let Some(m) = config.as_object_mut() {
+        m.remove("train");
+    }
     let identity = serde_json::json!({
         "split": a.split,
         "agent": a.agent.name(),
         "checkpoint": a.checkpoint,
-        "config": p.cfg,
+        "checkpoint_fnv": p.checkpoint_fnv,
+        "config": config,
     });
     let id_path = a.out.join("run.json");
     if id_path.is_file() {
         let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&id_path)?)
             .with_context(|| format!("{}: unreadable run description", id_path.display()))?;
         if old != identity {
-            let field = ["split", "agent", "checkpoint", "config"]
+            let field = ["split", "agent", "checkpoint", "checkpoint_fnv", "config"]
                 .into_iter()
                 .find(|k| old.get(k) != identity.get(k))
                 .unwrap_or("config");
