@@ -414,6 +414,46 @@ fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
         std::fs::read(a.join("episodes.jsonl")).unwrap(),
         std::fs::read(b.join("episodes.jsonl")).unwrap()
     );
+    // other weights at the same path (here the F16 export): a rerun into `a` is refused, not
+    // resumed with the old weights' episodes
+    let f16 = dir.path().join("tiny-f16.safetensors");
+    let res = stbooster()
+        .args(["export-checkpoint", "--config"])
+        .arg(repo.join("configs/tiny.toml"))
+        .arg("--from")
+        .arg(&ck)
+        .arg("--out")
+        .arg(&f16)
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    std::fs::rename(&f16, &ck).unwrap();
+    let res = stbooster()
+        .arg("eval")
+        .args(["--config", repo.join("configs/tiny.toml").to_str().unwrap()])
+        .args([
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--log",
+            "warn",
+        ])
+        .arg("--data")
+        .arg(small_data())
+        .arg("--out")
+        .arg(&a)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        !res.status.success() && err.contains("`checkpoint_fnv`"),
+        "{err}"
+    );
     let recs = records(&a);
     assert_eq!(recs.len(), 2);
     for r in &recs {
