@@ -533,8 +533,8 @@ fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
     );
 }
 
-/// What the shipped checkpoint must reach on the first 32 val_unseen episodes: it succeeds on 5
-/// of them (15.6%; 17.1% on all 129, random 3.9%: docs/RESULTS.md). The run is deterministic on
-/// one machine; the bar sits one episode lower (4 of 32) because a CPU with other SIMD kernels
+/// What the shipped checkpoint must reach on the first 32 val_unseen episodes: it succeeds on 8
+/// of them (25.0%; 33.3% on all 129, random 3.9%: docs/RESULTS.md). The run is deterministic on
+/// one machine; the bar sits one episode lower (7 of 32) because a CPU with other SIMD kernels
 /// may round differently and flip a decision. A checkpoint or a change that navigates worse fails.
-const SHIPPED_MIN_SR: f64 = 0.12;
+const SHIPPED_MIN_SR: f64 = 0.21;
