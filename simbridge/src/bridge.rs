@@ -38,6 +38,19 @@ impl std::fmt::Debug for BridgeSimulator {
     }
 }
 
+/// Closes the backend on the thread that owns the simulator. Dropping the `Py` handle alone would
+/// leave the close to Python's finaliser, which pyo3 defers to whichever thread attaches next:
+/// another simulator's thread (see `MujocoBackend._current`).
+impl Drop for BridgeSimulator {
+    fn drop(&mut self) {
+        Python::attach(|py| {
+            if let Err(e) = self.backend.bind(py).call_method0("close") {
+                tracing::warn!("closing the simulator backend: {}", py_err(py, "close", e));
+            }
+        });
+    }
+}
+
 impl BridgeSimulator {
     /// Starts Python (once per process) and creates the backend; `data_dir` holds `scenes/`.
     pub fn new(cfg: &SimConfig, data_dir: &Path) -> Result<BridgeSimulator> {

@@ -354,6 +354,40 @@ def test_two_backends_render_identical_pixels(room_dir: Path) -> None:
     np.testing.assert_array_equal(out[0][1], out[1][1])
 
 
+def test_closing_a_backend_mid_render_leaves_the_rendering_one_alone(
+    room_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A backend dropped on another thread is finalised (closed) wherever Python next runs its
+    decref or its cycle collector: possibly on a thread in the middle of another backend's render.
+    Closing must hand that thread its current GL context back, or the rest of the render draws and
+    reads with no context at all."""
+    import mujoco
+
+    a, b = (simbridge.make_backend("mujoco", make_config()) for _ in range(2))
+    try:
+        for x in (a, b):
+            x.load_scene(str(room_dir))
+        a.set_pose([0.4, 0.0, 0.7], yaw_quat(37.0))
+        want = panorama(a)
+        real_render = mujoco.mjr_render
+        closed = []
+
+        def render_then_close_b(*args: object) -> None:
+            real_render(*args)
+            if not closed:
+                closed.append(True)
+                b.close()
+
+        monkeypatch.setattr(mujoco, "mjr_render", render_then_close_b)
+        got = panorama(a)
+        assert closed
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+    finally:
+        a.close()
+        b.close()
+
+
 def test_closed_backend_refuses_calls(room_dir: Path) -> None:
     b = simbridge.make_backend("mujoco", make_config())
     b.load_scene(str(room_dir))

@@ -12,9 +12,11 @@ from the same render when their sizes are equal.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 #: mujoco picks its GL platform from MUJOCO_GL at its first import; too late if already imported.
@@ -478,10 +480,26 @@ class MujocoBackend(Backend):
 
     def _free_render_context(self) -> None:
         if self._con is not None:
-            self._gl.make_current()
-            self._con.free()
+            with self._current():
+                self._con.free()
             self._con = None
         self._scn = None
+
+    @contextlib.contextmanager
+    def _current(self) -> Iterator[None]:
+        """This backend's GL context current for the block, the thread's previous one after.
+
+        Freeing runs wherever Python finalises a dropped backend: its decref can be deferred to
+        another thread, its cycle collector runs at any allocation, so possibly in the middle of
+        another backend's render on this thread, which must get its context back.
+        """
+        as_current = getattr(self._gl, "as_current", None)
+        if as_current is None:  # GL platforms without it (OSMesa, GLFW)
+            self._gl.make_current()
+            yield
+        else:
+            with as_current():
+                yield
 
     def close(self) -> None:
         if self._closed:
@@ -493,7 +511,7 @@ class MujocoBackend(Backend):
         try:
             self._free_render_context()
         finally:
-            gl.free()
+            gl.free()  # (EGL: releases the thread's context only if it is this one)
             self._gl = None
             self._model = self._data = None
 
