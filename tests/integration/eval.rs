@@ -12,8 +12,9 @@ fn stbooster() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stbooster"))
 }
 
-fn eval(args: &[&str], data: &Path, out: &Path) -> std::process::Output {
-    let res = stbooster()
+/// `stbooster eval ARGS --data DATA --out OUT --log warn`, whatever its exit status.
+fn try_eval(args: &[&str], data: &Path, out: &Path) -> std::process::Output {
+    stbooster()
         .arg("eval")
         .args(args)
         .arg("--data")
@@ -22,13 +23,28 @@ fn eval(args: &[&str], data: &Path, out: &Path) -> std::process::Output {
         .arg(out)
         .args(["--log", "warn"])
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// [`try_eval`], which must succeed.
+fn eval(args: &[&str], data: &Path, out: &Path) -> std::process::Output {
+    let res = try_eval(args, data, out);
     assert!(
         res.status.success(),
         "{}",
         String::from_utf8_lossy(&res.stderr)
     );
     res
+}
+
+/// `stbooster ARGS` (a checkpoint command), which must succeed.
+fn succeed(args: &[&str]) {
+    let res = stbooster().args(args).output().unwrap();
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
 }
 
 fn summary(out: &Path) -> Summary {
@@ -305,26 +321,17 @@ fn disturbances_degrade_the_teacher_and_a_sweep_writes_its_rows_and_plot() {
     );
     assert!(image::open(out.join("sweep.png")).is_ok());
     // a bad key is named
-    let res = stbooster()
-        .args([
-            "eval",
-            "--agent",
-            "teacher",
-            "--candidates",
-            "oracle",
-            "--episodes",
-            "1",
-            "--set",
-            "disturb.wind=0.3",
-            "--log",
-            "warn",
-        ])
-        .arg("--data")
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("bad"))
-        .output()
-        .unwrap();
+    let args = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "1",
+        "--set",
+        "disturb.wind=0.3",
+    ];
+    let res = try_eval(&args, &data, &dir.path().join("bad"));
     assert!(!res.status.success());
     assert!(String::from_utf8_lossy(&res.stderr).contains("disturb.wind"));
 }
@@ -345,24 +352,18 @@ fn resuming_into_a_directory_of_another_run_is_refused() {
         small_data(),
         &out,
     );
-    let res = stbooster()
-        .args([
-            "eval",
+    let res = try_eval(
+        &[
             "--agent",
             "random",
             "--candidates",
             "oracle",
             "--episodes",
             "2",
-            "--log",
-            "warn",
-        ])
-        .arg("--data")
-        .arg(small_data())
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+        ],
+        small_data(),
+        &out,
+    );
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(
@@ -375,41 +376,24 @@ fn resuming_into_a_directory_of_another_run_is_refused() {
 fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
     let repo = crate::common::repo();
     let dir = tempfile::tempdir().unwrap();
+    let cfg = repo.join("configs/tiny.toml");
+    let cfg = cfg.to_str().unwrap();
     let ck = dir.path().join("tiny.safetensors");
-    let res = stbooster()
-        .args(["init-checkpoint", "--config"])
-        .arg(repo.join("configs/tiny.toml"))
-        .arg("--out")
-        .arg(&ck)
-        .output()
-        .unwrap();
-    assert!(
-        res.status.success(),
-        "{}",
-        String::from_utf8_lossy(&res.stderr)
-    );
-    let run = |name: &str| {
-        let out = dir.path().join(name);
-        let cfg = repo.join("configs/tiny.toml");
-        let cfg = cfg.to_str().unwrap();
-        let ckp = ck.to_str().unwrap();
-        eval(
-            &[
-                "--config",
-                cfg,
-                "--checkpoint",
-                ckp,
-                "--agent",
-                "stbooster",
-                "--episodes",
-                "2",
-            ],
-            small_data(),
-            &out,
-        );
-        out
-    };
-    let (a, b) = (run("a"), run("b"));
+    let ckp = ck.to_str().unwrap();
+    succeed(&["init-checkpoint", "--config", cfg, "--out", ckp]);
+    let args = [
+        "--config",
+        cfg,
+        "--checkpoint",
+        ckp,
+        "--agent",
+        "stbooster",
+        "--episodes",
+        "2",
+    ];
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    eval(&args, small_data(), &a);
+    eval(&args, small_data(), &b);
     assert_eq!(
         std::fs::read(a.join("episodes.jsonl")).unwrap(),
         std::fs::read(b.join("episodes.jsonl")).unwrap()
@@ -417,38 +401,18 @@ fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
     // other weights at the same path (here the F16 export): a rerun into `a` is refused, not
     // resumed with the old weights' episodes
     let f16 = dir.path().join("tiny-f16.safetensors");
-    let res = stbooster()
-        .args(["export-checkpoint", "--config"])
-        .arg(repo.join("configs/tiny.toml"))
-        .arg("--from")
-        .arg(&ck)
-        .arg("--out")
-        .arg(&f16)
-        .output()
-        .unwrap();
-    assert!(
-        res.status.success(),
-        "{}",
-        String::from_utf8_lossy(&res.stderr)
-    );
+    let f16p = f16.to_str().unwrap();
+    succeed(&[
+        "export-checkpoint",
+        "--config",
+        cfg,
+        "--from",
+        ckp,
+        "--out",
+        f16p,
+    ]);
     std::fs::rename(&f16, &ck).unwrap();
-    let res = stbooster()
-        .arg("eval")
-        .args(["--config", repo.join("configs/tiny.toml").to_str().unwrap()])
-        .args([
-            "--checkpoint",
-            ck.to_str().unwrap(),
-            "--episodes",
-            "2",
-            "--log",
-            "warn",
-        ])
-        .arg("--data")
-        .arg(small_data())
-        .arg("--out")
-        .arg(&a)
-        .output()
-        .unwrap();
+    let res = try_eval(&args, small_data(), &a);
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(
         !res.status.success() && err.contains("`checkpoint_fnv`"),
