@@ -117,6 +117,9 @@ struct GenerateArgs {
     val_seen_paths_per_house: usize,
     #[arg(long, default_value_t = GenerateOptions::default().eval_paths_per_house)]
     eval_paths_per_house: usize,
+    /// Further paths per train house for the `train_aug` split (pretraining's augmentation).
+    #[arg(long, default_value_t = GenerateOptions::default().aug_paths_per_house)]
+    aug_paths_per_house: usize,
     #[arg(long, default_value_t = GenerateOptions::default().instructions_per_path)]
     instructions_per_path: usize,
     #[arg(long, default_value_t = 2)]
@@ -377,6 +380,7 @@ fn scenes_generate(a: GenerateArgs) -> Result<ExitCode> {
         train_paths_per_house: a.train_paths_per_house,
         val_seen_paths_per_house: a.val_seen_paths_per_house,
         eval_paths_per_house: a.eval_paths_per_house,
+        aug_paths_per_house: a.aug_paths_per_house,
         instructions_per_path: a.instructions_per_path,
         threads: a.threads.max(1),
         ..GenerateOptions::default()

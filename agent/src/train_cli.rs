@@ -212,25 +212,41 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         tracing::warn!("no --init: the waypoint predictor is untrained (run train-waypoints first and pass its model.safetensors)");
     }
     let pc = s.cfg.train.pretrain.clone();
-    let file = split(&s.data, "train")?;
-    let eps = selected(&file, pc.episodes);
+    if let Err(e) = s.cfg.train.check() {
+        let file = a
+            .config
+            .as_ref()
+            .map_or("configs/cpu.toml".into(), |p| p.display().to_string());
+        anyhow::bail!("{file}: {e}");
+    }
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
     let cache = FeatureCache::new(&resolve(&s.cfg.train.cache_dir), &key);
     tracing::info!("feature cache {}", cache.root.display());
-    let spec = RolloutSpec {
-        split: "train",
-        source: s.cfg.eval.candidates,
-        data: &s.data,
-        max_decisions: s.cfg.eval.max_decisions,
-        max_actions: s.cfg.eval.max_actions,
-        teacher_stop_m: s.cfg.eval.teacher_stop_m,
-    };
-    let pb = bar(eps.len() as u64, "teacher rollouts (cached once)", 0);
-    let rollouts = build_rollouts(&cache, &spec, &eps, &s.agent, &mut sim, |i| {
-        pb.set_position(i as u64)
-    })?;
-    pb.finish_and_clear();
+    let mut rollouts = vec![];
+    for name in &pc.splits {
+        let file = split(&s.data, name)?;
+        let eps = selected(&file, pc.episodes);
+        let spec = RolloutSpec {
+            split: name,
+            source: s.cfg.eval.candidates,
+            data: &s.data,
+            max_decisions: s.cfg.eval.max_decisions,
+            max_actions: s.cfg.eval.max_actions,
+            teacher_stop_m: s.cfg.eval.teacher_stop_m,
+        };
+        let what = format!("{name}: teacher rollouts (cached once)");
+        let pb = bar(eps.len() as u64, &what, 0);
+        rollouts.extend(build_rollouts(
+            &cache,
+            &spec,
+            &eps,
+            &s.agent,
+            &mut sim,
+            |i| pb.set_position(i as u64),
+        )?);
+        pb.finish_and_clear();
+    }
     let decisions: usize = rollouts.iter().map(|r| r.steps.len()).sum();
     tracing::info!("{} rollouts, {decisions} decisions", rollouts.len());
     let pb = bar(pc.iterations, "pretrain", 0);

@@ -26,8 +26,13 @@ use crate::viewpoints::ViewpointGraph;
 /// Version of the generator; part of the manifest so stale data is regenerated.
 pub const GENERATOR_VERSION: u32 = 1;
 
-/// The splits, in R2R-CE's names.
-pub const SPLITS: [&str; 4] = ["train", "val_seen", "val_unseen", "test"];
+/// The splits, in R2R-CE's names, then `train_aug`: further sampled paths and instructions in the
+/// train houses, the role R2R's augmented data (PREVALENT) plays in pretraining. It comes last
+/// and draws after the other splits, so adding it changes none of them.
+pub const SPLITS: [&str; 5] = ["train", "val_seen", "val_unseen", "test", "train_aug"];
+
+/// The augmentation split of [`SPLITS`].
+pub const TRAIN_AUG: &str = "train_aug";
 
 /// What to generate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -43,6 +48,10 @@ pub struct GenerateOptions {
     pub val_seen_paths_per_house: usize,
     /// Reference paths per val_unseen / test house.
     pub eval_paths_per_house: usize,
+    /// Further reference paths per train house for `train_aug` (0: an empty split; absent in a
+    /// manifest written before the split existed, which is 0).
+    #[serde(default)]
+    pub aug_paths_per_house: usize,
     /// Phrasings (episodes) per reference path, as R2R's three.
     pub instructions_per_path: usize,
     pub cell_size_m: f64,
@@ -62,6 +71,7 @@ impl Default for GenerateOptions {
             train_paths_per_house: 8,
             val_seen_paths_per_house: 1,
             eval_paths_per_house: 4,
+            aug_paths_per_house: 16,
             instructions_per_path: 3,
             cell_size_m: 0.05,
             agent_radius_m: 0.1,
@@ -245,6 +255,7 @@ fn build_house(opts: &GenerateOptions, index: usize, split_of_house: &'static st
         vec![
             ("train", opts.train_paths_per_house),
             ("val_seen", opts.val_seen_paths_per_house),
+            (TRAIN_AUG, opts.aug_paths_per_house),
         ]
     } else {
         vec![(split_of_house, opts.eval_paths_per_house)]
@@ -346,10 +357,11 @@ pub fn generate(
     }
     outs.sort_by_key(|h| h.index);
 
-    // Vocabulary over every instruction of every split.
+    // Vocabulary over every instruction of every split but the augmentation (so that adding it
+    // changes no token of the others; its words are the same templates' anyway).
     let mut words: Vec<String> = vec![];
     for h in &outs {
-        for (_, _, texts, _) in &h.paths {
+        for (_, _, texts, _) in h.paths.iter().filter(|p| p.0 != TRAIN_AUG) {
             for t in texts.iter().flatten() {
                 words.extend(tokenize(t));
             }

@@ -30,6 +30,7 @@ pub fn small_options(seed: u64) -> GenerateOptions {
         train_paths_per_house: 2,
         val_seen_paths_per_house: 1,
         eval_paths_per_house: 2,
+        aug_paths_per_house: 1,
         instructions_per_path: 2,
         ..GenerateOptions::default()
     }

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use stbooster_scenes::episodes::{load_ground_truth, load_split};
-use stbooster_scenes::generate::{episodes_dir, generate, scene_dir, SPLITS};
+use stbooster_scenes::generate::{episodes_dir, generate, scene_dir, SPLITS, TRAIN_AUG};
 use stbooster_scenes::NavGrid;
 use stbooster_scenes::P2;
 
@@ -52,6 +52,51 @@ fn the_same_seed_gives_byte_identical_files() {
         fa.iter().any(|(k, v)| fc.get(k) != Some(v)),
         "another seed gives other files"
     );
+}
+
+#[test]
+fn the_augmentation_split_changes_no_other_split() {
+    let (without, with) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut opts = small_options(5);
+    opts.aug_paths_per_house = 0;
+    generate(without.path(), &opts, &|_, _| {}).unwrap();
+    opts.aug_paths_per_house = 4;
+    let manifest = generate(with.path(), &opts, &|_, _| {}).unwrap();
+    let (fa, fb) = (files(without.path()), files(with.path()));
+    for (k, v) in &fa {
+        if k.contains(TRAIN_AUG) || k == "MANIFEST.json" {
+            continue;
+        }
+        assert!(fb[k] == *v, "{k} changed when the augmentation was added");
+    }
+    let ep = episodes_dir(with.path());
+    let aug = load_split(&ep, TRAIN_AUG).unwrap();
+    let count = &manifest
+        .splits
+        .iter()
+        .find(|s| s.split == TRAIN_AUG)
+        .unwrap();
+    assert!(count.trajectories >= 3, "{count:?}");
+    assert_eq!(aug.episodes.len(), count.episodes);
+    // new paths, in the train houses only
+    let ends = |split: &str| -> Vec<(String, [i64; 4])> {
+        let q = |p: [f64; 3]| [(p[0] * 1e3) as i64, (p[2] * 1e3) as i64];
+        load_split(&ep, split)
+            .unwrap()
+            .episodes
+            .iter()
+            .map(|e| {
+                let (s, t) = (q(e.start_position), q(e.goals[0].position));
+                (e.scene_id.clone(), [s[0], s[1], t[0], t[1]])
+            })
+            .collect()
+    };
+    let seen: Vec<_> = [ends("train"), ends("val_seen")].concat();
+    let houses: std::collections::BTreeSet<_> = seen.iter().map(|e| e.0.clone()).collect();
+    for e in ends(TRAIN_AUG) {
+        assert!(houses.contains(&e.0), "{} is not a train house", e.0);
+        assert!(!seen.contains(&e), "{e:?} is a train or val_seen path");
+    }
 }
 
 #[test]

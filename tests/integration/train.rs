@@ -256,6 +256,59 @@ fn a_nan_stops_the_run_without_corrupting_the_last_checkpoint() {
     assert_eq!(read_meta(&out.join(CHECKPOINT)).unwrap().iteration, 12);
 }
 
+/// `train.pretrain.splits` adds the generator's augmentation split: its teacher rollouts are
+/// recorded into the cache beside train's; an evaluation split is refused by name.
+#[test]
+fn pretraining_reads_the_augmentation_split_and_refuses_an_evaluation_one() {
+    use stbooster_scenes::episodes::load_split;
+    use stbooster_scenes::generate::{episodes_dir, TRAIN_AUG};
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), SHORT);
+    let out = d.path().join("run");
+    let both = r#"train.pretrain.splits=["train", "train_aug"]"#;
+    let args = [
+        "--out",
+        out.to_str().unwrap(),
+        "--iterations",
+        "2",
+        "--set",
+        both,
+    ];
+    ok(&run("pretrain", &cfg, &args));
+    let key = std::fs::read_dir(d.path().join("cache"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    for split in ["train", TRAIN_AUG] {
+        let recorded = std::fs::read_to_string(key.join(format!("rollouts/{split}-oracle.jsonl")))
+            .unwrap()
+            .lines()
+            .count();
+        let episodes = load_split(&episodes_dir(small_data()), split)
+            .unwrap()
+            .episodes
+            .len();
+        assert!(episodes > 0);
+        assert_eq!(recorded, episodes, "{split}");
+    }
+    let bad = d.path().join("bad");
+    let leak = r#"train.pretrain.splits=["train", "val_unseen"]"#;
+    let o = run(
+        "pretrain",
+        &cfg,
+        &["--out", bad.to_str().unwrap(), "--set", leak],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("train.pretrain.splits")
+            && err.contains("\"val_unseen\" is not a training split"),
+        "{err}"
+    );
+}
+
 /// A checkpoint of another config is refused by `--init`, naming the field.
 #[test]
 fn init_from_another_config_is_refused() {

@@ -55,6 +55,18 @@ impl TrainConfig {
                 self.expert_loss
             ));
         }
+        let splits = &self.pretrain.splits;
+        if splits.is_empty() {
+            return Err("train.pretrain.splits is empty: name train and/or train_aug".into());
+        }
+        for (i, s) in splits.iter().enumerate() {
+            if !PRETRAIN_SPLITS.contains(&s.as_str()) || splits[..i].contains(s) {
+                return Err(format!(
+                    "train.pretrain.splits = {splits:?}: {s:?} is {} (the splits are {PRETRAIN_SPLITS:?})",
+                    if PRETRAIN_SPLITS.contains(&s.as_str()) { "repeated" } else { "not a training split" }
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -104,8 +116,12 @@ pub struct PretrainConfig {
     pub warmup: u64,
     pub checkpoint_every: u64,
     pub log_every: u64,
-    /// Train episodes used (the first N of the split; 0: all).
+    /// Train episodes used (N spread over each split; 0: all).
     pub episodes: usize,
+    /// The splits whose episodes are rolled out: `train`, and the generator's `train_aug` (more
+    /// sampled paths and instructions in the train houses, as R2R's augmented data).
+    #[serde(skip_serializing_if = "is_train_only")]
+    pub splits: Vec<String>,
     /// Task sampling weights (SPEC §4).
     pub mlm: f64,
     pub hsap: f64,
@@ -124,6 +140,7 @@ impl Default for PretrainConfig {
             checkpoint_every: 250,
             log_every: 10,
             episodes: 0,
+            splits: vec!["train".into()],
             mlm: 1.0,
             hsap: 1.0,
             gahp: 1.0,
@@ -132,6 +149,15 @@ impl Default for PretrainConfig {
         }
     }
 }
+
+/// The default [`PretrainConfig::splits`], left out of a checkpoint's config (so that those of
+/// checkpoints written before the field existed compare equal).
+fn is_train_only(s: &[String]) -> bool {
+    s.len() == 1 && s[0] == "train"
+}
+
+/// The splits pretraining may read: never an evaluation split.
+pub const PRETRAIN_SPLITS: [&str; 2] = ["train", "train_aug"];
 
 /// `[train.finetune]`: online in the simulator, teacher forcing → student forcing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -187,5 +213,22 @@ mod tests {
         c.feat_dropout = 0.4;
         c.expert_loss = -1.0;
         assert!(c.check().unwrap_err().contains("train.expert_loss = -1"));
+        c.expert_loss = 1.0;
+        c.pretrain.splits = vec!["train".into(), "val_unseen".into()];
+        let e = c.check().unwrap_err();
+        assert!(
+            e.contains("train.pretrain.splits")
+                && e.contains("\"val_unseen\" is not a training split"),
+            "{e}"
+        );
+        c.pretrain.splits = vec!["train_aug".into(), "train_aug".into()];
+        assert!(c.check().unwrap_err().contains("\"train_aug\" is repeated"));
+        c.pretrain.splits = vec![];
+        assert!(c
+            .check()
+            .unwrap_err()
+            .contains("train.pretrain.splits is empty"));
+        c.pretrain.splits = vec!["train".into(), "train_aug".into()];
+        assert!(c.check().is_ok());
     }
 }
