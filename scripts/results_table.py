@@ -47,7 +47,11 @@ def load(d):
 def paired(recs, base):
     """SR difference from `base` over the episodes both ran: mean, interval, discordant pairs."""
     b = {r["episode_id"]: r["success"] for r in base}
-    d = [int(r["success"]) - int(b[r["episode_id"]]) for r in recs if r["episode_id"] in b]
+    d = [
+        int(r["success"]) - int(b[r["episode_id"]])
+        for r in recs
+        if r["episode_id"] in b
+    ]
     m, lo, hi = mean_ci(d)
     return f"{100 * m:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] ({d.count(1)}:{d.count(-1)})"
 
@@ -61,7 +65,9 @@ def main(args):
     if vs and base is None:
         sys.exit(f"--vs {vs}: no run labelled {vs!r}")
     extra = f" ΔSR pp vs {vs} [95% CI] (+:−) |" if vs else ""
-    print(f"| run | episodes | SR % [95% CI] | SPL % [95% CI] | OSR % | NE m | nDTW % |{extra}")
+    print(
+        f"| run | episodes | SR % [95% CI] | SPL % [95% CI] | OSR % | NE m | nDTW % |{extra}"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if vs else ""))
     for label, recs in runs:
         n = len(recs)
@@ -70,7 +76,11 @@ def main(args):
         osr = sum(r["OSR"] for r in recs) / max(n, 1)
         ne = sum(r["NE"] for r in recs) / max(n, 1)
         ndtw = sum(r["nDTW"] for r in recs) / max(n, 1)
-        col = "" if base is None else (" — |" if label == vs else f" {paired(recs, base)} |")
+        col = (
+            ""
+            if base is None
+            else (" — |" if label == vs else f" {paired(recs, base)} |")
+        )
         print(
             f"| {label} | {n} | {pct(sr)} | {pct(spl)} | {100 * osr:.1f} | {ne:.2f} | {100 * ndtw:.1f} |{col}"
         )
