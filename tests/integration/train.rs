@@ -245,7 +245,7 @@ fn a_nan_stops_the_run_without_corrupting_the_last_checkpoint() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        err.contains("iteration 5") && err.contains("episode") && err.contains("loss is NaN"),
+        err.contains("iteration 5") && err.contains("train episode") && err.contains("loss is NaN"),
         "{err}"
     );
     let meta = read_meta(&out.join(CHECKPOINT)).unwrap();
@@ -292,6 +292,11 @@ fn pretraining_reads_the_augmentation_split_and_refuses_an_evaluation_one() {
             .len();
         assert!(episodes > 0);
         assert_eq!(recorded, episodes, "{split}");
+    }
+    // the two splits' episode ids overlap: the log names each iteration's split
+    for rec in read_log(&out.join(LOG)).unwrap() {
+        let split = rec["split"].as_str().unwrap_or_default();
+        assert!(["train", TRAIN_AUG].contains(&split), "{rec}");
     }
     let bad = d.path().join("bad");
     let leak = r#"train.pretrain.splits=["train", "val_unseen"]"#;

@@ -202,7 +202,7 @@ pub fn pretrain(
         let k = tr.rng.gen_range(0..rollouts.len());
         let task = draw_task(weights, &mut tr.rng);
         let r = &rollouts[k];
-        let batch = format!("episode {} ({})", r.episode_id, task.name());
+        let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
         let (loss, acc) = match task {
             Task::Mlm => (
                 mlm_loss(agent, &r.instruction, &mut tr.rng)
@@ -241,6 +241,7 @@ pub fn pretrain(
             "hsap_acc": acc,
             "lr": s.lr,
             "grad_norm": s.grad_norm,
+            "split": r.split,
             "episode": r.episode_id,
             "forward_s": forward_s,
             "backward_s": s.backward_s,

@@ -88,6 +88,10 @@ impl RolloutStep {
 /// One episode's teacher-forced rollout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Rollout {
+    /// The split the episode comes from (episode ids repeat across splits); not stored in the
+    /// cache's `rollouts/<split>.jsonl`, whose name says it.
+    #[serde(skip)]
+    pub split: String,
     pub episode_id: String,
     pub scene_id: String,
     pub instruction: String,
@@ -411,7 +415,8 @@ pub fn build_rollouts(
     let mut out: Vec<Rollout> = vec![];
     for ep in episodes {
         let id = ep.episode_id.to_string();
-        if let Some(r) = have.remove(&id).filter(|_| wanted.contains(&id)) {
+        if let Some(mut r) = have.remove(&id).filter(|_| wanted.contains(&id)) {
+            r.split = spec.split.to_string();
             out.push(r);
         }
     }
@@ -472,6 +477,7 @@ fn record_rollout(
         }
     }
     Ok(Rollout {
+        split: spec.split.to_string(),
         episode_id: ep.episode_id.to_string(),
         scene_id: ep.scene_id.clone(),
         instruction: ep.instruction.instruction_text.clone(),
