@@ -181,6 +181,10 @@ struct EvalArgs {
     /// The GAH at evaluation (overrides `[eval] gah`): model, off, on, only, noise.
     #[arg(long, value_enum)]
     gah: Option<stbooster::eval::run::GahEval>,
+    /// The instruction given (overrides `[eval] instruction`): given, empty, other (another
+    /// episode's): the language ablation.
+    #[arg(long, value_enum)]
+    instruction: Option<stbooster::eval::run::InstructionEval>,
     #[arg(long, default_value = "out/eval")]
     out: PathBuf,
     #[arg(long)]
@@ -767,6 +771,9 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     if let Some(g) = a.gah {
         cfg.eval.gah = g;
     }
+    if let Some(i) = a.instruction {
+        cfg.eval.instruction = i;
+    }
     for kv in &special {
         let (k, v) = kv
             .split_once('=')
@@ -784,8 +791,9 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             .map_err(|e| anyhow::anyhow!("--set: {e}"))?;
     }
     let data = a.data.clone().unwrap_or_else(default_data_dir);
-    let file = load_split(&episodes_dir(&data), &a.split)
+    let mut file = load_split(&episodes_dir(&data), &a.split)
         .with_context(|| format!("loading split {} from {}", a.split, data.display()))?;
+    cfg.eval.instruction.apply(&mut file.episodes);
     let gt = stbooster_scenes::episodes::load_ground_truth(&episodes_dir(&data), &a.split).ok();
     let mut selected: Vec<usize> = (0..file.episodes.len()).collect();
     if let Some(sel) = &a.episodes {
@@ -1009,6 +1017,7 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
         }
         opt("--expert", value(&a.expert));
         opt("--gah", value(&a.gah));
+        opt("--instruction", value(&a.instruction));
         opt("--seed", Some(p.cfg.eval.seed.to_string()));
         opt("--data", Some(p.data.display().to_string()));
         for kv in &a.set {
@@ -1169,6 +1178,7 @@ fn regress(a: RegressArgs) -> Result<ExitCode> {
             candidates: case.candidates.clone(),
             expert: None,
             gah: None,
+            instruction: None,
             out: tmp.path().join(&case.name),
             data: a.data.clone(),
             seed: Some(case.seed),

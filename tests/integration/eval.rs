@@ -502,3 +502,38 @@ fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
 /// one machine; the bar sits one episode lower (7 of 32) because a CPU with other SIMD kernels
 /// may round differently and flip a decision. A checkpoint or a change that navigates worse fails.
 const SHIPPED_MIN_SR: f64 = 0.21;
+
+/// The language ablation: `--instruction empty` gives the agent no words, `--instruction other`
+/// the instruction of the episode half the split away, in a worker process as in this one;
+/// each record keeps the instruction the agent was given.
+#[test]
+fn the_language_ablation_gives_no_or_another_episodes_instruction() {
+    use stbooster_scenes::episodes::load_split;
+    use stbooster_scenes::generate::episodes_dir;
+    let split = load_split(&episodes_dir(small_data()), "val_unseen").unwrap();
+    let n = split.episodes.len();
+    assert!(n >= 2);
+    let dir = tempfile::tempdir().unwrap();
+    let base = ["--agent", "random", "--candidates", "oracle"];
+    let other = dir.path().join("other");
+    eval(
+        &[&base[..], &["--instruction", "other", "--workers", "1"]].concat(),
+        small_data(),
+        &other,
+    );
+    let recs = records(&other);
+    assert_eq!(recs.len(), n);
+    for (i, r) in recs.iter().enumerate() {
+        let own = &split.episodes[i].instruction.instruction_text;
+        let swapped = &split.episodes[(i + n / 2) % n].instruction.instruction_text;
+        assert_eq!(&r.instruction, swapped, "episode {}", r.episode_id);
+        assert_ne!(&r.instruction, own, "episode {}", r.episode_id);
+    }
+    let empty = dir.path().join("empty");
+    eval(
+        &[&base[..], &["--instruction", "empty"]].concat(),
+        small_data(),
+        &empty,
+    );
+    assert!(records(&empty).iter().all(|r| r.instruction.is_empty()));
+}

@@ -99,6 +99,52 @@ pub struct EvalConfig {
     /// δ instead of the model config's (the GAH-weight analysis).
     #[serde(default)]
     pub gah_delta: Option<f64>,
+    /// The instruction the agent is given (the unimodal ablation of Thomason et al., 2019):
+    /// the episode's own, none, or another episode's.
+    /// (Not written when `given`, so a run directory from before the switch still resumes.)
+    #[serde(default, skip_serializing_if = "InstructionEval::is_given")]
+    pub instruction: InstructionEval,
+}
+
+/// `[eval] instruction`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum InstructionEval {
+    /// The episode's own instruction.
+    #[default]
+    Given,
+    /// No words at all (the text encoder sees only its special tokens).
+    Empty,
+    /// The instruction of the episode half the split away (split order: another house where
+    /// the split has several), so its words describe some other path.
+    Other,
+}
+
+impl InstructionEval {
+    fn is_given(&self) -> bool {
+        *self == InstructionEval::Given
+    }
+
+    /// Applies the ablation to a split's episodes, in split order (the same pairing whatever
+    /// the `--episodes` selection and in every worker).
+    pub fn apply(self, episodes: &mut [stbooster_scenes::episodes::Episode]) {
+        match self {
+            InstructionEval::Given => {}
+            InstructionEval::Empty => {
+                for e in episodes.iter_mut() {
+                    e.instruction.instruction_text.clear();
+                    e.instruction.instruction_tokens.clear();
+                }
+            }
+            InstructionEval::Other => {
+                let n = episodes.len();
+                let given: Vec<_> = episodes.iter().map(|e| e.instruction.clone()).collect();
+                for (i, e) in episodes.iter_mut().enumerate() {
+                    e.instruction = given[(i + n / 2) % n].clone();
+                }
+            }
+        }
+    }
 }
 
 /// `[eval] gah`.
@@ -127,6 +173,7 @@ impl Default for EvalConfig {
             expert: Default::default(),
             gah: GahEval::Model,
             gah_delta: None,
+            instruction: InstructionEval::Given,
         }
     }
 }
