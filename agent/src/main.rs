@@ -793,7 +793,10 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let mut file = load_split(&episodes_dir(&data), &a.split)
         .with_context(|| format!("loading split {} from {}", a.split, data.display()))?;
-    cfg.eval.instruction.apply(&mut file.episodes);
+    cfg.eval
+        .instruction
+        .apply(&mut file.episodes)
+        .map_err(|e| anyhow::anyhow!("split {} of {}: {e}", a.split, data.display()))?;
     let gt = stbooster_scenes::episodes::load_ground_truth(&episodes_dir(&data), &a.split).ok();
     let mut selected: Vec<usize> = (0..file.episodes.len()).collect();
     if let Some(sel) = &a.episodes {

@@ -126,8 +126,15 @@ impl InstructionEval {
     }
 
     /// Applies the ablation to a split's episodes, in split order (the same pairing whatever
-    /// the `--episodes` selection and in every worker).
-    pub fn apply(self, episodes: &mut [stbooster_scenes::episodes::Episode]) {
+    /// the `--episodes` selection and in every worker). `other` needs two episodes at least.
+    pub fn apply(self, episodes: &mut [stbooster_scenes::episodes::Episode]) -> Result<(), String> {
+        if self == InstructionEval::Other && episodes.len() < 2 {
+            return Err(format!(
+                "instruction = \"other\" needs a split of two episodes or more (this one has {}): \
+                 each episode takes another's instruction",
+                episodes.len()
+            ));
+        }
         match self {
             InstructionEval::Given => {}
             InstructionEval::Empty => {
@@ -144,6 +151,7 @@ impl InstructionEval {
                 }
             }
         }
+        Ok(())
     }
 }
 
@@ -610,4 +618,68 @@ fn fxhash(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::InstructionEval;
+    use stbooster_scenes::episodes::{Episode, EpisodeInfo, Goal, Id, Instruction};
+
+    fn episodes(n: i64) -> Vec<Episode> {
+        (0..n)
+            .map(|i| Episode {
+                episode_id: Id::Int(i),
+                trajectory_id: Id::Int(i),
+                scene_id: format!("house_{i}"),
+                start_position: [0.0; 3],
+                start_rotation: [0.0, 0.0, 0.0, 1.0],
+                info: EpisodeInfo {
+                    geodesic_distance: 1.0,
+                },
+                goals: vec![Goal {
+                    position: [1.0, 0.0, 0.0],
+                    radius: None,
+                }],
+                instruction: Instruction {
+                    instruction_text: format!("walk to room {i}"),
+                    instruction_tokens: vec![i],
+                },
+                reference_path: vec![],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn other_takes_the_instruction_half_the_split_away_and_needs_two_episodes() {
+        let mut e = episodes(4);
+        InstructionEval::Other.apply(&mut e).unwrap();
+        let texts: Vec<&str> = e
+            .iter()
+            .map(|e| e.instruction.instruction_text.as_str())
+            .collect();
+        assert_eq!(
+            texts,
+            [
+                "walk to room 2",
+                "walk to room 3",
+                "walk to room 0",
+                "walk to room 1"
+            ]
+        );
+        assert_eq!(e[0].instruction.instruction_tokens, vec![2]);
+        let mut one = episodes(1);
+        let err = InstructionEval::Other.apply(&mut one).unwrap_err();
+        assert!(
+            err.contains("two episodes or more (this one has 1)"),
+            "{err}"
+        );
+        assert_eq!(one[0].instruction.instruction_text, "walk to room 0");
+        let mut e = episodes(2);
+        InstructionEval::Empty.apply(&mut e).unwrap();
+        assert!(e.iter().all(|e| e.instruction.instruction_text.is_empty()
+            && e.instruction.instruction_tokens.is_empty()));
+        let mut e = episodes(2);
+        InstructionEval::Given.apply(&mut e).unwrap();
+        assert_eq!(e, episodes(2));
+    }
 }
