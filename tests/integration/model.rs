@@ -16,17 +16,33 @@ fn tiny() -> Config {
     Config::load(&repo().join("configs/tiny.toml")).unwrap()
 }
 
+/// The small set's val_unseen episode `i`, its simulator reset to the start, and the first
+/// panorama.
+fn start_of(
+    cfg: &Config,
+    i: usize,
+) -> (
+    stbooster_scenes::episodes::Episode,
+    BridgeSimulator,
+    Panorama,
+    stbooster_simbridge::Pose,
+) {
+    let data = small_data();
+    let eps = load_split(&episodes_dir(data), "val_unseen").unwrap();
+    let ep = eps.episodes[i].clone();
+    let mut sim = BridgeSimulator::new(&cfg.sim, data).unwrap();
+    let pose = sim.reset(&ep).unwrap();
+    let mut pano = Panorama::new(&cfg.sim);
+    sim.panorama(&mut pano).unwrap();
+    (ep, sim, pano, pose)
+}
+
 #[test]
 fn the_agent_decides_on_rendered_panoramas() {
     let cfg = tiny();
     let agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
-    let data = small_data();
-    let eps = load_split(&episodes_dir(data), "val_unseen").unwrap();
-    let ep = &eps.episodes[0];
-    let mut sim = BridgeSimulator::new(&cfg.sim, data).unwrap();
-    let pose = sim.reset(ep).unwrap();
-    let mut pano = Panorama::new(&cfg.sim);
-    sim.panorama(&mut pano).unwrap();
+    let (ep, mut sim, mut pano, pose) = start_of(&cfg, 0);
+    let ep = &ep;
     let (mut mem, text) = agent.start(&ep.instruction.instruction_text).unwrap();
     let (d1, out) = agent.decide(&mut mem, &text, &pano, pose, true).unwrap();
     assert!(d1.candidates.len() <= 5 && d1.fused_candidates.len() <= 5);
@@ -66,13 +82,8 @@ fn the_agent_decides_on_rendered_panoramas() {
 fn checkpoints_round_trip_bit_identically_and_refuse_other_configs() {
     let cfg = tiny();
     let dir = tempfile::tempdir().unwrap();
-    let data = small_data();
-    let eps = load_split(&episodes_dir(data), "val_unseen").unwrap();
-    let ep = &eps.episodes[1];
-    let mut sim = BridgeSimulator::new(&cfg.sim, data).unwrap();
-    let pose = sim.reset(ep).unwrap();
-    let mut pano = Panorama::new(&cfg.sim);
-    sim.panorama(&mut pano).unwrap();
+    let (ep, _, pano, pose) = start_of(&cfg, 1);
+    let ep = &ep;
     let run = |agent: &Agent| {
         let (mut mem, text) = agent.start(&ep.instruction.instruction_text).unwrap();
         let (_, out) = agent.decide(&mut mem, &text, &pano, pose, true).unwrap();
@@ -96,4 +107,89 @@ fn checkpoints_round_trip_bit_identically_and_refuse_other_configs() {
         err.contains("a.safetensors") && err.contains("gcmt_layers"),
         "{err}"
     );
+}
+
+/// `model.mlm_context = "maps"` (the paper's Eq. MLM): the masked words are predicted from the
+/// fused graph and grid. The prediction changes with the maps, MLM's gradient reaches the
+/// cross-attention that navigation uses (shared, LXMERT's design), a checkpoint trained without
+/// the language-to-vision layers starts such a run, and navigation reads a checkpoint made with
+/// them under either setting.
+#[test]
+fn mlm_over_the_maps_reads_the_graph_and_the_grid() {
+    use rand::SeedableRng;
+    use stbooster::model::MlmContext;
+    use stbooster::train::mlm::{mask_instruction, masked_word_loss};
+    let cfg = tiny();
+    let mut maps_cfg = cfg.model.clone();
+    maps_cfg.mlm_context = MlmContext::Maps;
+    let agent = Agent::new(&maps_cfg, &cfg.encoders, &Device::Cpu).unwrap();
+    let (ep, _, pano, pose) = start_of(&cfg, 0);
+    let ep = &ep;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let m = (0..20)
+        .find_map(|_| mask_instruction(&agent, &ep.instruction.instruction_text, &mut rng).unwrap())
+        .expect("a word is masked within 20 draws");
+    let text = stbooster::model::booster::EncodedText {
+        tokens: agent.text.forward(&m.ids, None, &m.mask).unwrap(),
+        mask: m.mask.clone(),
+    };
+    let mut mem = agent.net.memory();
+    let (_, out) = agent.decide(&mut mem, &text, &pano, pose, false).unwrap();
+    let (t, t_mask) = agent.net.encode_text(&text).unwrap();
+    let hidden = |graph: &candle_core::Tensor, grid: &candle_core::Tensor| {
+        agent
+            .mlm
+            .language_to_maps(&agent.net.mgaf, &t, Some(&t_mask), graph, grid)
+            .unwrap()
+    };
+    let (g, c) = (&out.mgaf.graph, &out.mgaf.grid);
+    let base = hidden(g, c);
+    let diff = |a: &candle_core::Tensor, b: &candle_core::Tensor| {
+        let d: Vec<f32> = (a - b).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        d.iter().fold(0f32, |m, v| m.max(v.abs()))
+    };
+    let g2 = (g * 0.5).unwrap();
+    let c2 = (c * -1.0).unwrap();
+    assert!(diff(&base, &hidden(&g2, c)) > 1e-4, "the graph is read");
+    assert!(diff(&base, &hidden(g, &c2)) > 1e-4, "the grid is read");
+    let (loss, _) = masked_word_loss(&agent, &base.squeeze(0).unwrap(), &m.picked).unwrap();
+    let grads = loss.backward().unwrap();
+    let vars = agent.vars.data().lock().unwrap();
+    let norm = |name: &str| {
+        let v = vars
+            .get(name)
+            .unwrap_or_else(|| panic!("{name} is a variable"));
+        grads
+            .get(v.as_tensor())
+            .map(|g| {
+                g.sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or(0.0)
+    };
+    for name in [
+        "booster.mgaf.tcmt.layer.0.cross_attention.self.query.weight",
+        "booster.mgaf.gcmt.layer.0.cross_attention.self.value.weight",
+        "mlm.graph.0.attention.self.query.weight",
+        "mlm.grid.0.intermediate.dense.weight",
+    ] {
+        assert!(norm(name) > 0.0, "MLM's gradient reaches {name}");
+    }
+    drop(vars);
+    // a checkpoint without the language-to-vision layers starts a maps run (they start fresh);
+    // navigation loads a maps checkpoint under the default setting
+    let dir = tempfile::tempdir().unwrap();
+    let text_agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
+    let p_text = dir.path().join("text.safetensors");
+    text_agent.save_checkpoint(&p_text).unwrap();
+    agent.init_from(&p_text).unwrap();
+    let err = agent.load_checkpoint(&p_text).unwrap_err().to_string();
+    assert!(err.contains("mlm.graph.0"), "{err}");
+    let p_maps = dir.path().join("maps.safetensors");
+    agent.save_checkpoint(&p_maps).unwrap();
+    text_agent.load_checkpoint(&p_maps).unwrap();
 }

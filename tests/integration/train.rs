@@ -446,3 +446,57 @@ fn finetune_runs_online_validates_and_keeps_the_best() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("a `finetune` run"));
 }
+
+/// MLM conditioned on the maps trains with the text encoder frozen: its loss falls on the small
+/// set's train episodes and the masked-word accuracy is logged; with `mlm_context = "text"` a
+/// frozen encoder is refused, saying what to change.
+#[test]
+fn mlm_over_the_maps_learns_with_a_frozen_text_encoder() {
+    let d = tempfile::tempdir().unwrap();
+    let train = r#"
+[train.pretrain]
+iterations = 80
+lr = 3e-3
+warmup = 5
+checkpoint_every = 80
+mlm = 1.0
+hsap = 0.0
+gahp = 0.0
+train_text = false
+"#;
+    let cfg = tiny_config(d.path(), train);
+    let out = d.path().join("text");
+    let o = run("pretrain", &cfg, &["--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("train_text") && err.contains("mlm_context"),
+        "{err}"
+    );
+    let out = d.path().join("maps");
+    let o = run(
+        "pretrain",
+        &cfg,
+        &[
+            "--out",
+            out.to_str().unwrap(),
+            "--set",
+            "model.mlm_context=\"maps\"",
+        ],
+    );
+    ok(&o);
+    let log = read_log(&out.join(LOG)).unwrap();
+    let loss: Vec<f64> = log
+        .iter()
+        .map(|r| r["loss_mlm"].as_f64().unwrap())
+        .collect();
+    assert!(log.iter().all(|r| r["mlm_acc"].is_number()));
+    let n = loss.len();
+    assert!(n >= 70, "{n} MLM iterations logged");
+    let first: f64 = loss[..10].iter().sum::<f64>() / 10.0;
+    let last: f64 = loss[n - 10..].iter().sum::<f64>() / 10.0;
+    // from the uniform guess (ln 30522 ≈ 10.3) to below the words' frequencies in 80 iterations
+    assert!(last <= 0.75 * first, "MLM loss {first:.3} → {last:.3}");
+    let w = weights(&out.join("model.safetensors"));
+    assert!(w.iter().any(|(k, _)| k.starts_with("mlm.graph.0.")));
+}

@@ -178,7 +178,7 @@ impl Agent {
             TextTokenizer::from_file(&resolve(&enc.text.tokenizer), enc.text.max_tokens)?;
         let depth = DepthEncoder::new(vb.pp("depth"), &enc.depth)?;
         let net = StBooster::new(vb.pp("booster"), model)?;
-        let mlm = MlmHead::new(vb.pp("mlm"), &bert)?;
+        let mlm = MlmHead::new(vb.pp("mlm"), &bert, model)?;
         Ok(Agent {
             mlm,
             vars,
@@ -220,7 +220,7 @@ impl Agent {
             bert.num_hidden_layers = l.min(bert.num_hidden_layers);
         }
         Ok(Agent {
-            mlm: MlmHead::new(vb.pp("mlm"), &bert)?,
+            mlm: MlmHead::new(vb.pp("mlm"), &bert, model)?,
             text: TextEncoder::new(vb.pp("text"), &bert)?,
             tokenizer: TextTokenizer::from_file(tokenizer, enc.text.max_tokens)?,
             depth: DepthEncoder::new(vb.pp("depth"), &enc.depth)?,
@@ -248,25 +248,29 @@ impl Agent {
 
     /// Loads trained weights; refuses a checkpoint made with another config. `model.gah_use`
     /// is not compared: it says whether fine-tuning ran the GAH, and evaluation uses it either
-    /// way (`eval --gah` decides).
+    /// way (`eval --gah` decides); nor is `model.mlm_context`, a pretraining task's input that
+    /// navigation never reads (the language-to-vision layers it adds are left unread).
     pub fn load_checkpoint(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_matching(
             &self.vars,
             path,
             Some(&self.config_json()),
-            &["model.gah_use"],
+            &["model.gah_use", "model.mlm_context"],
         )?)
     }
 
     /// Loads the weights a training run starts from (`--init`): as [`Self::load_checkpoint`],
     /// and the ablation switches (`model.ablation`) may differ too, so that every variant of the
-    /// ablation starts from the same trained waypoint predictor or pretraining.
+    /// ablation starts from the same trained waypoint predictor or pretraining; so may
+    /// `model.mlm_context`, and MLM's language-to-vision layers (`mlm.graph.*`, `mlm.grid.*`,
+    /// `mlm.to_text.*`) start fresh when the file has none.
     pub fn init_from(&self, path: &Path) -> Result<()> {
-        Ok(checkpoint::load_matching(
+        Ok(checkpoint::load_starting(
             &self.vars,
             path,
             Some(&self.config_json()),
-            &["model.gah_use", "model.ablation"],
+            &["model.gah_use", "model.ablation", "model.mlm_context"],
+            &["mlm.graph.", "mlm.grid.", "mlm.to_text."],
         )?)
     }
 

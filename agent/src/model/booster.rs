@@ -245,7 +245,9 @@ impl StBooster {
         (cur, current)
     }
 
-    fn encode_text(&self, text: &EncodedText) -> Result<(Tensor, Tensor)> {
+    /// The instruction's tokens at `hidden` (projected when the text encoder's size differs) and
+    /// their additive mask.
+    pub fn encode_text(&self, text: &EncodedText) -> Result<(Tensor, Tensor)> {
         let t = match &self.text_proj {
             Some(p) => p.forward(&text.tokens)?,
             None => text.tokens.clone(),

@@ -280,6 +280,19 @@ pub fn load_matching(
     expected_config: Option<&str>,
     ignore: &[&str],
 ) -> Result<()> {
+    load_starting(vars, path, expected_config, ignore, &[])
+}
+
+/// [`load_matching`] for the weights a run starts from: a variable under one of the `fresh`
+/// prefixes that the file lacks keeps the value the model was built with (a part the run adds,
+/// such as MLM's language-to-vision layers on a checkpoint trained without them).
+pub fn load_starting(
+    vars: &VarMap,
+    path: &Path,
+    expected_config: Option<&str>,
+    ignore: &[&str],
+    fresh: &[&str],
+) -> Result<()> {
     let bytes = read_bytes(path)?;
     if let Some(want) = expected_config {
         let got = read_config(path)?;
@@ -311,10 +324,16 @@ pub fn load_matching(
             // a compact checkpoint leaves out what equals the pretrained encoder it came from
             continue;
         }
-        let view = st.tensor(name).map_err(|_| CheckpointError::Missing {
-            path: path.to_path_buf(),
-            tensor: name.clone(),
-        })?;
+        let view = match st.tensor(name) {
+            Ok(v) => v,
+            Err(_) if fresh.iter().any(|p| name.starts_with(p)) => continue,
+            Err(_) => {
+                return Err(CheckpointError::Missing {
+                    path: path.to_path_buf(),
+                    tensor: name.clone(),
+                })
+            }
+        };
         if view.shape() != var.dims() {
             return Err(CheckpointError::Shape {
                 path: path.to_path_buf(),

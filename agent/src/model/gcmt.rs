@@ -56,6 +56,10 @@ impl Gcmt {
         })
     }
 
+    pub fn layers(&self) -> &[CrossModalLayer] {
+        &self.layers
+    }
+
     /// `cells: [b, C, h]` (after CE), `text: [b, L, h]` → `[b, C, h]`.
     pub fn forward(
         &self,

@@ -90,6 +90,14 @@ impl Mgaf {
         })
     }
 
+    pub fn tcmt(&self) -> &Tcmt {
+        &self.tcmt
+    }
+
+    pub fn gcmt(&self) -> &Gcmt {
+        &self.gcmt
+    }
+
     pub fn forward(&self, x: &MgafInputs) -> Result<MgafOutputs> {
         let mut g = x.nodes.clone();
         let mut m = x.cells.clone();

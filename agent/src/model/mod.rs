@@ -56,6 +56,30 @@ pub struct ModelConfig {
     /// the full model's checkpoints read the same as before the switches existed.
     #[serde(default, skip_serializing_if = "Ablation::is_full")]
     pub ablation: Ablation,
+    /// What MLM predicts a masked word from (paper Eq. MLM): `text` (the text encoder alone, which
+    /// must then train) or `maps` (the paper's `P(I_mask | I_\mask, G̃^f, M̃^f)`: the masked
+    /// instruction's tokens cross-attend to the fused graph and grid of the teacher's rollout
+    /// through TCMT's and GCMT's cross-attention, DUET's language-to-vision pass). `maps` adds the
+    /// language side's self-attention and FFN per layer (and, when `hidden` differs from the text
+    /// encoder's size, a projection back to it) under `mlm.`; left out of a checkpoint's
+    /// config at `text`, so checkpoints from before the switch read the same.
+    #[serde(default, skip_serializing_if = "MlmContext::is_text")]
+    pub mlm_context: MlmContext,
+}
+
+/// `model.mlm_context`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MlmContext {
+    #[default]
+    Text,
+    Maps,
+}
+
+impl MlmContext {
+    pub fn is_text(&self) -> bool {
+        *self == MlmContext::Text
+    }
 }
 
 /// `[model.ablation]`: switches that change what runs, not which weights exist.
@@ -115,6 +139,7 @@ impl ModelConfig {
             gah: gah::GahConfig::default(),
             gah_use: booster::GahUse::EvalOnly,
             ablation: Ablation::default(),
+            mlm_context: MlmContext::Text,
         }
     }
 }

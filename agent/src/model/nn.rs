@@ -236,6 +236,17 @@ impl CrossModalLayer {
         let x = self.self_attn.forward(&x, &x, self_bias)?;
         self.ffn.forward(&x)
     }
+
+    /// The cross-attention block alone, `x` attending to `kv` (LXMERT shares it between the two
+    /// directions: MLM's language-to-vision pass uses it with the text as `x`).
+    pub fn cross_attend(
+        &self,
+        x: &Tensor,
+        kv: &Tensor,
+        kv_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        self.cross.forward(x, kv, kv_mask)
+    }
 }
 
 /// A two-layer MLP head `Linear → ReLU → LN → Linear` (ETPNav's `ClsPrediction`).

@@ -68,6 +68,10 @@ impl Tcmt {
         })
     }
 
+    pub fn layers(&self) -> &[CrossModalLayer] {
+        &self.layers
+    }
+
     /// The graph bias `w·D/30 + b`, `dist: [b, N, N]` → `[b, 1, N, N]`.
     pub fn graph_bias(&self, dist: &Tensor) -> Result<Tensor> {
         (dist / 30.0)?

@@ -1,9 +1,18 @@
 //! Masked language modelling's masking (SPEC §4, BERT's recipe): 15% of the instruction's word
 //! tokens are chosen; of those 80% become `[MASK]`, 10% a random token, 10% stay. Special tokens
 //! (`[CLS]`, `[SEP]`, padding) are never chosen. Seeded, so a batch is reproducible.
+//!
+//! What the masked word is predicted from is `model.mlm_context`: the text encoder alone
+//! (`text`), or, as the paper's Eq. MLM conditions it, the fused graph `G̃^f` and grid `M̃^f` of the
+//! teacher's rollout (`maps`, [`MlmHead::language_to_maps`]; the rollout itself runs in
+//! [`super::pretrain`], with the masked instruction so that the maps cannot carry the hidden words).
 
+use candle_core::{Tensor, D};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+
+use crate::model::agent::{Agent, AgentError};
+use crate::model::{MlmContext, ModelConfig};
 
 /// One masked instruction: the input ids and, per position, the id to predict (`None` where no
 /// prediction is asked).
@@ -44,48 +53,139 @@ pub fn mask_tokens(
     out
 }
 
+/// The language side of one cross-modal layer (DUET's `forward_lang2visn`): the text attends to
+/// the map through the layer's own cross-attention (shared, as in LXMERT), then self-attention
+/// over the text and an FFN of its own.
+#[derive(Debug, Clone)]
+struct LanguageLayer {
+    self_attn: crate::model::nn::AttentionBlock,
+    ffn: crate::model::nn::FeedForward,
+}
+
+impl LanguageLayer {
+    fn new(vb: candle_nn::VarBuilder, cfg: &ModelConfig) -> candle_core::Result<Self> {
+        let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
+        Ok(LanguageLayer {
+            self_attn: crate::model::nn::AttentionBlock::new(
+                vb.pp("attention"),
+                h,
+                cfg.heads,
+                h,
+                eps,
+            )?,
+            ffn: crate::model::nn::FeedForward::new(vb, h, cfg.ffn, eps)?,
+        })
+    }
+
+    fn forward(
+        &self,
+        cross: &crate::model::nn::CrossModalLayer,
+        text: &Tensor,
+        text_mask: Option<&Tensor>,
+        map: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        use candle_core::Module;
+        let x = cross.cross_attend(text, map, None)?;
+        let x = self.self_attn.forward(&x, &x, text_mask)?;
+        self.ffn.forward(&x)
+    }
+}
+
 /// BERT's MLM head: dense + GELU + LayerNorm, then scores against the word embeddings (tied) plus
-/// a per-word bias.
+/// a per-word bias. With `model.mlm_context = "maps"` it first runs the language-to-vision pass:
+/// one [`LanguageLayer`] per TCMT layer over `G̃^f` and one per GCMT layer over `M̃^f`, the two
+/// results summed (DUET sums its global and local passes).
 #[derive(Debug, Clone)]
 pub struct MlmHead {
     dense: candle_nn::Linear,
     ln: crate::model::nn::LayerNorm,
-    bias: candle_core::Tensor,
+    bias: Tensor,
+    /// `maps` with `model.hidden` ≠ the text encoder's size: back to the word embeddings' size.
+    to_text: Option<candle_nn::Linear>,
+    graph_layers: Vec<LanguageLayer>,
+    grid_layers: Vec<LanguageLayer>,
 }
 
 impl MlmHead {
     pub fn new(
         vb: candle_nn::VarBuilder,
-        cfg: &crate::model::encoders::text::BertConfig,
+        bert: &crate::model::encoders::text::BertConfig,
+        model: &ModelConfig,
     ) -> candle_core::Result<Self> {
-        let h = cfg.hidden_size;
+        let h = bert.hidden_size;
+        let maps = model.mlm_context == MlmContext::Maps;
+        let layers = |name: &str, n: usize| -> candle_core::Result<Vec<LanguageLayer>> {
+            if !maps {
+                return Ok(vec![]);
+            }
+            (0..n)
+                .map(|i| LanguageLayer::new(vb.pp(name).pp(i), model))
+                .collect()
+        };
         Ok(MlmHead {
             dense: candle_nn::linear(h, h, vb.pp("dense"))?,
-            ln: crate::model::nn::LayerNorm::new(vb.pp("ln"), h, cfg.layer_norm_eps)?,
-            bias: vb.get_with_hints(cfg.vocab_size, "bias", candle_nn::Init::Const(0.0))?,
+            ln: crate::model::nn::LayerNorm::new(vb.pp("ln"), h, bert.layer_norm_eps)?,
+            bias: vb.get_with_hints(bert.vocab_size, "bias", candle_nn::Init::Const(0.0))?,
+            to_text: if maps && model.hidden != h {
+                Some(candle_nn::linear(model.hidden, h, vb.pp("to_text"))?)
+            } else {
+                None
+            },
+            graph_layers: layers("graph", model.tcmt_layers)?,
+            grid_layers: layers("grid", model.gcmt_layers)?,
         })
     }
 
     /// `hidden: [n, h]` → word scores `[n, vocab]`.
-    pub fn forward(
-        &self,
-        hidden: &candle_core::Tensor,
-        words: &candle_core::Tensor,
-    ) -> candle_core::Result<candle_core::Tensor> {
+    pub fn forward(&self, hidden: &Tensor, words: &Tensor) -> candle_core::Result<Tensor> {
         use candle_core::Module;
         let x = self.ln.forward(&self.dense.forward(hidden)?.gelu_erf()?)?;
         x.matmul(&words.t()?)?.broadcast_add(&self.bias)
     }
+
+    /// The language-to-vision pass of `maps`: `text: [1, L, hidden]` (additive mask
+    /// `[1, 1, 1, L]`), `graph` `G̃^f: [1, N, hidden]`, `grid` `M̃^f: [1, C, hidden]` →
+    /// `[1, L, h]` at the text encoder's size `h` (what [`Self::forward`] scores).
+    pub fn language_to_maps(
+        &self,
+        mgaf: &crate::model::mgaf::Mgaf,
+        text: &Tensor,
+        text_mask: Option<&Tensor>,
+        graph: &Tensor,
+        grid: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let mut g = text.clone();
+        for (l, cross) in self.graph_layers.iter().zip(mgaf.tcmt().layers()) {
+            g = l.forward(cross, &g, text_mask, graph)?;
+        }
+        let mut m = text.clone();
+        for (l, cross) in self.grid_layers.iter().zip(mgaf.gcmt().layers()) {
+            m = l.forward(cross, &m, text_mask, grid)?;
+        }
+        let x = (g + m)?;
+        match &self.to_text {
+            Some(p) => candle_core::Module::forward(p, &x),
+            None => Ok(x),
+        }
+    }
 }
 
-/// The MLM loss of one instruction: mask it ([`mask_tokens`]), encode, and take the mean
-/// cross-entropy at the chosen positions. `None` when nothing was chosen (a very short text).
-pub fn mlm_loss(
-    agent: &crate::model::agent::Agent,
+/// An instruction masked for MLM: the masked ids `[1, L]`, its 0/1 mask, and the
+/// `(position, id)` pairs to predict.
+#[derive(Debug, Clone)]
+pub struct MaskedInstruction {
+    pub ids: Tensor,
+    pub mask: Tensor,
+    pub picked: Vec<(usize, u32)>,
+}
+
+/// Tokenises and masks `instruction` ([`mask_tokens`]); `None` when nothing was chosen (a very
+/// short text).
+pub fn mask_instruction(
+    agent: &Agent,
     instruction: &str,
     rng: &mut ChaCha8Rng,
-) -> std::result::Result<Option<candle_core::Tensor>, crate::model::agent::AgentError> {
-    use candle_core::{Tensor, D};
+) -> Result<Option<MaskedInstruction>, AgentError> {
     let tok = &agent.tokenizer;
     let ids = tok.encode(instruction)?;
     let special: Vec<u32> = ["[CLS]", "[SEP]", "[PAD]", "[UNK]"]
@@ -112,11 +212,22 @@ pub fn mlm_loss(
     if picked.is_empty() {
         return Ok(None);
     }
-    let dev = &agent.device;
     let l = m.ids.len();
-    let input = Tensor::from_vec(m.ids.clone(), (1, l), dev)?;
-    let mask = Tensor::ones((1, l), candle_core::DType::F32, dev)?;
-    let hidden = agent.text.forward(&input, None, &mask)?.squeeze(0)?;
+    Ok(Some(MaskedInstruction {
+        ids: Tensor::from_vec(m.ids, (1, l), &agent.device)?,
+        mask: Tensor::ones((1, l), candle_core::DType::F32, &agent.device)?,
+        picked,
+    }))
+}
+
+/// The mean cross-entropy of the MLM head's scores at the masked positions of `hidden: [L, h]`,
+/// and how many of them the head's argmax got right.
+pub fn masked_word_loss(
+    agent: &Agent,
+    hidden: &Tensor,
+    picked: &[(usize, u32)],
+) -> candle_core::Result<(Tensor, usize)> {
+    let dev = &agent.device;
     let rows = Tensor::from_vec(
         picked.iter().map(|p| p.0 as u32).collect::<Vec<u32>>(),
         picked.len(),
@@ -132,7 +243,25 @@ pub fn mlm_loss(
         (picked.len(), 1),
         dev,
     )?;
-    Ok(Some(logp.gather(&targets, 1)?.mean_all()?.neg()?))
+    let best: Vec<u32> = logp.argmax(D::Minus1)?.to_vec1()?;
+    let correct = best.iter().zip(picked).filter(|(b, p)| **b == p.1).count();
+    Ok((logp.gather(&targets, 1)?.mean_all()?.neg()?, correct))
+}
+
+/// The MLM loss of one instruction with `model.mlm_context = "text"`: mask it, encode it with
+/// the text encoder alone, and take [`masked_word_loss`]; also the fraction of masked words
+/// predicted right. `None` when nothing was chosen.
+pub fn mlm_loss(
+    agent: &Agent,
+    instruction: &str,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<(Tensor, f64)>, AgentError> {
+    let Some(m) = mask_instruction(agent, instruction, rng)? else {
+        return Ok(None);
+    };
+    let hidden = agent.text.forward(&m.ids, None, &m.mask)?.squeeze(0)?;
+    let (loss, correct) = masked_word_loss(agent, &hidden, &m.picked)?;
+    Ok(Some((loss, correct as f64 / m.picked.len() as f64)))
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@ pub const CURVES: &[&str] = &[
     "loss_hsap",
     "loss_gahp",
     "hsap_acc",
+    "mlm_acc",
     "teacher_ratio",
     "episode_success",
     "val_SR",

@@ -1,7 +1,8 @@
 //! `stbooster pretrain` (SPEC §4): offline training on teacher-forced rollouts of train episodes
 //! whose encoder features are cached on disk once ([`super::rollout`]). One iteration takes one
 //! episode (drawn by the run's RNG) and one task drawn by the configured weights: MLM on its
-//! instruction, HSAP (cross-entropy of the fused logits against the teacher at every decision of
+//! instruction (with `model.mlm_context = "maps"` over the fused maps of the rollout run with the
+//! masked instruction, the paper's Eq. MLM), HSAP (cross-entropy of the fused logits against the teacher at every decision of
 //! the rollout) or GAHP (MSE of the GAH against the next reference waypoint's bump).
 //! The waypoint predictor and the depth encoder are frozen (trained by `train-waypoints`; the
 //! cached candidates and features depend on them); the RGB encoder is frozen always.
@@ -14,12 +15,13 @@ use rand::Rng;
 use super::config::TrainConfig;
 use super::dropout::feature_dropout;
 use super::losses;
-use super::mlm::mlm_loss;
+use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
 use super::optim::LrSchedule;
 use super::rollout::{FeatureCache, Rollout};
 use super::state::{poison_for_test, select_vars, Result, RunSpec, TrainError, Trainer};
 use crate::model::agent::Agent;
-use crate::model::booster::{DecideOptions, EncodedText};
+use crate::model::booster::{DecideOptions, EncodedText, PassOutput};
+use crate::model::MlmContext;
 
 /// The pretraining tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -83,6 +85,8 @@ pub struct RolloutLoss {
     pub loss: Option<candle_core::Tensor>,
     pub correct: usize,
     pub decisions: usize,
+    /// The last step's pass (MLM over the maps reads its `G̃^f` and `M̃^f`).
+    pub last: Option<PassOutput>,
 }
 
 /// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved).
@@ -99,6 +103,7 @@ pub fn rollout_loss(
     let mut mem = net.memory();
     let mut terms = vec![];
     let mut correct = 0;
+    let mut last = None;
     for s in &r.steps {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
@@ -127,7 +132,7 @@ pub fn rollout_loss(
                 &obs.pose,
                 s.next_reference,
             )?),
-            Task::Mlm => {}
+            Task::Mlm => last = Some(out),
         }
         if let Some(g) = s.teacher {
             mem.topo.remove_ghost(g);
@@ -137,7 +142,45 @@ pub fn rollout_loss(
         loss: losses::mean(&terms)?,
         correct,
         decisions: r.steps.len(),
+        last,
     })
+}
+
+/// MLM conditioned on the maps (`model.mlm_context = "maps"`, the paper's Eq. MLM): mask the
+/// instruction, run the teacher-forced rollout with the masked instruction (so the fused maps
+/// never saw the hidden words), let the masked tokens attend to the last step's `G̃^f` and `M̃^f`
+/// ([`crate::train::mlm::MlmHead::language_to_maps`]) and score the words. The loss and the
+/// fraction of masked words predicted right; `None` when nothing was masked.
+pub fn mlm_maps_loss(
+    agent: &Agent,
+    cache: &FeatureCache,
+    r: &Rollout,
+    tcfg: &TrainConfig,
+    train_text: bool,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<Option<(candle_core::Tensor, f64)>> {
+    let Some(m) = mask_instruction(agent, &r.instruction, rng)? else {
+        return Ok(None);
+    };
+    let tokens = agent.text.forward(&m.ids, None, &m.mask)?;
+    let text = EncodedText {
+        tokens: if train_text { tokens } else { tokens.detach() },
+        mask: m.mask.clone(),
+    };
+    let rl = rollout_loss(agent, cache, r, &text, Task::Mlm, tcfg, rng)?;
+    let Some(last) = rl.last else {
+        return Ok(None);
+    };
+    let (t, t_mask) = agent.net.encode_text(&text)?;
+    let hidden = agent.mlm.language_to_maps(
+        &agent.net.mgaf,
+        &t,
+        Some(&t_mask),
+        &last.mgaf.graph,
+        &last.mgaf.grid,
+    )?;
+    let (loss, correct) = masked_word_loss(agent, &hidden.squeeze(0)?, &m.picked)?;
+    Ok(Some((loss, correct as f64 / m.picked.len() as f64)))
 }
 
 /// Where a pretraining run writes.
@@ -159,9 +202,9 @@ pub fn pretrain(
 ) -> Result<Trainer> {
     let pc = &tcfg.pretrain;
     tcfg.check().map_err(TrainError::Invalid)?;
-    if !pc.train_text && pc.mlm > 0.0 {
+    if !pc.train_text && pc.mlm > 0.0 && agent.model_cfg.mlm_context == MlmContext::Text {
         return Err(TrainError::Invalid(
-            "train.pretrain.mlm > 0 needs train.pretrain.train_text = true (MLM trains the text encoder)".into(),
+            "train.pretrain.mlm > 0 needs train.pretrain.train_text = true with model.mlm_context = \"text\" (MLM then trains the text encoder alone); or set model.mlm_context = \"maps\"".into(),
         ));
     }
     if pc.mlm + pc.hsap + pc.gahp <= 0.0 || [pc.mlm, pc.hsap, pc.gahp].iter().any(|w| *w < 0.0) {
@@ -204,11 +247,18 @@ pub fn pretrain(
         let r = &rollouts[k];
         let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
         let (loss, acc) = match task {
-            Task::Mlm => (
-                mlm_loss(agent, &r.instruction, &mut tr.rng)
-                    .map_err(|e| TrainError::Invalid(e.to_string()))?,
-                None,
-            ),
+            Task::Mlm => {
+                let l = match agent.model_cfg.mlm_context {
+                    MlmContext::Text => mlm_loss(agent, &r.instruction, &mut tr.rng)?,
+                    MlmContext::Maps => {
+                        mlm_maps_loss(agent, cache, r, tcfg, pc.train_text, &mut tr.rng)?
+                    }
+                };
+                match l {
+                    Some((l, a)) => (Some(l), Some(a)),
+                    None => (None, None),
+                }
+            }
             _ => {
                 // a frozen text encoder gives the same tokens every time: encode each once
                 let text = match texts.get(&r.instruction) {
@@ -238,7 +288,8 @@ pub fn pretrain(
             "task": task.name(),
             "loss": s.loss,
             format!("loss_{}", task.name()): s.loss,
-            "hsap_acc": acc,
+            "hsap_acc": if task == Task::Hsap { acc } else { None },
+            "mlm_acc": if task == Task::Mlm { acc } else { None },
             "lr": s.lr,
             "grad_norm": s.grad_norm,
             "split": r.split,
