@@ -126,8 +126,14 @@ pub struct PretrainConfig {
     pub mlm: f64,
     pub hsap: f64,
     pub gahp: f64,
-    /// Train the text encoder (else it is frozen and MLM must be 0).
+    /// Train the text encoder (else it is frozen, and MLM needs `model.mlm_context = "maps"`).
     pub train_text: bool,
+    /// Variable-name prefixes: when given, only the trainable variables under them train (e.g.
+    /// `["mlm."]` warms a fresh MLM head and its language-to-vision layers up on a pretrained
+    /// model before the tasks train together, so that its first, large gradients do not reach
+    /// the navigation layers).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub train_only: Vec<String>,
     pub seed: u64,
 }
 
@@ -145,6 +151,7 @@ impl Default for PretrainConfig {
             hsap: 1.0,
             gahp: 1.0,
             train_text: true,
+            train_only: vec![],
             seed: 0,
         }
     }

@@ -64,6 +64,31 @@ pub fn policy_vars(agent: &Agent, train_text: bool) -> Vec<(String, candle_core:
     select_vars(&agent.vars, &inc, &["booster.waypoint."])
 }
 
+/// `train.pretrain.train_only`: the variables under one of `prefixes` (all when empty); a prefix
+/// that selects none is refused, naming it.
+pub fn only(
+    vars: Vec<(String, candle_core::Var)>,
+    prefixes: &[String],
+) -> Result<Vec<(String, candle_core::Var)>> {
+    if prefixes.is_empty() {
+        return Ok(vars);
+    }
+    if let Some(p) = prefixes
+        .iter()
+        .find(|p| !vars.iter().any(|(n, _)| n.starts_with(p.as_str())))
+    {
+        let text = vars.iter().any(|(n, _)| n.starts_with("text."));
+        return Err(TrainError::Invalid(format!(
+            "train.pretrain.train_only: \"{p}\" selects no trainable variable (their names start with booster., mlm.{})",
+            if text { ", text." } else { "" }
+        )));
+    }
+    Ok(vars
+        .into_iter()
+        .filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p.as_str())))
+        .collect())
+}
+
 /// The encoded instruction, cut from the graph when the text encoder is frozen.
 pub fn encode_text(agent: &Agent, instruction: &str, train_text: bool) -> Result<EncodedText> {
     let t = agent
@@ -236,7 +261,7 @@ pub fn pretrain(
             config_json: &cfg_json,
         },
         &agent.vars,
-        policy_vars(agent, pc.train_text),
+        only(policy_vars(agent, pc.train_text), &pc.train_only)?,
     )?;
     let weights = [pc.mlm, pc.hsap, pc.gahp];
     let mut texts: std::collections::HashMap<String, EncodedText> = Default::default();
@@ -331,7 +356,33 @@ pub fn export_weights(agent: &Agent, dir: &Path) -> Result<PathBuf> {
 
 #[cfg(test)]
 mod tests {
-    use super::take_episodes;
+    use super::{only, take_episodes};
+
+    #[test]
+    fn train_only_keeps_the_variables_under_its_prefixes_and_refuses_one_that_selects_none() {
+        let var = || candle_core::Var::zeros(1, candle_core::DType::F32, &candle_core::Device::Cpu);
+        let vars = || -> Vec<(String, candle_core::Var)> {
+            ["booster.policy.w", "mlm.bias", "mlm.graph.0.w"]
+                .iter()
+                .map(|n| (n.to_string(), var().unwrap()))
+                .collect()
+        };
+        let names = |v: Vec<(String, candle_core::Var)>| -> Vec<String> {
+            v.into_iter().map(|(n, _)| n).collect()
+        };
+        assert_eq!(names(only(vars(), &[]).unwrap()).len(), 3);
+        assert_eq!(
+            names(only(vars(), &["mlm.".into()]).unwrap()),
+            ["mlm.bias", "mlm.graph.0.w"]
+        );
+        let e = only(vars(), &["mlm.".into(), "booster.waypoint.".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("train.pretrain.train_only") && e.contains("\"booster.waypoint.\""),
+            "{e}"
+        );
+    }
 
     #[test]
     fn a_subset_of_episodes_spreads_over_the_split() {
