@@ -193,3 +193,79 @@ fn mlm_over_the_maps_reads_the_graph_and_the_grid() {
     agent.save_checkpoint(&p_maps).unwrap();
     text_agent.load_checkpoint(&p_maps).unwrap();
 }
+
+/// `StBooster::remember` leaves the memory a decision with the same candidates leaves, so a
+/// replay that remembers its first steps and decides only the last one gives the last pass of
+/// deciding every step, bit for bit.
+#[test]
+fn remembering_the_steps_equals_deciding_them() {
+    use stbooster::model::booster::DecideOptions;
+    let cfg = tiny();
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
+    let (ep, mut sim, mut pano, mut pose) = start_of(&cfg, 2);
+    let text = agent
+        .encode_instruction(&ep.instruction.instruction_text)
+        .unwrap();
+    // three decisions a metre apart along the teacher's walk, on the predictor's candidates
+    let mut steps = vec![];
+    for _ in 0..3 {
+        let obs = agent.observe(&pano, pose).unwrap();
+        let mut probe = agent.net.memory();
+        let (d, _) = agent
+            .net
+            .decide_with(&mut probe, &text, &obs, DecideOptions::default())
+            .unwrap();
+        assert!(!d.candidates.is_empty());
+        steps.push((obs, d.candidates));
+        // on to a new place (a visited node of its own): ≥ 1 m on
+        let from = pose.position;
+        for _ in 0..60 {
+            let p = sim.pose().unwrap().position;
+            if (p[0] - from[0]).hypot(p[2] - from[2]) >= 1.0 {
+                break;
+            }
+            let a = sim.next_action(ep.goals[0].position).unwrap();
+            if a == Action::Stop {
+                break;
+            }
+            sim.step(a).unwrap();
+        }
+        sim.panorama(&mut pano).unwrap();
+        pose = sim.pose().unwrap();
+    }
+    fn given(c: &[stbooster::model::waypoint::Candidate]) -> DecideOptions<'_> {
+        DecideOptions {
+            given: Some(c),
+            ..Default::default()
+        }
+    }
+    let (mut a, mut b) = (agent.net.memory(), agent.net.memory());
+    let mut last_a = None;
+    for (obs, c) in &steps {
+        last_a = Some(
+            agent
+                .net
+                .decide_with(&mut a, &text, obs, given(c))
+                .unwrap()
+                .1,
+        );
+    }
+    for (obs, c) in &steps[..2] {
+        agent.net.remember(&mut b, obs, c).unwrap();
+    }
+    let (obs, c) = &steps[2];
+    let (_, last_b) = agent.net.decide_with(&mut b, &text, obs, given(c)).unwrap();
+    let last_a = last_a.unwrap();
+    let v = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(a.step, b.step);
+    assert_eq!(
+        a.cell_features.len(),
+        3,
+        "three visited nodes, each with its n'"
+    );
+    assert_eq!(a.cell_features, b.cell_features);
+    assert_eq!(a.topo.token_features(), b.topo.token_features());
+    assert_eq!(v(&last_a.mgaf.graph), v(&last_b.mgaf.graph));
+    assert_eq!(v(&last_a.mgaf.grid), v(&last_b.mgaf.grid));
+    assert_eq!(v(&last_a.logits.fused), v(&last_b.logits.fused));
+}

@@ -410,6 +410,46 @@ impl StBooster {
         })
     }
 
+    /// The memory update of one decision on `candidates` without its pass: what
+    /// [`StBooster::decide_with`] with those candidates given leaves in `mem`, bit for bit. The maps
+    /// `G_t`, `M_t` and the `n'` a visited node keeps do not depend on the instruction, so a
+    /// replay that needs only the last step's pass (MLM over the maps) skips the others.
+    pub fn remember(
+        &self,
+        mem: &mut Memory,
+        obs: &Observation,
+        candidates: &[Candidate],
+    ) -> Result<()> {
+        let views = self
+            .pano
+            .forward(&obs.rgb_global.unsqueeze(0)?, &obs.depth.unsqueeze(0)?)?
+            .squeeze(0)?;
+        let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
+        let (cur, _) = self.update(
+            &mut mem.topo,
+            &mut mem.grid,
+            obs,
+            &views_v,
+            candidates,
+            mem.step,
+        );
+        // Cell2Node's n' of the node the agent stands on, as the pass computes it
+        let (cells, counts) = mem.grid.cells(&obs.pose);
+        let n_cells = self.cfg.grid.num_cells();
+        let cells = Tensor::from_vec(cells, (n_cells, self.cfg.rgb_patch_dim), views.device())?;
+        let cells = self.grid_in.forward(&cells)?;
+        let nonempty: Vec<bool> = counts.iter().map(|&c| c > 0).collect();
+        let (_, current) =
+            self.mgaf
+                .cell2node()
+                .forward(&cells, &nonempty, &[CellSource::CurrentVisited])?;
+        if let Some(c) = current {
+            mem.cell_features.insert(cur, c.to_vec1()?);
+        }
+        mem.step += 1;
+        Ok(())
+    }
+
     /// Algorithm 1 for one decision. `use_gah`: run stage 1 and fuse the GAH (evaluation with
     /// [`GahUse::EvalOnly`] or [`GahUse::AlsoFinetune`]); `gah_only`: choose the top waypoint of
     /// `Ĥ` instead of the policy (analysis).

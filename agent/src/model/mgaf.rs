@@ -90,6 +90,10 @@ impl Mgaf {
         })
     }
 
+    pub fn cell2node(&self) -> &Cell2Node {
+        &self.cell2node
+    }
+
     pub fn tcmt(&self) -> &Tcmt {
         &self.tcmt
     }

@@ -129,12 +129,20 @@ pub fn rollout_loss(
     let mut terms = vec![];
     let mut correct = 0;
     let mut last = None;
-    for s in &r.steps {
+    for (k, s) in r.steps.iter().enumerate() {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
             tcfg.feat_dropout,
             rng,
         )?;
+        if task == Task::Mlm && k + 1 < r.steps.len() {
+            // MLM reads the last step's maps only: the earlier steps just build them
+            net.remember(&mut mem, &obs, &s.candidates)?;
+            if let Some(g) = s.teacher {
+                mem.topo.remove_ghost(g);
+            }
+            continue;
+        }
         let (_, out) = net.decide_with(
             &mut mem,
             text,
