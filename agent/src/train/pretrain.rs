@@ -2,8 +2,9 @@
 //! whose encoder features are cached on disk once ([`super::rollout`]). One iteration takes one
 //! episode (drawn by the run's RNG) and one task drawn by the configured weights: MLM on its
 //! instruction (with `model.mlm_context = "maps"` over the fused maps of the rollout run with the
-//! masked instruction, the paper's Eq. MLM), HSAP (cross-entropy of the fused logits against the teacher at every decision of
-//! the rollout) or GAHP (MSE of the GAH against the next reference waypoint's bump).
+//! masked instruction, the paper's Eq. MLM), HSAP (cross-entropy of the fused logits against the
+//! teacher at every decision of the rollout) or GAHP (MSE of the GAH against the next reference
+//! waypoint's bump).
 //! The waypoint predictor and the depth encoder are frozen (trained by `train-waypoints`; the
 //! cached candidates and features depend on them); the RGB encoder is frozen always.
 
