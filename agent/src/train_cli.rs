@@ -250,7 +250,15 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     let decisions: usize = rollouts.iter().map(|r| r.steps.len()).sum();
     tracing::info!("{} rollouts, {decisions} decisions", rollouts.len());
     let pb = bar(pc.iterations, "pretrain", 0);
-    let keys = ["loss_mlm", "loss_hsap", "loss_gahp", "hsap_acc", "mlm_acc"];
+    let keys = [
+        "loss_mlm",
+        "loss_hsap",
+        "loss_gahp",
+        "loss_contrast",
+        "hsap_acc",
+        "mlm_acc",
+        "contrast_acc",
+    ];
     let tr = pretrain(
         &s.agent,
         &s.cfg.train,

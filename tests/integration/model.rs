@@ -194,19 +194,24 @@ fn mlm_over_the_maps_reads_the_graph_and_the_grid() {
     text_agent.load_checkpoint(&p_maps).unwrap();
 }
 
-/// `StBooster::remember` leaves the memory a decision with the same candidates leaves, so a
-/// replay that remembers its first steps and decides only the last one gives the last pass of
-/// deciding every step, bit for bit.
-#[test]
-fn remembering_the_steps_equals_deciding_them() {
+/// Three decisions a metre apart along the teacher's walk of the small set's val_unseen episode
+/// `i`: each observation with the predictor's candidates there, and the episode's instruction.
+fn walk_steps(
+    agent: &Agent,
+    cfg: &Config,
+    i: usize,
+) -> (
+    Vec<(
+        stbooster::model::booster::Observation,
+        Vec<stbooster::model::waypoint::Candidate>,
+    )>,
+    String,
+) {
     use stbooster::model::booster::DecideOptions;
-    let cfg = tiny();
-    let agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
-    let (ep, mut sim, mut pano, mut pose) = start_of(&cfg, 2);
+    let (ep, mut sim, mut pano, mut pose) = start_of(cfg, i);
     let text = agent
         .encode_instruction(&ep.instruction.instruction_text)
         .unwrap();
-    // three decisions a metre apart along the teacher's walk, on the predictor's candidates
     let mut steps = vec![];
     for _ in 0..3 {
         let obs = agent.observe(&pano, pose).unwrap();
@@ -233,12 +238,31 @@ fn remembering_the_steps_equals_deciding_them() {
         sim.panorama(&mut pano).unwrap();
         pose = sim.pose().unwrap();
     }
-    fn given(c: &[stbooster::model::waypoint::Candidate]) -> DecideOptions<'_> {
-        DecideOptions {
-            given: Some(c),
-            ..Default::default()
-        }
+    (steps, ep.instruction.instruction_text.clone())
+}
+
+fn given(
+    c: &[stbooster::model::waypoint::Candidate],
+) -> stbooster::model::booster::DecideOptions<'_> {
+    stbooster::model::booster::DecideOptions {
+        given: Some(c),
+        ..Default::default()
     }
+}
+
+fn values(t: &candle_core::Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+/// `StBooster::remember` leaves the memory a decision with the same candidates leaves, so a
+/// replay that remembers its first steps and decides only the last one gives the last pass of
+/// deciding every step, bit for bit.
+#[test]
+fn remembering_the_steps_equals_deciding_them() {
+    let cfg = tiny();
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
+    let (steps, instruction) = walk_steps(&agent, &cfg, 2);
+    let text = agent.encode_instruction(&instruction).unwrap();
     let (mut a, mut b) = (agent.net.memory(), agent.net.memory());
     let mut last_a = None;
     for (obs, c) in &steps {
@@ -256,7 +280,7 @@ fn remembering_the_steps_equals_deciding_them() {
     let (obs, c) = &steps[2];
     let (_, last_b) = agent.net.decide_with(&mut b, &text, obs, given(c)).unwrap();
     let last_a = last_a.unwrap();
-    let v = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let v = values;
     assert_eq!(a.step, b.step);
     assert_eq!(
         a.cell_features.len(),
@@ -268,4 +292,47 @@ fn remembering_the_steps_equals_deciding_them() {
     assert_eq!(v(&last_a.mgaf.graph), v(&last_b.mgaf.graph));
     assert_eq!(v(&last_a.mgaf.grid), v(&last_b.mgaf.grid));
     assert_eq!(v(&last_a.logits.fused), v(&last_b.logits.fused));
+}
+
+/// `StBooster::decide_each` (instruction contrast) decides once and runs the pass under each
+/// instruction: under the first it is `decide_with`'s pass with the same memory after, bit for
+/// bit; under the second it is the pass `decide_with` gives with that instruction on the same
+/// maps, and it differs from the first.
+#[test]
+fn deciding_under_each_instruction_equals_deciding_under_one() {
+    let cfg = tiny();
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
+    let (steps, instruction) = walk_steps(&agent, &cfg, 1);
+    let own = agent.encode_instruction(&instruction).unwrap();
+    let other = agent
+        .encode_instruction("turn around and walk into the bathroom, then stop by the sink")
+        .unwrap();
+    let (mut a, mut b, mut c) = (agent.net.memory(), agent.net.memory(), agent.net.memory());
+    for (obs, cands) in &steps {
+        let outs = agent
+            .net
+            .decide_each(&mut a, &[&own, &other], obs, cands)
+            .unwrap();
+        assert_eq!(outs.len(), 2);
+        let (_, one) = agent
+            .net
+            .decide_with(&mut b, &own, obs, given(cands))
+            .unwrap();
+        let (_, two) = agent
+            .net
+            .decide_with(&mut c, &other, obs, given(cands))
+            .unwrap();
+        assert_eq!(values(&outs[0].logits.fused), values(&one.logits.fused));
+        assert_eq!(values(&outs[0].mgaf.grid), values(&one.mgaf.grid));
+        assert_eq!(values(&outs[1].logits.fused), values(&two.logits.fused));
+        assert_ne!(
+            values(&outs[0].logits.fused),
+            values(&outs[1].logits.fused),
+            "the instruction changes the policy"
+        );
+        assert_eq!(a.step, b.step);
+        assert_eq!(a.cell_features, b.cell_features);
+        assert_eq!(a.topo.token_features(), b.topo.token_features());
+    }
+    assert_eq!(a.cell_features.len(), 3);
 }

@@ -500,3 +500,48 @@ train_text = false
     let w = weights(&out.join("model.safetensors"));
     assert!(w.iter().any(|(k, _)| k.starts_with("mlm.graph.0.")));
 }
+
+/// Instruction contrast (`train.pretrain.contrast`) on the small set's train episodes: the
+/// policy learns to tell a rollout's own instruction from another path's by the likelihood of
+/// the teacher's actions (the log-likelihood ratio, logged as `contrast_ratio`, grows and ends
+/// positive on most draws), and the plots carry it.
+#[test]
+fn instruction_contrast_learns_to_tell_the_instructions_apart() {
+    let d = tempfile::tempdir().unwrap();
+    let train = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 80
+lr = 2e-3
+warmup = 5
+checkpoint_every = 80
+mlm = 0.0
+hsap = 0.0
+gahp = 0.0
+contrast = 1.0
+train_text = false
+"#;
+    let cfg = tiny_config(d.path(), train);
+    let out = d.path().join("run");
+    ok(&run("pretrain", &cfg, &["--out", out.to_str().unwrap()]));
+    let log = read_log(&out.join(LOG)).unwrap();
+    let ratio: Vec<f64> = log
+        .iter()
+        .filter_map(|r| r["contrast_ratio"].as_f64())
+        .collect();
+    let n = ratio.len();
+    assert!(n >= 70, "{n} contrast iterations logged");
+    assert!(log.iter().all(|r| r["task"] == "contrast"));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&ratio[..20]), mean(&ratio[n - 20..]));
+    let told = ratio[n - 20..].iter().filter(|&&x| x > 0.0).count();
+    eprintln!("contrast ratio {first:.3} → {last:.3}, last 20: {told} told apart");
+    assert!(
+        last >= first + 1.0,
+        "log-likelihood ratio {first:.3} → {last:.3}"
+    );
+    assert!(told >= 16, "{told} of the last 20 draws told apart");
+    assert!(out.join("plots/contrast_ratio.png").is_file());
+}

@@ -450,6 +450,51 @@ impl StBooster {
         Ok(())
     }
 
+    /// One decision on given candidates (no GAH stage), its pass run once per instruction in
+    /// `texts` on the same updated maps: the memory update does not depend on the instruction,
+    /// so `texts[0]`'s pass and the memory after are those of [`StBooster::decide_with`] with
+    /// `given` candidates. Instruction contrast compares the policy under two instructions.
+    pub fn decide_each(
+        &self,
+        mem: &mut Memory,
+        texts: &[&EncodedText],
+        obs: &Observation,
+        candidates: &[Candidate],
+    ) -> Result<Vec<PassOutput>> {
+        let (views, _) = self.perceive(obs)?;
+        let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
+        let (cur, cands) = self.update(
+            &mut mem.topo,
+            &mut mem.grid,
+            obs,
+            &views_v,
+            candidates,
+            mem.step,
+        );
+        let mut outs = Vec::with_capacity(texts.len());
+        for text in texts {
+            outs.push(self.pass(
+                &mem.topo,
+                &mem.grid,
+                &mem.cell_features,
+                cur,
+                &cands,
+                candidates,
+                &obs.pose,
+                &views,
+                text,
+            )?);
+        }
+        if let Some(c) = outs
+            .first()
+            .and_then(|o| o.mgaf.current_cell_feature.as_ref())
+        {
+            mem.cell_features.insert(cur, c.to_vec1()?);
+        }
+        mem.step += 1;
+        Ok(outs)
+    }
+
     /// Algorithm 1 for one decision. `use_gah`: run stage 1 and fuse the GAH (evaluation with
     /// [`GahUse::EvalOnly`] or [`GahUse::AlsoFinetune`]); `gah_only`: choose the top waypoint of
     /// `Ĥ` instead of the policy (analysis).

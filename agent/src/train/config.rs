@@ -126,6 +126,11 @@ pub struct PretrainConfig {
     pub mlm: f64,
     pub hsap: f64,
     pub gahp: f64,
+    /// Instruction contrast: HSAP on the rollout plus the cross-entropy of telling its
+    /// instruction from another path's in the same house by the policy's likelihood of the
+    /// teacher's actions under each (`P(path | I)` compared by Bayes' rule); not in the paper
+    /// (docs/DESIGN.md "Training"). 0 by default.
+    pub contrast: f64,
     /// Train the text encoder (else it is frozen, and MLM needs `model.mlm_context = "maps"`).
     pub train_text: bool,
     /// Variable-name prefixes: when given, only the trainable variables under them train (e.g.
@@ -150,6 +155,7 @@ impl Default for PretrainConfig {
             mlm: 1.0,
             hsap: 1.0,
             gahp: 1.0,
+            contrast: 0.0,
             train_text: true,
             train_only: vec![],
             seed: 0,

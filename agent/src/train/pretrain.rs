@@ -30,6 +30,7 @@ pub enum Task {
     Mlm,
     Hsap,
     Gahp,
+    Contrast,
 }
 
 impl Task {
@@ -38,21 +39,32 @@ impl Task {
             Task::Mlm => "mlm",
             Task::Hsap => "hsap",
             Task::Gahp => "gahp",
+            Task::Contrast => "contrast",
         }
     }
 }
 
-/// Draws a task by the configured weights.
-pub fn draw_task(weights: [f64; 3], rng: &mut impl Rng) -> Task {
+/// Draws a task by the configured weights (MLM, HSAP, GAHP, contrast); one draw of the RNG.
+pub fn draw_task(weights: [f64; 4], rng: &mut impl Rng) -> Task {
     let total: f64 = weights.iter().sum();
     let mut x = rng.gen::<f64>() * total;
-    for (w, t) in weights.iter().zip([Task::Mlm, Task::Hsap, Task::Gahp]) {
+    for (w, t) in weights
+        .iter()
+        .zip([Task::Mlm, Task::Hsap, Task::Gahp, Task::Contrast])
+    {
         if x < *w {
             return t;
         }
         x -= w;
     }
-    Task::Gahp
+    // rounding past the end: the last task that can be drawn
+    [Task::Mlm, Task::Hsap, Task::Gahp, Task::Contrast]
+        .into_iter()
+        .zip(weights)
+        .filter(|(_, w)| *w > 0.0)
+        .map(|(t, _)| t)
+        .next_back()
+        .unwrap_or(Task::Gahp)
 }
 
 /// The trainable variables of pretraining and fine-tuning: ST-Booster without the waypoint
@@ -167,6 +179,7 @@ pub fn rollout_loss(
                 s.next_reference,
             )?),
             Task::Mlm => last = Some(out),
+            Task::Contrast => unreachable!("instruction contrast runs in contrast_loss"),
         }
         if let Some(g) = s.teacher {
             mem.topo.remove_ghost(g);
@@ -178,6 +191,123 @@ pub fn rollout_loss(
         decisions: r.steps.len(),
         last,
     })
+}
+
+/// What an instruction-contrast rollout gave.
+#[derive(Debug)]
+pub struct ContrastLoss {
+    /// HSAP under the rollout's own instruction plus the contrast term.
+    pub loss: Option<candle_core::Tensor>,
+    /// Teacher agreement under its own instruction (as HSAP's).
+    pub correct: usize,
+    pub decisions: usize,
+    /// `Σ_t log π(a*_t | I) − Σ_t log π(a*_t | I')`: the log-likelihood ratio of the teacher's
+    /// actions under the own instruction against the other path's (> 0: told apart).
+    pub ratio: f64,
+}
+
+/// Instruction contrast (`train.pretrain.contrast`; not in the paper): the teacher-forced
+/// rollout decided under its own instruction `text` and under `other`, the instruction of
+/// another path in the same house, on the same maps ([`crate::model::booster::StBooster::decide_each`]).
+/// The policy is a model of the path given the instruction, `P(path | I) = Π_t π(a*_t | I)`;
+/// with the two instructions equally likely a priori, Bayes' rule names the own one with
+/// probability `σ(log P(path | I) − log P(path | I'))`, and the loss is HSAP's plus that
+/// identification's cross-entropy, `−log σ(·)`. A policy that ignores the words scores
+/// `ln 2` and is pushed to read them; HSAP alone never asks for more than the training path's
+/// likelihood, which the start views can give without the words (docs/RESULTS.md §4).
+pub fn contrast_loss(
+    agent: &Agent,
+    cache: &FeatureCache,
+    r: &Rollout,
+    text: &EncodedText,
+    other: &EncodedText,
+    tcfg: &TrainConfig,
+    rng: &mut impl Rng,
+) -> Result<ContrastLoss> {
+    let net = &agent.net;
+    let mut mem = net.memory();
+    let mut terms = vec![];
+    let (mut own, mut alt) = (vec![], vec![]);
+    let mut correct = 0;
+    for s in &r.steps {
+        let obs = feature_dropout(
+            &cache.get(&r.scene_id, s.pose(), &agent.device)?,
+            tcfg.feat_dropout,
+            rng,
+        )?;
+        let outs = net.decide_each(&mut mem, &[text, other], &obs, &s.candidates)?;
+        if let (Some((l, ok)), Some((l0, _)), Some((l1, _))) = (
+            losses::hsap(&outs[0], s.teacher, tcfg.expert_loss)?,
+            losses::hsap(&outs[0], s.teacher, 0.0)?,
+            losses::hsap(&outs[1], s.teacher, 0.0)?,
+        ) {
+            terms.push(l);
+            correct += ok as usize;
+            // −log π(a* | ·) of the fused logits, the action the policy takes
+            own.push(l0);
+            alt.push(l1);
+        }
+        if let Some(g) = s.teacher {
+            mem.topo.remove_ghost(g);
+        }
+    }
+    let (Some(hsap), false) = (losses::mean(&terms)?, own.is_empty()) else {
+        return Ok(ContrastLoss {
+            loss: None,
+            correct,
+            decisions: r.steps.len(),
+            ratio: 0.0,
+        });
+    };
+    // log P(path | I) − log P(path | I') = Σ (−log π(a*|I')) − Σ (−log π(a*|I))
+    let ratio = (candle_core::Tensor::stack(&alt, 0)?.sum_all()?
+        - candle_core::Tensor::stack(&own, 0)?.sum_all()?)?;
+    let r_v = ratio.to_scalar::<f32>()? as f64;
+    // −log σ(x) = softplus(−x) = log(1 + e^{−x}), stable for either sign
+    let contrast = softplus(&ratio.neg()?)?;
+    Ok(ContrastLoss {
+        loss: Some((hsap + contrast)?),
+        correct,
+        decisions: r.steps.len(),
+        ratio: r_v,
+    })
+}
+
+/// `log(1 + eˣ)` of a scalar, stable for large |x|: `max(x, 0) + log(1 + e^{−|x|})`.
+fn softplus(x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+    let pos = x.relu()?;
+    let e = x.abs()?.neg()?.exp()?;
+    pos + (e + 1.0)?.log()?
+}
+
+/// For each rollout, the rollouts of other paths in its house (instruction contrast draws its
+/// `I'` among them): another start or goal; a house with one path falls back to every other
+/// house's rollouts.
+pub fn contrast_partners(rollouts: &[Rollout]) -> Vec<Vec<usize>> {
+    let q = |p: [f64; 3]| p.map(|v| (v * 100.0).round() as i64);
+    let keys: Vec<_> = rollouts
+        .iter()
+        .map(|r| {
+            let (a, b) = (r.steps.first(), r.steps.last());
+            (a.map(|s| q(s.position)), b.map(|s| q(s.position)))
+        })
+        .collect();
+    rollouts
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let same: Vec<usize> = (0..rollouts.len())
+                .filter(|&j| rollouts[j].scene_id == r.scene_id && keys[j] != keys[i])
+                .collect();
+            if same.is_empty() {
+                (0..rollouts.len())
+                    .filter(|&j| rollouts[j].scene_id != r.scene_id)
+                    .collect()
+            } else {
+                same
+            }
+        })
+        .collect()
 }
 
 /// MLM conditioned on the maps (`model.mlm_context = "maps"`, the paper's Eq. MLM): mask the
@@ -241,10 +371,11 @@ pub fn pretrain(
             "train.pretrain.mlm > 0 needs train.pretrain.train_text = true with model.mlm_context = \"text\" (MLM then trains the text encoder alone); or set model.mlm_context = \"maps\"".into(),
         ));
     }
-    if pc.mlm + pc.hsap + pc.gahp <= 0.0 || [pc.mlm, pc.hsap, pc.gahp].iter().any(|w| *w < 0.0) {
+    let weights = [pc.mlm, pc.hsap, pc.gahp, pc.contrast];
+    if weights.iter().sum::<f64>() <= 0.0 || weights.iter().any(|w| !(*w >= 0.0 && w.is_finite())) {
         return Err(TrainError::Invalid(format!(
-            "train.pretrain: task weights mlm = {}, hsap = {}, gahp = {} must be ≥ 0 and not all 0",
-            pc.mlm, pc.hsap, pc.gahp
+            "train.pretrain: task weights mlm = {}, hsap = {}, gahp = {}, contrast = {} must be ≥ 0 and not all 0",
+            pc.mlm, pc.hsap, pc.gahp, pc.contrast
         )));
     }
     if rollouts.is_empty() {
@@ -272,14 +403,30 @@ pub fn pretrain(
         &agent.vars,
         only(policy_vars(agent, pc.train_text), &pc.train_only)?,
     )?;
-    let weights = [pc.mlm, pc.hsap, pc.gahp];
+    let partners = if pc.contrast > 0.0 {
+        contrast_partners(rollouts)
+    } else {
+        vec![]
+    };
     let mut texts: std::collections::HashMap<String, EncodedText> = Default::default();
+    // a frozen text encoder gives the same tokens every time: encode each once
+    let mut text_of = |instruction: &str| -> Result<EncodedText> {
+        if let Some(t) = texts.get(instruction) {
+            return Ok(t.clone());
+        }
+        let t = encode_text(agent, instruction, pc.train_text)?;
+        if !pc.train_text {
+            texts.insert(instruction.to_string(), t.clone());
+        }
+        Ok(t)
+    };
     while tr.iteration < pc.iterations {
         let t0 = Instant::now();
         let k = tr.rng.gen_range(0..rollouts.len());
         let task = draw_task(weights, &mut tr.rng);
         let r = &rollouts[k];
         let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
+        let mut ratio = None;
         let (loss, acc) = match task {
             Task::Mlm => {
                 let l = match agent.model_cfg.mlm_context {
@@ -293,18 +440,19 @@ pub fn pretrain(
                     None => (None, None),
                 }
             }
+            Task::Contrast => {
+                let p = &partners[k];
+                let other = &rollouts[p[tr.rng.gen_range(0..p.len())]];
+                let (text, alt) = (text_of(&r.instruction)?, text_of(&other.instruction)?);
+                let c = contrast_loss(agent, cache, r, &text, &alt, tcfg, &mut tr.rng)?;
+                if c.loss.is_some() {
+                    ratio = Some(c.ratio);
+                }
+                let acc = (c.decisions > 0).then(|| c.correct as f64 / c.decisions as f64);
+                (c.loss, acc)
+            }
             _ => {
-                // a frozen text encoder gives the same tokens every time: encode each once
-                let text = match texts.get(&r.instruction) {
-                    Some(t) => t.clone(),
-                    None => {
-                        let t = encode_text(agent, &r.instruction, pc.train_text)?;
-                        if !pc.train_text {
-                            texts.insert(r.instruction.clone(), t.clone());
-                        }
-                        t
-                    }
-                };
+                let text = text_of(&r.instruction)?;
                 let rl = rollout_loss(agent, cache, r, &text, task, tcfg, &mut tr.rng)?;
                 let acc = (task == Task::Hsap && rl.decisions > 0)
                     .then(|| rl.correct as f64 / rl.decisions as f64);
@@ -322,7 +470,9 @@ pub fn pretrain(
             "task": task.name(),
             "loss": s.loss,
             format!("loss_{}", task.name()): s.loss,
-            "hsap_acc": if task == Task::Hsap { acc } else { None },
+            "hsap_acc": if matches!(task, Task::Hsap | Task::Contrast) { acc } else { None },
+            "contrast_ratio": ratio,
+            "contrast_acc": ratio.map(|x| if x > 0.0 { 1.0 } else { 0.0 }),
             "mlm_acc": if task == Task::Mlm { acc } else { None },
             "lr": s.lr,
             "grad_norm": s.grad_norm,
@@ -365,7 +515,64 @@ pub fn export_weights(agent: &Agent, dir: &Path) -> Result<PathBuf> {
 
 #[cfg(test)]
 mod tests {
-    use super::{only, take_episodes};
+    use super::{contrast_partners, draw_task, only, softplus, take_episodes, Task};
+    use crate::train::rollout::{Rollout, RolloutStep};
+    use rand::SeedableRng;
+
+    fn rollout(scene: &str, start: f64, goal: f64) -> Rollout {
+        let step = |x: f64| RolloutStep {
+            position: [x, 0.0, 0.0],
+            heading: 0.0,
+            candidates: vec![],
+            teacher: None,
+            next_reference: [x, 0.0, 0.0],
+        };
+        Rollout {
+            split: "train".into(),
+            episode_id: format!("{scene}-{start}-{goal}"),
+            scene_id: scene.into(),
+            instruction: String::new(),
+            steps: vec![step(start), step(goal)],
+        }
+    }
+
+    #[test]
+    fn contrast_partners_are_other_paths_of_the_same_house() {
+        // 0 and 1: one path, two phrasings; 2: same start, another goal; 3: another house
+        let rs = [
+            rollout("a", 0.0, 5.0),
+            rollout("a", 0.0, 5.0),
+            rollout("a", 0.0, 7.0),
+            rollout("b", 1.0, 2.0),
+        ];
+        let p = contrast_partners(&rs);
+        assert_eq!(p[0], vec![2]);
+        assert_eq!(p[1], vec![2]);
+        assert_eq!(p[2], vec![0, 1]);
+        // a house with one path: the other houses' rollouts
+        assert_eq!(p[3], vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn a_zero_contrast_weight_draws_the_tasks_as_before_and_softplus_is_stable() {
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut b = a.clone();
+        for _ in 0..200 {
+            let t = draw_task([0.0, 1.0, 0.5, 0.0], &mut a);
+            let x = rand::Rng::gen::<f64>(&mut b) * 1.5;
+            assert_eq!(t, if x < 1.0 { Task::Hsap } else { Task::Gahp });
+        }
+        assert!((0..50).all(|_| draw_task([0.0, 0.0, 0.0, 2.0], &mut a) == Task::Contrast));
+        let sp = |x: f32| {
+            softplus(&candle_core::Tensor::new(x, &candle_core::Device::Cpu).unwrap())
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!((sp(0.0) - 2f32.ln()).abs() < 1e-6);
+        assert!((sp(200.0) - 200.0).abs() < 1e-3);
+        assert!(sp(-200.0) >= 0.0 && sp(-200.0) < 1e-30);
+    }
 
     #[test]
     fn train_only_keeps_the_variables_under_its_prefixes_and_refuses_one_that_selects_none() {
