@@ -70,6 +70,9 @@ enum Command {
     Pretrain(train_cli::TrainArgs),
     /// Online fine-tuning in the simulator: HSAP against the teacher, teacher → student forcing.
     Finetune(train_cli::TrainArgs),
+    /// The grounding probe: how much a checkpoint's policy reads the instruction, on
+    /// teacher-forced rollouts of a split under its own and another path's instruction.
+    ProbeInstruction(train_cli::ProbeArgs),
     /// Write a compact checkpoint for shipping: F16, without the parts equal to the pretrained
     /// encoder files they were loaded from (a frozen text encoder).
     ExportCheckpoint {
@@ -285,6 +288,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::ExportCheckpoint { config, from, out } => export_checkpoint(config, &from, &out),
         Command::TrainWaypoints(a) => train_cli::train_waypoints(a),
         Command::Pretrain(a) => train_cli::pretrain(a),
+        Command::ProbeInstruction(a) => train_cli::probe_instruction(a),
         Command::Finetune(a) => train_cli::finetune(a),
         Command::BenchModel(a) => {
             let data = a.data.clone().unwrap_or_else(default_data_dir);

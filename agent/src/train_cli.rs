@@ -347,3 +347,91 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+#[derive(Args, Debug)]
+pub struct ProbeArgs {
+    /// Config file (default: configs/cpu.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The weights to probe (a model or training checkpoint of that config).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Data directory (default: the `data/` that ./scripts/setup generates).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// The split whose teacher rollouts are probed.
+    #[arg(long, default_value = "val_unseen")]
+    pub split: String,
+    /// N episodes spread over the split, 0 for all.
+    #[arg(long, default_value_t = 0)]
+    pub episodes: usize,
+    /// Seed of the draw of each rollout's other instruction.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// The report (JSON), written atomically.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `stbooster probe-instruction`: the grounding probe ([`stbooster::train::grounding`]).
+pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
+    use stbooster::train::grounding::probe;
+    use stbooster::train::rollout::{build_rollouts, encoder_key, FeatureCache, RolloutSpec};
+    let cfg = Config::load_with(a.config.as_deref(), &[])?;
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
+    let ck = resolve(&a.checkpoint);
+    agent
+        .load_checkpoint(&ck)
+        .with_context(|| format!("--checkpoint {}", ck.display()))?;
+    let file = split(&data, &a.split)?;
+    let eps = selected(&file, a.episodes);
+    let mut sim = BridgeSimulator::new(&cfg.sim, &data)?;
+    let cache = FeatureCache::new(
+        &resolve(&cfg.train.cache_dir),
+        &encoder_key(&agent, &cfg.sim)?,
+    );
+    let spec = RolloutSpec {
+        split: &a.split,
+        source: cfg.eval.candidates,
+        data: &data,
+        max_decisions: cfg.eval.max_decisions,
+        max_actions: cfg.eval.max_actions,
+        teacher_stop_m: cfg.eval.teacher_stop_m,
+    };
+    let pb = bar(
+        eps.len() as u64,
+        &format!("{}: teacher rollouts (cached once)", a.split),
+        0,
+    );
+    let mut rollouts = build_rollouts(&cache, &spec, &eps, &agent, &mut sim, |i| {
+        pb.set_position(i as u64)
+    })?;
+    pb.finish_and_clear();
+    for r in &mut rollouts {
+        r.split = a.split.clone();
+    }
+    let pb = bar(rollouts.len() as u64, "probe", 0);
+    let rep = probe(&agent, &cache, &rollouts, &a.split, a.seed, |i| {
+        pb.set_position(i as u64)
+    })?;
+    pb.finish_and_clear();
+    let json = serde_json::to_vec_pretty(&rep)?;
+    stbooster_scenes::episodes::write_atomic(&a.out, &json)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "probe on {} ({} episodes): log P(path | own) − log P(path | other) = {:.3} [{:.3}, {:.3}] nats; told apart {:.1}% [{:.1}, {:.1}]; teacher agreement {:.1}% own, {:.1}% other; wrote {}",
+        rep.split,
+        rep.episodes,
+        rep.mean_ratio,
+        rep.mean_ratio_ci[0],
+        rep.mean_ratio_ci[1],
+        100.0 * rep.told_apart,
+        100.0 * rep.told_apart_ci[0],
+        100.0 * rep.told_apart_ci[1],
+        100.0 * rep.agreement_own,
+        100.0 * rep.agreement_other,
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

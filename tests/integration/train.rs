@@ -544,4 +544,46 @@ train_text = false
     );
     assert!(told >= 16, "{told} of the last 20 draws told apart");
     assert!(out.join("plots/contrast_ratio.png").is_file());
+    // the grounding probe on the same train rollouts: the trained policy tells its instructions
+    // apart, the untrained one it started from barely
+    let untrained = d.path().join("untrained.safetensors");
+    ok(&stbooster()
+        .arg("init-checkpoint")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&untrained)
+        .output()
+        .unwrap());
+    let probe = |ck: &Path, name: &str| -> serde_json::Value {
+        let rep = d.path().join(name);
+        ok(&stbooster()
+            .arg("probe-instruction")
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--data")
+            .arg(small_data())
+            .arg("--checkpoint")
+            .arg(ck)
+            .args(["--split", "train", "--log", "warn", "--out"])
+            .arg(&rep)
+            .output()
+            .unwrap());
+        serde_json::from_str(&std::fs::read_to_string(rep).unwrap()).unwrap()
+    };
+    let before = probe(&untrained, "before.json");
+    let after = probe(&out.join("model.safetensors"), "after.json");
+    let r = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    eprintln!(
+        "probe: ratio {:.3} → {:.3}, told apart {:.2} → {:.2}",
+        r(&before, "mean_ratio"),
+        r(&after, "mean_ratio"),
+        r(&before, "told_apart"),
+        r(&after, "told_apart")
+    );
+    assert_eq!(before["episodes"], after["episodes"]);
+    assert!(before["episodes"].as_u64().unwrap() >= 4);
+    assert!(r(&after, "mean_ratio") >= r(&before, "mean_ratio") + 1.0);
+    assert!(r(&after, "told_apart") >= 0.8);
+    assert!(r(&after, "agreement_own") > r(&after, "agreement_other"));
 }

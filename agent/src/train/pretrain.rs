@@ -200,6 +200,8 @@ pub struct ContrastLoss {
     pub loss: Option<candle_core::Tensor>,
     /// Teacher agreement under its own instruction (as HSAP's).
     pub correct: usize,
+    /// Teacher agreement of the fused argmax under the other instruction.
+    pub correct_other: usize,
     pub decisions: usize,
     /// `Σ_t log π(a*_t | I) − Σ_t log π(a*_t | I')`: the log-likelihood ratio of the teacher's
     /// actions under the own instruction against the other path's (> 0: told apart).
@@ -228,7 +230,7 @@ pub fn contrast_loss(
     let mut mem = net.memory();
     let mut terms = vec![];
     let (mut own, mut alt) = (vec![], vec![]);
-    let mut correct = 0;
+    let (mut correct, mut correct_other) = (0, 0);
     for s in &r.steps {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
@@ -236,13 +238,14 @@ pub fn contrast_loss(
             rng,
         )?;
         let outs = net.decide_each(&mut mem, &[text, other], &obs, &s.candidates)?;
-        if let (Some((l, ok)), Some((l0, _)), Some((l1, _))) = (
+        if let (Some((l, ok)), Some((l0, _)), Some((l1, ok1))) = (
             losses::hsap(&outs[0], s.teacher, tcfg.expert_loss)?,
             losses::hsap(&outs[0], s.teacher, 0.0)?,
             losses::hsap(&outs[1], s.teacher, 0.0)?,
         ) {
             terms.push(l);
             correct += ok as usize;
+            correct_other += ok1 as usize;
             // −log π(a* | ·) of the fused logits, the action the policy takes
             own.push(l0);
             alt.push(l1);
@@ -255,6 +258,7 @@ pub fn contrast_loss(
         return Ok(ContrastLoss {
             loss: None,
             correct,
+            correct_other,
             decisions: r.steps.len(),
             ratio: 0.0,
         });
@@ -268,6 +272,7 @@ pub fn contrast_loss(
     Ok(ContrastLoss {
         loss: Some((hsap + contrast)?),
         correct,
+        correct_other,
         decisions: r.steps.len(),
         ratio: r_v,
     })

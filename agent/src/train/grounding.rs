@@ -1,0 +1,144 @@
+//! The grounding probe (`stbooster probe-instruction`): how much a checkpoint's policy reads the
+//! instruction, measured on teacher-forced rollouts of any split (val_unseen by default) without
+//! the noise of closed-loop success. Each rollout is decided under its own instruction and
+//! under another path's in the same house (as instruction contrast pairs them,
+//! [`super::pretrain::contrast_partners`], the partner drawn by a seeded RNG), on the same maps,
+//! without feature dropout. Reported: the log-likelihood ratio of the teacher's actions under the
+//! two, `log P(path | I) − log P(path | I')` (0 for a policy that ignores the words), the
+//! fraction of rollouts where it is positive (the instruction told apart from another path's),
+//! and the fused argmax's agreement with the teacher under each instruction.
+
+use serde::Serialize;
+
+use super::config::TrainConfig;
+use super::pretrain::{contrast_loss, contrast_partners, encode_text};
+use super::rollout::{FeatureCache, Rollout};
+use super::state::Result;
+use crate::model::agent::Agent;
+
+/// One rollout's probe.
+#[derive(Debug, Clone, Serialize)]
+pub struct ProbeEpisode {
+    pub episode_id: String,
+    /// The episode whose instruction was the other one.
+    pub other: String,
+    pub decisions: usize,
+    pub ratio: f64,
+    pub agree_own: usize,
+    pub agree_other: usize,
+}
+
+/// The probe over a split.
+#[derive(Debug, Clone, Serialize)]
+pub struct ProbeReport {
+    pub split: String,
+    pub episodes: usize,
+    /// Mean log-likelihood ratio (nats) with its 95% interval over episodes (normal).
+    pub mean_ratio: f64,
+    pub mean_ratio_ci: [f64; 2],
+    /// Fraction of episodes with a positive ratio, with its Wilson 95% interval.
+    pub told_apart: f64,
+    pub told_apart_ci: [f64; 2],
+    /// Teacher agreement of the fused argmax over all decisions, own and other instruction.
+    pub agreement_own: f64,
+    pub agreement_other: f64,
+    pub per_episode: Vec<ProbeEpisode>,
+}
+
+/// Wilson score interval at 95%.
+pub fn wilson(k: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let (z, n_f, p) = (1.959_964, n as f64, k as f64 / n as f64);
+    let d = 1.0 + z * z / n_f;
+    let c = (p + z * z / (2.0 * n_f)) / d;
+    let h = z * (p * (1.0 - p) / n_f + z * z / (4.0 * n_f * n_f)).sqrt() / d;
+    [(c - h).max(0.0), (c + h).min(1.0)]
+}
+
+/// Runs the probe on `rollouts` (all of one split); `progress(i)` after each.
+pub fn probe(
+    agent: &Agent,
+    cache: &FeatureCache,
+    rollouts: &[Rollout],
+    split: &str,
+    seed: u64,
+    mut progress: impl FnMut(usize),
+) -> Result<ProbeReport> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // no feature dropout: the policy as it evaluates; the other training values are unused
+    let tcfg = TrainConfig {
+        feat_dropout: 0.0,
+        ..Default::default()
+    };
+    let partners = contrast_partners(rollouts);
+    let mut per_episode = vec![];
+    for (i, r) in rollouts.iter().enumerate() {
+        let p = &partners[i];
+        if p.is_empty() {
+            continue;
+        }
+        let other = &rollouts[p[rng.gen_range(0..p.len())]];
+        let own_t = encode_text(agent, &r.instruction, false)?;
+        let other_t = encode_text(agent, &other.instruction, false)?;
+        let c = contrast_loss(agent, cache, r, &own_t, &other_t, &tcfg, &mut rng)?;
+        if c.loss.is_some() {
+            per_episode.push(ProbeEpisode {
+                episode_id: r.episode_id.clone(),
+                other: other.episode_id.clone(),
+                decisions: c.decisions,
+                ratio: c.ratio,
+                agree_own: c.correct,
+                agree_other: c.correct_other,
+            });
+        }
+        progress(i + 1);
+    }
+    let n = per_episode.len();
+    let nf = n.max(1) as f64;
+    let mean = per_episode.iter().map(|e| e.ratio).sum::<f64>() / nf;
+    let var = per_episode
+        .iter()
+        .map(|e| (e.ratio - mean).powi(2))
+        .sum::<f64>()
+        / (nf - 1.0).max(1.0);
+    let half = 1.959_964 * (var / nf).sqrt();
+    let told = per_episode.iter().filter(|e| e.ratio > 0.0).count();
+    let decisions: usize = per_episode
+        .iter()
+        .map(|e| e.decisions)
+        .sum::<usize>()
+        .max(1);
+    let agree = |f: fn(&ProbeEpisode) -> usize| {
+        per_episode.iter().map(f).sum::<usize>() as f64 / decisions as f64
+    };
+    Ok(ProbeReport {
+        split: split.to_string(),
+        episodes: n,
+        mean_ratio: mean,
+        mean_ratio_ci: [mean - half, mean + half],
+        told_apart: told as f64 / nf,
+        told_apart_ci: wilson(told, n),
+        agreement_own: agree(|e| e.agree_own),
+        agreement_other: agree(|e| e.agree_other),
+        per_episode,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wilson;
+
+    #[test]
+    fn wilson_interval_matches_the_formula() {
+        // 43 of 129: the shipped SR, [25.8, 41.8] in docs/RESULTS.md
+        let [lo, hi] = wilson(43, 129);
+        assert!(
+            (lo - 0.258).abs() < 5e-4 && (hi - 0.418).abs() < 5e-4,
+            "{lo} {hi}"
+        );
+        assert_eq!(wilson(0, 0), [0.0, 1.0]);
+    }
+}
