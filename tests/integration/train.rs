@@ -544,6 +544,19 @@ train_text = false
     );
     assert!(told >= 16, "{told} of the last 20 draws told apart");
     assert!(out.join("plots/contrast_ratio.png").is_file());
+    // one episode: no other path to compare with, refused before training
+    let one = d.path().join("one");
+    let o = run(
+        "pretrain",
+        &cfg,
+        &["--out", one.to_str().unwrap(), "--episodes", "1"],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("train.pretrain.contrast") && err.contains("has none"),
+        "{err}"
+    );
     // the grounding probe on the same train rollouts: the trained policy tells its instructions
     // apart, the untrained one it started from barely
     let untrained = d.path().join("untrained.safetensors");

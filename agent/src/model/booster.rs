@@ -463,11 +463,27 @@ impl StBooster {
     ) -> Result<Vec<PassOutput>> {
         let (views, _) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
+        let (_, _, outs) = self.update_and_pass(mem, texts, obs, &views, &views_v, candidates)?;
+        Ok(outs)
+    }
+
+    /// A decision's memory update with `candidates`, then the pass under each of `texts` on the
+    /// updated maps; the current node's `n'` (from the first pass) is stored and the step
+    /// counted. Returns the current node, the candidates' node ids and the passes.
+    fn update_and_pass(
+        &self,
+        mem: &mut Memory,
+        texts: &[&EncodedText],
+        obs: &Observation,
+        views: &Tensor,
+        views_v: &[f32],
+        candidates: &[Candidate],
+    ) -> Result<(NodeId, Vec<NodeId>, Vec<PassOutput>)> {
         let (cur, cands) = self.update(
             &mut mem.topo,
             &mut mem.grid,
             obs,
-            &views_v,
+            views_v,
             candidates,
             mem.step,
         );
@@ -481,7 +497,7 @@ impl StBooster {
                 &cands,
                 candidates,
                 &obs.pose,
-                &views,
+                views,
                 text,
             )?);
         }
@@ -492,7 +508,7 @@ impl StBooster {
             mem.cell_features.insert(cur, c.to_vec1()?);
         }
         mem.step += 1;
-        Ok(outs)
+        Ok((cur, cands, outs))
     }
 
     /// Algorithm 1 for one decision. `use_gah`: run stage 1 and fuse the GAH (evaluation with
@@ -582,22 +598,9 @@ impl StBooster {
         if let Some(f) = perturb {
             f(&mut fused);
         }
-        let (cur, cands) = self.update(&mut mem.topo, &mut mem.grid, obs, &views_v, &fused, step);
-        let out = self.pass(
-            &mem.topo,
-            &mem.grid,
-            &mem.cell_features,
-            cur,
-            &cands,
-            &fused,
-            &obs.pose,
-            &views,
-            text,
-        )?;
-        if let Some(c) = &out.mgaf.current_cell_feature {
-            mem.cell_features.insert(cur, c.to_vec1()?);
-        }
-        mem.step += 1;
+        let (cur, cands, mut outs) =
+            self.update_and_pass(mem, &[text], obs, &views, &views_v, &fused)?;
+        let out = outs.remove(0);
         let chosen = if gah_only {
             cands
                 .first()

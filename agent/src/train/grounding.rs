@@ -13,7 +13,8 @@ use serde::Serialize;
 use super::config::TrainConfig;
 use super::pretrain::{contrast_loss, contrast_partners, encode_text};
 use super::rollout::{FeatureCache, Rollout};
-use super::state::Result;
+use super::state::{Result, TrainError};
+use crate::eval::report::{mean_ci95, Z_95};
 use crate::model::agent::Agent;
 
 /// One rollout's probe.
@@ -50,7 +51,7 @@ pub fn wilson(k: usize, n: usize) -> [f64; 2] {
     if n == 0 {
         return [0.0, 1.0];
     }
-    let (z, n_f, p) = (1.959_964, n as f64, k as f64 / n as f64);
+    let (z, n_f, p) = (Z_95, n as f64, k as f64 / n as f64);
     let d = 1.0 + z * z / n_f;
     let c = (p + z * z / (2.0 * n_f)) / d;
     let h = z * (p * (1.0 - p) / n_f + z * z / (4.0 * n_f * n_f)).sqrt() / d;
@@ -97,14 +98,14 @@ pub fn probe(
         progress(i + 1);
     }
     let n = per_episode.len();
-    let nf = n.max(1) as f64;
-    let mean = per_episode.iter().map(|e| e.ratio).sum::<f64>() / nf;
-    let var = per_episode
-        .iter()
-        .map(|e| (e.ratio - mean).powi(2))
-        .sum::<f64>()
-        / (nf - 1.0).max(1.0);
-    let half = 1.959_964 * (var / nf).sqrt();
+    let ratios: Vec<f64> = per_episode.iter().map(|e| e.ratio).collect();
+    let Some((mean, lo, hi)) = mean_ci95(&ratios) else {
+        return Err(TrainError::Invalid(format!(
+            "probe on {split}: {n} of {} rollouts could be compared with another path's instruction (2 are needed)",
+            rollouts.len()
+        )));
+    };
+    let nf = n as f64;
     let told = per_episode.iter().filter(|e| e.ratio > 0.0).count();
     let decisions: usize = per_episode
         .iter()
@@ -118,7 +119,7 @@ pub fn probe(
         split: split.to_string(),
         episodes: n,
         mean_ratio: mean,
-        mean_ratio_ci: [mean - half, mean + half],
+        mean_ratio_ci: [lo, hi],
         told_apart: told as f64 / nf,
         told_apart_ci: wilson(told, n),
         agreement_own: agree(|e| e.agree_own),

@@ -409,7 +409,14 @@ pub fn pretrain(
         only(policy_vars(agent, pc.train_text), &pc.train_only)?,
     )?;
     let partners = if pc.contrast > 0.0 {
-        contrast_partners(rollouts)
+        let p = contrast_partners(rollouts);
+        if let Some(i) = p.iter().position(|p| p.is_empty()) {
+            return Err(TrainError::Invalid(format!(
+                "train.pretrain.contrast = {} needs another path to compare each rollout with, and {} episode {} has none (the {} rollouts hold one path): use more episodes or contrast = 0",
+                pc.contrast, rollouts[i].split, rollouts[i].episode_id, rollouts.len()
+            )));
+        }
+        p
     } else {
         vec![]
     };
