@@ -368,6 +368,11 @@ pub struct ProbeArgs {
     /// Seed of the draw of each rollout's other instruction.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// What the own instruction is compared with: another path's in the same house, or the own
+    /// with one class of words changed (`directions`: left ↔ right; `rooms`; `objects`:
+    /// furniture names and colours).
+    #[arg(long, value_enum, default_value = "path")]
+    pub other: stbooster::train::grounding::ProbeOther,
     /// The report (JSON), written atomically.
     #[arg(long)]
     pub out: PathBuf,
@@ -412,7 +417,7 @@ pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
         r.split = a.split.clone();
     }
     let pb = bar(rollouts.len() as u64, "probe", 0);
-    let rep = probe(&agent, &cache, &rollouts, &a.split, a.seed, |i| {
+    let rep = probe(&agent, &cache, &rollouts, &a.split, a.other, a.seed, |i| {
         pb.set_position(i as u64)
     })?;
     pb.finish_and_clear();
@@ -420,9 +425,11 @@ pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
     stbooster_scenes::episodes::write_atomic(&a.out, &json)
         .with_context(|| format!("writing {}", a.out.display()))?;
     println!(
-        "probe on {} ({} episodes): log P(path | own) − log P(path | other) = {:.3} [{:.3}, {:.3}] nats; told apart {:.1}% [{:.1}, {:.1}]; teacher agreement {:.1}% own, {:.1}% other; wrote {}",
+        "probe on {} ({} episodes, {} left out), other = {:?}: log P(path | own) − log P(path | other) = {:.3} [{:.3}, {:.3}] nats; told apart {:.1}% [{:.1}, {:.1}]; teacher agreement {:.1}% own, {:.1}% other; wrote {}",
         rep.split,
         rep.episodes,
+        rep.skipped,
+        rep.other,
         rep.mean_ratio,
         rep.mean_ratio_ci[0],
         rep.mean_ratio_ci[1],

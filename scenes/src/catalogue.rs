@@ -4,17 +4,34 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Kinds of room (SPEC §2).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
-#[serde(rename_all = "snake_case")]
-pub enum RoomKind {
-    LivingRoom,
-    Kitchen,
-    Bedroom,
-    Bathroom,
-    DiningRoom,
-    Office,
-    Hallway,
+/// A fieldless enum with `ALL`, its variants in declaration order (so the list cannot miss one).
+macro_rules! kinds {
+    ($(#[$meta:meta])* pub enum $name:ident { $($variant:ident),* $(,)? }) => {
+        $(#[$meta])*
+        pub enum $name {
+            $($variant),*
+        }
+
+        impl $name {
+            /// Every kind, in declaration order.
+            pub const ALL: &'static [$name] = &[$($name::$variant),*];
+        }
+    };
+}
+
+kinds! {
+    /// Kinds of room (SPEC §2).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+    #[serde(rename_all = "snake_case")]
+    pub enum RoomKind {
+        LivingRoom,
+        Kitchen,
+        Bedroom,
+        Bathroom,
+        DiningRoom,
+        Office,
+        Hallway,
+    }
 }
 
 impl RoomKind {
@@ -114,35 +131,37 @@ pub enum Placement {
     Corner,
 }
 
-/// Kinds of furniture in the catalogue.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
-#[serde(rename_all = "snake_case")]
-pub enum FurnitureKind {
-    Bed,
-    Nightstand,
-    Wardrobe,
-    Desk,
-    Chair,
-    Sofa,
-    Armchair,
-    CoffeeTable,
-    Tv,
-    Table,
-    DiningTable,
-    Cabinet,
-    Fridge,
-    Counter,
-    Stove,
-    Toilet,
-    Sink,
-    Bathtub,
-    Shelf,
-    Bookshelf,
-    Plant,
-    Lamp,
-    Console,
-    Bench,
-    Rug,
+kinds! {
+    /// Kinds of furniture in the catalogue.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+    #[serde(rename_all = "snake_case")]
+    pub enum FurnitureKind {
+        Bed,
+        Nightstand,
+        Wardrobe,
+        Desk,
+        Chair,
+        Sofa,
+        Armchair,
+        CoffeeTable,
+        Tv,
+        Table,
+        DiningTable,
+        Cabinet,
+        Fridge,
+        Counter,
+        Stove,
+        Toilet,
+        Sink,
+        Bathtub,
+        Shelf,
+        Bookshelf,
+        Plant,
+        Lamp,
+        Console,
+        Bench,
+        Rug,
+    }
 }
 
 /// A primitive of a piece of furniture, in the piece's local frame: `u` across its width, `v`
@@ -391,6 +410,26 @@ impl FurnitureKind {
                 },
             ],
             Rug => vec![bx([0.0, 0.005, 0.0], [hw, 0.005, hd], Tint::Main)],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_kind_lists_hold_every_kind_in_declaration_order() {
+        assert_eq!(RoomKind::ALL.len(), 7);
+        assert_eq!(FurnitureKind::ALL.len(), 25);
+        assert!(RoomKind::ALL.windows(2).all(|w| w[0] < w[1]));
+        assert!(FurnitureKind::ALL.windows(2).all(|w| w[0] < w[1]));
+        // every kind a room furnishes is listed
+        for r in RoomKind::ALL {
+            let (must, may) = r.furniture();
+            for f in must.iter().chain(may) {
+                assert!(FurnitureKind::ALL.contains(f), "{f:?}");
+            }
         }
     }
 }

@@ -6,6 +6,7 @@
 use rand::seq::SliceRandom;
 use rand::Rng;
 
+use crate::catalogue::{FurnitureKind, RoomKind, PALETTE};
 use crate::geometry::{heading_of, wrap_angle, P2};
 use crate::layout::House;
 
@@ -298,4 +299,157 @@ fn realise<R: Rng>(house: &House, ev: &[Event], variant: usize, rng: &mut R) -> 
     }
     text.push('.');
     text
+}
+
+/// A controlled change of one class of an instruction's words, the rest of the text untouched:
+/// what the grounding probe (`stbooster probe-instruction --other`) decides under to tell which
+/// cues a policy reads. Each is a derangement of its vocabulary, so every word of the class
+/// changes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Perturbation {
+    /// `left` ↔ `right` (`around` stays).
+    Directions,
+    /// Every room name → a name of the next room kind ([`RoomKind::ALL`] order, cyclic).
+    Rooms,
+    /// Every furniture name → a name of the next furniture kind, every palette colour → the next
+    /// colour ([`FurnitureKind::ALL`], [`PALETTE`] order, cyclic).
+    Objects,
+}
+
+/// The word-for-word substitutions of `p`, longest phrase first (so that `coffee table` is
+/// replaced whole, not its `table`). A phrase two kinds share (`table`) follows the first.
+fn substitutions(p: Perturbation) -> Vec<(&'static str, &'static str)> {
+    fn shifted(out: &mut Vec<(&'static str, &'static str)>, names: &[&'static [&'static str]]) {
+        for (k, ns) in names.iter().enumerate() {
+            let next = names[(k + 1) % names.len()];
+            for (j, &n) in ns.iter().enumerate() {
+                if !out.iter().any(|(f, _)| *f == n) {
+                    out.push((n, next[j % next.len()]));
+                }
+            }
+        }
+    }
+    let mut out = vec![];
+    match p {
+        Perturbation::Directions => out.extend([("left", "right"), ("right", "left")]),
+        Perturbation::Rooms => {
+            let names: Vec<_> = RoomKind::ALL.iter().map(|k| k.names()).collect();
+            shifted(&mut out, &names);
+        }
+        Perturbation::Objects => {
+            let names: Vec<_> = FurnitureKind::ALL.iter().map(|k| k.names()).collect();
+            shifted(&mut out, &names);
+            let colours: Vec<&'static str> = PALETTE.iter().map(|(n, _)| *n).collect();
+            for (i, &c) in colours.iter().enumerate() {
+                out.push((c, colours[(i + 1) % colours.len()]));
+            }
+        }
+    }
+    out.sort_by_key(|(f, _)| std::cmp::Reverse(f.len()));
+    out
+}
+
+/// `text` with the words of `p`'s class replaced (whole words, case-insensitive, a capital
+/// first letter kept), in one pass: a replacement is never replaced again.
+pub fn perturb(text: &str, p: Perturbation) -> String {
+    let subs = substitutions(p);
+    let chars: Vec<char> = text.chars().collect();
+    let lower: Vec<char> = chars.iter().flat_map(|c| c.to_lowercase()).collect();
+    // the vocabularies are ASCII; a text whose lower-casing changes its length is left alone
+    if lower.len() != chars.len() {
+        return text.to_string();
+    }
+    let is_word = |i: usize| chars.get(i).is_some_and(|c| c.is_alphanumeric());
+    let mut out = String::with_capacity(text.len());
+    let mut i = 0;
+    while i < chars.len() {
+        let at_start = i == 0 || !is_word(i - 1);
+        let hit = at_start
+            .then(|| {
+                subs.iter().find(|(from, _)| {
+                    let n = from.chars().count();
+                    i + n <= chars.len()
+                        && lower[i..i + n].iter().copied().eq(from.chars())
+                        && !is_word(i + n)
+                })
+            })
+            .flatten();
+        match hit {
+            Some((from, to)) => {
+                let mut t = to.chars();
+                if chars[i].is_uppercase() {
+                    if let Some(f) = t.next() {
+                        out.extend(f.to_uppercase());
+                    }
+                }
+                out.extend(t);
+                i += from.chars().count();
+            }
+            None => {
+                out.push(chars[i]);
+                i += 1;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TEXT: &str = "Turn around and walk past the orange television, then make a left turn. \
+        Exit the living room and head into the washroom, then go right. Stop in the kitchen \
+        in front of the brown coffee table. Left of the bedside table is the bed in the bedroom.";
+
+    #[test]
+    fn directions_swap_left_and_right_only() {
+        assert_eq!(
+            perturb(TEXT, Perturbation::Directions),
+            "Turn around and walk past the orange television, then make a right turn. \
+        Exit the living room and head into the washroom, then go left. Stop in the kitchen \
+        in front of the brown coffee table. Right of the bedside table is the bed in the bedroom."
+        );
+    }
+
+    #[test]
+    fn rooms_move_to_the_next_kind_whole_words_only() {
+        // living room → kitchen, washroom (bathroom's 2nd) → dining room, kitchen → bedroom,
+        // bedroom → bathroom; "bed" and "bedside" are not room words
+        assert_eq!(
+            perturb(TEXT, Perturbation::Rooms),
+            "Turn around and walk past the orange television, then make a left turn. \
+        Exit the kitchen and head into the dining room, then go right. Stop in the bedroom \
+        in front of the brown coffee table. Left of the bedside table is the bed in the bathroom."
+        );
+    }
+
+    #[test]
+    fn objects_move_furniture_and_colours_to_the_next_longest_phrase_first() {
+        // television (tv's 2nd name) → table (the next kind's); coffee table → tv; bedside table
+        // (nightstand's 2nd) → closet; bed → nightstand; orange → purple, brown → orange
+        // ("bedroom" keeps its "bed")
+        assert_eq!(
+            perturb(TEXT, Perturbation::Objects),
+            "Turn around and walk past the purple table, then make a left turn. \
+        Exit the living room and head into the washroom, then go right. Stop in the kitchen \
+        in front of the orange tv. Left of the closet is the nightstand in the bedroom."
+        );
+    }
+
+    #[test]
+    fn every_word_of_a_class_changes_and_nothing_else() {
+        for p in [
+            Perturbation::Directions,
+            Perturbation::Rooms,
+            Perturbation::Objects,
+        ] {
+            for (from, to) in substitutions(p) {
+                assert_ne!(from, to, "{p:?}");
+                let s = format!("go to the {from} now");
+                assert_eq!(perturb(&s, p), format!("go to the {to} now"), "{p:?}");
+            }
+            assert_eq!(perturb("walk straight ahead.", p), "walk straight ahead.");
+        }
+    }
 }

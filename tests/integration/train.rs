@@ -568,7 +568,7 @@ train_text = false
         .arg(&untrained)
         .output()
         .unwrap());
-    let probe = |ck: &Path, name: &str| -> serde_json::Value {
+    let probe_with = |ck: &Path, name: &str, other: &str| -> serde_json::Value {
         let rep = d.path().join(name);
         ok(&stbooster()
             .arg("probe-instruction")
@@ -578,12 +578,15 @@ train_text = false
             .arg(small_data())
             .arg("--checkpoint")
             .arg(ck)
-            .args(["--split", "train", "--log", "warn", "--out"])
+            .args([
+                "--split", "train", "--other", other, "--log", "warn", "--out",
+            ])
             .arg(&rep)
             .output()
             .unwrap());
         serde_json::from_str(&std::fs::read_to_string(rep).unwrap()).unwrap()
     };
+    let probe = |ck: &Path, name: &str| probe_with(ck, name, "path");
     let before = probe(&untrained, "before.json");
     let after = probe(&out.join("model.safetensors"), "after.json");
     let r = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
@@ -599,4 +602,29 @@ train_text = false
     assert!(r(&after, "mean_ratio") >= r(&before, "mean_ratio") + 1.0);
     assert!(r(&after, "told_apart") >= 0.8);
     assert!(r(&after, "agreement_own") > r(&after, "agreement_other"));
+    // the own instruction against itself with left and right swapped: every rollout whose
+    // instruction names a direction is compared with its own episode, and its decisions under
+    // its own instruction are the path probe's, decision for decision
+    let mirrored = probe_with(&out.join("model.safetensors"), "dirs.json", "directions");
+    eprintln!(
+        "probe, left and right swapped: {} rollouts ({} without a direction word), ratio {:.3}",
+        mirrored["episodes"],
+        mirrored["skipped"],
+        r(&mirrored, "mean_ratio")
+    );
+    assert_eq!(mirrored["other"], "directions");
+    let rows = |v: &serde_json::Value| v["per_episode"].as_array().unwrap().clone();
+    let total =
+        |v: &serde_json::Value| v["episodes"].as_u64().unwrap() + v["skipped"].as_u64().unwrap();
+    assert_eq!(total(&mirrored), total(&after));
+    assert!(mirrored["episodes"].as_u64().unwrap() >= 4, "{mirrored}");
+    for m in rows(&mirrored) {
+        assert_eq!(m["other"], m["episode_id"]);
+        let p = rows(&after)
+            .into_iter()
+            .find(|p| p["episode_id"] == m["episode_id"])
+            .expect("a path-probe row for every mirrored rollout");
+        assert_eq!(m["agree_own"], p["agree_own"]);
+        assert_eq!(m["decisions"], p["decisions"]);
+    }
 }

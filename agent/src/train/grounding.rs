@@ -7,6 +7,12 @@
 //! two, `log P(path | I) − log P(path | I')` (0 for a policy that ignores the words), the
 //! fraction of rollouts where it is positive (the instruction told apart from another path's),
 //! and the fused argmax's agreement with the teacher under each instruction.
+//!
+//! With [`ProbeOther::Directions`], [`ProbeOther::Rooms`] or [`ProbeOther::Objects`] the other
+//! instruction is the rollout's own with one class of words changed
+//! ([`stbooster_scenes::instructions::perturb`]: `left` ↔ `right`, the room names, the furniture
+//! names and colours), which tells the cues apart: a ratio near 0 under one of them says the
+//! policy does not read that class.
 
 use serde::Serialize;
 
@@ -16,12 +22,39 @@ use super::rollout::{FeatureCache, Rollout};
 use super::state::{Result, TrainError};
 use crate::eval::report::{mean_ci95, Z_95};
 use crate::model::agent::Agent;
+use stbooster_scenes::instructions::{perturb, Perturbation};
+
+/// What each rollout's own instruction is compared with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProbeOther {
+    /// Another path's instruction in the same house.
+    #[default]
+    Path,
+    /// The own instruction with `left` and `right` swapped.
+    Directions,
+    /// The own instruction with every room name changed to another room kind's.
+    Rooms,
+    /// The own instruction with every furniture name and colour changed.
+    Objects,
+}
+
+impl ProbeOther {
+    fn perturbation(self) -> Option<Perturbation> {
+        match self {
+            ProbeOther::Path => None,
+            ProbeOther::Directions => Some(Perturbation::Directions),
+            ProbeOther::Rooms => Some(Perturbation::Rooms),
+            ProbeOther::Objects => Some(Perturbation::Objects),
+        }
+    }
+}
 
 /// One rollout's probe.
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeEpisode {
     pub episode_id: String,
-    /// The episode whose instruction was the other one.
+    /// The episode whose instruction was the other one (its own, perturbed, under a perturbation).
     pub other: String,
     pub decisions: usize,
     pub ratio: f64,
@@ -33,7 +66,12 @@ pub struct ProbeEpisode {
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeReport {
     pub split: String,
+    /// What the own instruction was compared with.
+    pub other: ProbeOther,
+    /// Rollouts compared.
     pub episodes: usize,
+    /// Rollouts left out: no other path in their house, or (a perturbation) no word of its class.
+    pub skipped: usize,
     /// Mean log-likelihood ratio (nats) with its 95% interval over episodes (normal).
     pub mean_ratio: f64,
     pub mean_ratio_ci: [f64; 2],
@@ -64,6 +102,7 @@ pub fn probe(
     cache: &FeatureCache,
     rollouts: &[Rollout],
     split: &str,
+    other_kind: ProbeOther,
     seed: u64,
     mut progress: impl FnMut(usize),
 ) -> Result<ProbeReport> {
@@ -77,32 +116,48 @@ pub fn probe(
     let partners = contrast_partners(rollouts);
     let mut per_episode = vec![];
     for (i, r) in rollouts.iter().enumerate() {
-        let p = &partners[i];
-        if p.is_empty() {
-            continue;
-        }
-        let other = &rollouts[p[rng.gen_range(0..p.len())]];
+        progress(i + 1);
+        let (other_id, other_text) = match other_kind.perturbation() {
+            None => {
+                let p = &partners[i];
+                if p.is_empty() {
+                    continue;
+                }
+                let o = &rollouts[p[rng.gen_range(0..p.len())]];
+                (o.episode_id.clone(), o.instruction.clone())
+            }
+            Some(pert) => {
+                let t = perturb(&r.instruction, pert);
+                if t == r.instruction {
+                    continue;
+                }
+                (r.episode_id.clone(), t)
+            }
+        };
         let own_t = encode_text(agent, &r.instruction, false)?;
-        let other_t = encode_text(agent, &other.instruction, false)?;
+        let other_t = encode_text(agent, &other_text, false)?;
         let c = contrast_loss(agent, cache, r, &own_t, &other_t, &tcfg, &mut rng)?;
         if c.loss.is_some() {
             per_episode.push(ProbeEpisode {
                 episode_id: r.episode_id.clone(),
-                other: other.episode_id.clone(),
+                other: other_id,
                 decisions: c.decisions,
                 ratio: c.ratio,
                 agree_own: c.correct,
                 agree_other: c.correct_other,
             });
         }
-        progress(i + 1);
     }
     let n = per_episode.len();
     let ratios: Vec<f64> = per_episode.iter().map(|e| e.ratio).collect();
     let Some((mean, lo, hi)) = mean_ci95(&ratios) else {
         return Err(TrainError::Invalid(format!(
-            "probe on {split}: {n} of {} rollouts could be compared with another path's instruction (2 are needed)",
-            rollouts.len()
+            "probe on {split}: {n} of {} rollouts could be compared ({}; 2 are needed)",
+            rollouts.len(),
+            match other_kind {
+                ProbeOther::Path => "with another path's instruction in the same house",
+                _ => "with a perturbation that changes a word of their instruction",
+            }
         )));
     };
     let nf = n as f64;
@@ -117,7 +172,9 @@ pub fn probe(
     };
     Ok(ProbeReport {
         split: split.to_string(),
+        other: other_kind,
         episodes: n,
+        skipped: rollouts.len() - n,
         mean_ratio: mean,
         mean_ratio_ci: [lo, hi],
         told_apart: told as f64 / nf,
