@@ -185,7 +185,8 @@ struct EvalArgs {
     #[arg(long, value_enum)]
     gah: Option<stbooster::eval::run::GahEval>,
     /// The instruction given (overrides `[eval] instruction`): given, empty, other (another
-    /// episode's): the language ablation.
+    /// episode's), or the own with one class of words changed (directions: left ↔ right; rooms;
+    /// objects: furniture names and colours): the language ablation.
     #[arg(long, value_enum)]
     instruction: Option<stbooster::eval::run::InstructionEval>,
     #[arg(long, default_value = "out/eval")]

@@ -258,6 +258,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         "hsap_acc",
         "mlm_acc",
         "contrast_acc",
+        "goal_room_acc",
     ];
     let tr = pretrain(
         &s.agent,
@@ -267,6 +268,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         &PretrainRun {
             dir: s.dir.clone(),
             resume: s.resume,
+            data: s.data.clone(),
         },
         reporter(&pb, pc.log_every, &keys),
     )?;

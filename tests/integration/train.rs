@@ -628,3 +628,89 @@ train_text = false
         assert_eq!(m["decisions"], p["decisions"]);
     }
 }
+
+/// Goal-room prediction (`train.pretrain.goal_room` with `model.goal_room = true`) on the small
+/// set's train episodes: the head on `G̃^f` learns which nodes lie in a room of the kind the
+/// episode ends in (its cross-entropy falls, its accuracy ends high), the checkpoint carries the
+/// head and still loads into the model without it (evaluation never reads it), and the task
+/// without its head is refused by name.
+#[test]
+fn goal_room_prediction_learns_where_the_goal_room_is() {
+    let d = tempfile::tempdir().unwrap();
+    let train = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 60
+lr = 2e-3
+warmup = 5
+checkpoint_every = 60
+mlm = 0.0
+hsap = 1.0
+gahp = 0.0
+goal_room = 1.0
+train_text = false
+"#;
+    let cfg = tiny_config(d.path(), train);
+    let out = d.path().join("run");
+    ok(&run(
+        "pretrain",
+        &cfg,
+        &[
+            "--out",
+            out.to_str().unwrap(),
+            "--set",
+            "model.goal_room=true",
+        ],
+    ));
+    let log = read_log(&out.join(LOG)).unwrap();
+    let bce: Vec<f64> = log
+        .iter()
+        .filter_map(|r| r["goal_room_bce"].as_f64())
+        .collect();
+    let acc: Vec<f64> = log
+        .iter()
+        .filter_map(|r| r["goal_room_acc"].as_f64())
+        .collect();
+    let n = bce.len();
+    assert!(n >= 55, "{n} goal-room iterations logged");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&bce[..10]), mean(&bce[n - 10..]));
+    eprintln!(
+        "goal-room BCE {first:.3} → {last:.3}, accuracy {:.2} → {:.2}",
+        mean(&acc[..10]),
+        mean(&acc[n - 10..])
+    );
+    assert!(last <= 0.5 * first, "goal-room BCE {first:.3} → {last:.3}");
+    assert!(mean(&acc[n - 10..]) >= 0.9);
+    assert!(out.join("plots/goal_room_acc.png").is_file());
+    let w = weights(&out.join("model.safetensors"));
+    assert!(w.iter().any(|(k, _)| k.starts_with("goal_room.")));
+    // the model without the head (the config as given) reads the checkpoint
+    let rep = d.path().join("probe.json");
+    ok(&run(
+        "probe-instruction",
+        &cfg,
+        &[
+            "--checkpoint",
+            out.join("model.safetensors").to_str().unwrap(),
+            "--split",
+            "train",
+            "--out",
+            rep.to_str().unwrap(),
+        ],
+    ));
+    // the task without its head
+    let o = run(
+        "pretrain",
+        &cfg,
+        &["--out", d.path().join("no-head").to_str().unwrap()],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("train.pretrain.goal_room") && err.contains("model.goal_room = true"),
+        "{err}"
+    );
+}

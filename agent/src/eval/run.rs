@@ -118,6 +118,13 @@ pub enum InstructionEval {
     /// The instruction of the episode half the split away (split order: another house where
     /// the split has several), so its words describe some other path.
     Other,
+    /// The own instruction with `left` and `right` swapped (`probe-instruction --other` has
+    /// the same three).
+    Directions,
+    /// The own instruction with every room name changed to the next room kind's.
+    Rooms,
+    /// The own instruction with every furniture name and colour changed.
+    Objects,
 }
 
 impl InstructionEval {
@@ -148,6 +155,22 @@ impl InstructionEval {
                 let given: Vec<_> = episodes.iter().map(|e| e.instruction.clone()).collect();
                 for (i, e) in episodes.iter_mut().enumerate() {
                     e.instruction = given[(i + n / 2) % n].clone();
+                }
+            }
+            InstructionEval::Directions | InstructionEval::Rooms | InstructionEval::Objects => {
+                use stbooster_scenes::instructions::{perturb, Perturbation};
+                let p = match self {
+                    InstructionEval::Directions => Perturbation::Directions,
+                    InstructionEval::Rooms => Perturbation::Rooms,
+                    _ => Perturbation::Objects,
+                };
+                for e in episodes.iter_mut() {
+                    let text = perturb(&e.instruction.instruction_text, p);
+                    if text != e.instruction.instruction_text {
+                        // the data set's word ids no longer match: the agent reads the text
+                        e.instruction.instruction_text = text;
+                        e.instruction.instruction_tokens.clear();
+                    }
                 }
             }
         }
@@ -681,5 +704,31 @@ mod tests {
         let mut e = episodes(2);
         InstructionEval::Given.apply(&mut e).unwrap();
         assert_eq!(e, episodes(2));
+    }
+
+    #[test]
+    fn perturbations_change_only_their_words() {
+        let mut e = episodes(2);
+        e[0].instruction.instruction_text = "Turn left and go into the kitchen.".into();
+        InstructionEval::Directions.apply(&mut e).unwrap();
+        assert_eq!(
+            e[0].instruction.instruction_text,
+            "Turn right and go into the kitchen."
+        );
+        assert!(e[0].instruction.instruction_tokens.is_empty());
+        // nothing to change: the episode is as it was
+        assert_eq!(e[1], episodes(2)[1]);
+        InstructionEval::Rooms.apply(&mut e).unwrap();
+        assert_eq!(
+            e[0].instruction.instruction_text,
+            "Turn right and go into the bedroom."
+        );
+        let mut one = episodes(1);
+        one[0].instruction.instruction_text = "stop by the red sofa".into();
+        InstructionEval::Objects.apply(&mut one).unwrap();
+        assert_eq!(
+            one[0].instruction.instruction_text,
+            "stop by the blue armchair"
+        );
     }
 }

@@ -17,6 +17,7 @@ use super::encoders::text::{BertConfig, KeyLayout, TextEncoder, TextTokenizer};
 use super::encoders::{load_rgb_encoder, EncoderError, RgbEncoder, RgbEncoderConfig};
 use super::grid_map::avg_pool_depth;
 use super::ModelConfig;
+use crate::train::goal_room::GoalRoomHead;
 use crate::train::mlm::MlmHead;
 
 /// Which text encoder (`[encoders.text]`).
@@ -79,6 +80,16 @@ pub fn resolve(p: &Path) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
 }
 
+fn goal_room_head(
+    vb: &VarBuilder,
+    model: &ModelConfig,
+) -> candle_core::Result<Option<GoalRoomHead>> {
+    model
+        .goal_room
+        .then(|| GoalRoomHead::new(vb.pp("goal_room"), model.hidden))
+        .transpose()
+}
+
 /// Encoders and network.
 pub struct Agent {
     pub vars: VarMap,
@@ -89,6 +100,8 @@ pub struct Agent {
     pub tokenizer: TextTokenizer,
     /// Pretraining's MLM head (tied to the text encoder's word embeddings).
     pub mlm: MlmHead,
+    /// Pretraining's goal-room head (`model.goal_room`).
+    pub goal_room: Option<GoalRoomHead>,
     pub model_cfg: ModelConfig,
     pub encoders_cfg: EncodersConfig,
     pub device: Device,
@@ -179,8 +192,10 @@ impl Agent {
         let depth = DepthEncoder::new(vb.pp("depth"), &enc.depth)?;
         let net = StBooster::new(vb.pp("booster"), model)?;
         let mlm = MlmHead::new(vb.pp("mlm"), &bert, model)?;
+        let goal_room = goal_room_head(&vb, model)?;
         Ok(Agent {
             mlm,
+            goal_room,
             vars,
             net,
             rgb,
@@ -221,6 +236,7 @@ impl Agent {
         }
         Ok(Agent {
             mlm: MlmHead::new(vb.pp("mlm"), &bert, model)?,
+            goal_room: goal_room_head(&vb, model)?,
             text: TextEncoder::new(vb.pp("text"), &bert)?,
             tokenizer: TextTokenizer::from_file(tokenizer, enc.text.max_tokens)?,
             depth: DepthEncoder::new(vb.pp("depth"), &enc.depth)?,
@@ -249,13 +265,15 @@ impl Agent {
     /// Loads trained weights; refuses a checkpoint made with another config. `model.gah_use`
     /// is not compared: it says whether fine-tuning ran the GAH, and evaluation uses it either
     /// way (`eval --gah` decides); nor is `model.mlm_context`, a pretraining task's input that
-    /// navigation never reads (the language-to-vision layers it adds are left unread).
+    /// navigation never reads (the language-to-vision layers it adds are left unread); nor
+    /// `model.goal_room`, a pretraining head navigation never reads.
     pub fn load_checkpoint(&self, path: &Path) -> Result<()> {
-        Ok(checkpoint::load_matching(
+        Ok(checkpoint::load_starting(
             &self.vars,
             path,
             Some(&self.config_json()),
-            &["model.gah_use", "model.mlm_context"],
+            &["model.gah_use", "model.mlm_context", "model.goal_room"],
+            &["goal_room."],
         )?)
     }
 
@@ -263,14 +281,20 @@ impl Agent {
     /// and the ablation switches (`model.ablation`) may differ too, so that every variant of the
     /// ablation starts from the same trained waypoint predictor or pretraining; so may
     /// `model.mlm_context`, and MLM's language-to-vision layers (`mlm.graph.*`, `mlm.grid.*`,
-    /// `mlm.to_text.*`) start fresh when the file has none.
+    /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room`, whose
+    /// head (`goal_room.*`) starts fresh the same way.
     pub fn init_from(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
             path,
             Some(&self.config_json()),
-            &["model.gah_use", "model.ablation", "model.mlm_context"],
-            &["mlm.graph.", "mlm.grid.", "mlm.to_text."],
+            &[
+                "model.gah_use",
+                "model.ablation",
+                "model.mlm_context",
+                "model.goal_room",
+            ],
+            &["mlm.graph.", "mlm.grid.", "mlm.to_text.", "goal_room."],
         )?)
     }
 

@@ -65,6 +65,15 @@ pub struct ModelConfig {
     /// config at `text`, so checkpoints from before the switch read the same.
     #[serde(default, skip_serializing_if = "MlmContext::is_text")]
     pub mlm_context: MlmContext,
+    /// The goal-room head of pretraining's auxiliary task (`train.pretrain.goal_room`;
+    /// `goal_room.*`, a linear layer on `G̃^f`'s tokens; navigation never reads it). Left out
+    /// of a checkpoint's config at `false`, so checkpoints from before it read the same.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub goal_room: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// `model.mlm_context`.
@@ -140,6 +149,7 @@ impl ModelConfig {
             gah_use: booster::GahUse::EvalOnly,
             ablation: Ablation::default(),
             mlm_context: MlmContext::Text,
+            goal_room: false,
         }
     }
 }

@@ -131,6 +131,11 @@ pub struct PretrainConfig {
     /// teacher's actions under each (`P(path | I)` compared by Bayes' rule); not in the paper
     /// (docs/DESIGN.md "Training"). 0 by default.
     pub contrast: f64,
+    /// Goal-room prediction: the weight of an auxiliary term added to every HSAP iteration,
+    /// the binary cross-entropy of each visited and ghost node of `G̃^f` telling whether it lies
+    /// in a room of the kind the episode ends in (labels from the house layouts; needs
+    /// `model.goal_room = true`); not in the paper (docs/DESIGN.md "Training"). 0 by default.
+    pub goal_room: f64,
     /// Train the text encoder (else it is frozen, and MLM needs `model.mlm_context = "maps"`).
     pub train_text: bool,
     /// Variable-name prefixes: when given, only the trainable variables under them train (e.g.
@@ -156,6 +161,7 @@ impl Default for PretrainConfig {
             hsap: 1.0,
             gahp: 1.0,
             contrast: 0.0,
+            goal_room: 0.0,
             train_text: true,
             train_only: vec![],
             seed: 0,

@@ -5,6 +5,7 @@
 pub mod config;
 pub mod dropout;
 pub mod finetune;
+pub mod goal_room;
 pub mod grounding;
 pub mod losses;
 pub mod mlm;

@@ -21,6 +21,8 @@ pub const CURVES: &[&str] = &[
     "loss_contrast",
     "contrast_acc",
     "contrast_ratio",
+    "goal_room_bce",
+    "goal_room_acc",
     "teacher_ratio",
     "episode_success",
     "val_SR",

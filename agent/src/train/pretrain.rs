@@ -15,6 +15,7 @@ use rand::Rng;
 
 use super::config::TrainConfig;
 use super::dropout::feature_dropout;
+use super::goal_room::{self, GoalRoomHead};
 use super::losses;
 use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
 use super::optim::LrSchedule;
@@ -125,9 +126,23 @@ pub struct RolloutLoss {
     pub decisions: usize,
     /// The last step's pass (MLM over the maps reads its `G̃^f` and `M̃^f`).
     pub last: Option<PassOutput>,
+    /// Goal-room prediction (HSAP with [`GoalRoomAux`]): its mean term over the decisions
+    /// (already in `loss`, weighted), the nodes right and the nodes labelled.
+    pub goal_room: Option<(f64, usize, usize)>,
 }
 
-/// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved).
+/// Goal-room prediction for one rollout ([`super::goal_room`]): the head, the rollout's house
+/// and the term's weight in the loss.
+#[derive(Debug, Clone, Copy)]
+pub struct GoalRoomAux<'a> {
+    pub head: &'a GoalRoomHead,
+    pub house: &'a stbooster_scenes::layout::House,
+    pub weight: f64,
+}
+
+/// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved);
+/// with `aux`, HSAP adds goal-room prediction at every decision.
+#[allow(clippy::too_many_arguments)]
 pub fn rollout_loss(
     agent: &Agent,
     cache: &FeatureCache,
@@ -135,6 +150,7 @@ pub fn rollout_loss(
     text: &EncodedText,
     task: Task,
     tcfg: &TrainConfig,
+    aux: Option<GoalRoomAux>,
     rng: &mut impl Rng,
 ) -> Result<RolloutLoss> {
     let net = &agent.net;
@@ -142,6 +158,12 @@ pub fn rollout_loss(
     let mut terms = vec![];
     let mut correct = 0;
     let mut last = None;
+    // the kind of room the episode ends in (the last reference waypoint's)
+    let goal = aux.filter(|_| task == Task::Hsap).and_then(|a| {
+        let g = r.steps.last()?.next_reference;
+        Some((a, goal_room::kind_at(a.house, g)?))
+    });
+    let (mut gr_terms, mut gr_correct, mut gr_labelled) = (vec![], 0, 0);
     for (k, s) in r.steps.iter().enumerate() {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
@@ -171,6 +193,14 @@ pub fn rollout_loss(
                     terms.push(l);
                     correct += ok as usize;
                 }
+                if let Some((a, kind)) = goal {
+                    let labels = goal_room::labels(a.house, kind, &mem.topo, &out.tokens);
+                    if let Some(t) = goal_room::term(a.head, &out, &labels)? {
+                        gr_terms.push(t.loss);
+                        gr_correct += t.correct;
+                        gr_labelled += t.labelled;
+                    }
+                }
             }
             Task::Gahp => terms.push(losses::gahp(
                 &agent.model_cfg,
@@ -185,11 +215,21 @@ pub fn rollout_loss(
             mem.topo.remove_ghost(g);
         }
     }
+    let mut loss = losses::mean(&terms)?;
+    let mut goal_room = None;
+    if let (Some((a, _)), Some(g)) = (goal, losses::mean(&gr_terms)?) {
+        goal_room = Some((g.to_scalar::<f32>()? as f64, gr_correct, gr_labelled));
+        loss = Some(match loss {
+            Some(l) => (l + (g * a.weight)?)?,
+            None => (g * a.weight)?,
+        });
+    }
     Ok(RolloutLoss {
-        loss: losses::mean(&terms)?,
+        loss,
         correct,
         decisions: r.steps.len(),
         last,
+        goal_room,
     })
 }
 
@@ -336,7 +376,7 @@ pub fn mlm_maps_loss(
         tokens: if train_text { tokens } else { tokens.detach() },
         mask: m.mask.clone(),
     };
-    let rl = rollout_loss(agent, cache, r, &text, Task::Mlm, tcfg, rng)?;
+    let rl = rollout_loss(agent, cache, r, &text, Task::Mlm, tcfg, None, rng)?;
     let Some(last) = rl.last else {
         return Ok(None);
     };
@@ -357,6 +397,8 @@ pub fn mlm_maps_loss(
 pub struct PretrainRun {
     pub dir: PathBuf,
     pub resume: bool,
+    /// The data directory (goal-room prediction reads the houses' layouts from it).
+    pub data: PathBuf,
 }
 
 /// The training loop over prepared rollouts; `progress(iteration)` after each iteration.
@@ -420,6 +462,24 @@ pub fn pretrain(
     } else {
         vec![]
     };
+    let houses = if pc.goal_room > 0.0 {
+        if agent.goal_room.is_none() {
+            return Err(TrainError::Invalid(format!(
+                "train.pretrain.goal_room = {} needs the goal-room head: set model.goal_room = true",
+                pc.goal_room
+            )));
+        }
+        goal_room::load_houses(&run.data, rollouts.iter().map(|r| r.scene_id.as_str()))?
+    } else {
+        Default::default()
+    };
+    let aux_of = |r: &Rollout| -> Option<GoalRoomAux> {
+        Some(GoalRoomAux {
+            head: agent.goal_room.as_ref()?,
+            house: houses.get(&r.scene_id)?,
+            weight: pc.goal_room,
+        })
+    };
     let mut texts: std::collections::HashMap<String, EncodedText> = Default::default();
     // a frozen text encoder gives the same tokens every time: encode each once
     let mut text_of = |instruction: &str| -> Result<EncodedText> {
@@ -439,6 +499,7 @@ pub fn pretrain(
         let r = &rollouts[k];
         let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
         let mut ratio = None;
+        let mut goal_room_rec = None;
         let (loss, acc) = match task {
             Task::Mlm => {
                 let l = match agent.model_cfg.mlm_context {
@@ -465,9 +526,10 @@ pub fn pretrain(
             }
             _ => {
                 let text = text_of(&r.instruction)?;
-                let rl = rollout_loss(agent, cache, r, &text, task, tcfg, &mut tr.rng)?;
+                let rl = rollout_loss(agent, cache, r, &text, task, tcfg, aux_of(r), &mut tr.rng)?;
                 let acc = (task == Task::Hsap && rl.decisions > 0)
                     .then(|| rl.correct as f64 / rl.decisions as f64);
+                goal_room_rec = rl.goal_room;
                 (rl.loss, acc)
             }
         };
@@ -486,6 +548,8 @@ pub fn pretrain(
             "contrast_ratio": ratio,
             "contrast_acc": ratio.map(|x| if x > 0.0 { 1.0 } else { 0.0 }),
             "mlm_acc": if task == Task::Mlm { acc } else { None },
+            "goal_room_bce": goal_room_rec.map(|g| g.0),
+            "goal_room_acc": goal_room_rec.map(|g| g.1 as f64 / g.2.max(1) as f64),
             "lr": s.lr,
             "grad_norm": s.grad_norm,
             "split": r.split,
