@@ -22,12 +22,20 @@ import sys
 
 import numpy as np
 
-KINDS = ["living_room", "kitchen", "bedroom", "bathroom", "dining_room", "office", "hallway"]
+KINDS = [
+    "living_room",
+    "kitchen",
+    "bedroom",
+    "bathroom",
+    "dining_room",
+    "office",
+    "hallway",
+]
 
 
 def rust_round(x):
     # Rust's f64::round: half away from zero
-    return int(math.floor(abs(x) + 0.5)) * (1 if x >= 0 else -1)
+    return math.floor(abs(x) + 0.5) * (1 if x >= 0 else -1)
 
 
 def pose_key(pos, heading):
@@ -57,7 +65,9 @@ def room_at(house, x, z):
 def load(split, cache, data, reach):
     path = os.path.join(cache, "rollouts", f"{split}.jsonl")
     if not os.path.isfile(path):
-        sys.exit(f"{path}: no cached rollouts of {split} (run `stbooster probe-instruction --split {split}` once)")
+        sys.exit(
+            f"{path}: no cached rollouts of {split} (run `stbooster probe-instruction --split {split}` once)"
+        )
     houses, xv, yv, xh, yh, hv, hh = {}, [], [], [], [], [], []
     seen = set()
     with open(path) as f:
@@ -148,9 +158,9 @@ def main():
         majority = int(np.bincount(yf, minlength=len(KINDS)).argmax())
         base = float((ys == majority).mean())
         report[name] = {
-            "fitted_on": int(len(idx)),
+            "fitted_on": len(idx),
             "accuracy_fit": acc_fit,
-            "scored_on": int(len(ys)),
+            "scored_on": len(ys),
             "accuracy": right / len(ys),
             "accuracy_ci": wilson(right, len(ys)),
             "majority_class": KINDS[majority],

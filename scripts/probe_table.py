@@ -55,7 +55,11 @@ def main(argv):
                 line += " — |"
             else:
                 base = {e["episode_id"]: e["ratio"] for e in reports[vs]["per_episode"]}
-                d = [e["ratio"] - base[e["episode_id"]] for e in rows if e["episode_id"] in base]
+                d = [
+                    e["ratio"] - base[e["episode_id"]]
+                    for e in rows
+                    if e["episode_id"] in base
+                ]
                 dm, dlo, dhi = mean_ci(d)
                 line += f" {dm:+.2f} [{dlo:+.2f}, {dhi:+.2f}] ({len(d)}) |"
         print(line)
