@@ -259,6 +259,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         "mlm_acc",
         "contrast_acc",
         "goal_room_acc",
+        "landmark_acc",
     ];
     let tr = pretrain(
         &s.agent,

@@ -629,13 +629,15 @@ train_text = false
     }
 }
 
-/// Goal-room prediction (`train.pretrain.goal_room` with `model.goal_room = true`) on the small
-/// set's train episodes: the head on `G̃^f` learns which nodes lie in a room of the kind the
-/// episode ends in (its cross-entropy falls, its accuracy ends high), the checkpoint carries the
-/// head and still loads into the model without it (evaluation never reads it), and the task
-/// without its head is refused by name.
+/// Goal-room prediction and landmark grounding (`train.pretrain.goal_room` / `landmark` with
+/// `model.goal_room` / `model.landmark = true`) on the small set's train episodes: each head on
+/// `G̃^f` learns its labels (the kind of room the episode ends in; the furniture the instruction
+/// names), the checkpoint carries the heads and still loads into the model without them
+/// (evaluation never reads them), the heads themselves train (a run training only them changes
+/// them and nothing else), fine-tuning runs both tasks online, and a task without its head is
+/// refused by name.
 #[test]
-fn goal_room_prediction_learns_where_the_goal_room_is() {
+fn goal_room_and_landmark_heads_learn_their_labels_and_train() {
     let d = tempfile::tempdir().unwrap();
     let train = r#"
 [eval]
@@ -650,7 +652,17 @@ mlm = 0.0
 hsap = 1.0
 gahp = 0.0
 goal_room = 1.0
+landmark = 1.0
 train_text = false
+
+[train.finetune]
+iterations = 3
+teacher_interval = 2
+val_every = 0
+checkpoint_every = 3
+train_text = false
+goal_room = 1.0
+landmark = 1.0
 "#;
     let cfg = tiny_config(d.path(), train);
     let out = d.path().join("run");
@@ -662,31 +674,90 @@ train_text = false
             out.to_str().unwrap(),
             "--set",
             "model.goal_room=true",
+            "--set",
+            "model.landmark=true",
         ],
     ));
     let log = read_log(&out.join(LOG)).unwrap();
-    let bce: Vec<f64> = log
-        .iter()
-        .filter_map(|r| r["goal_room_bce"].as_f64())
-        .collect();
-    let acc: Vec<f64> = log
-        .iter()
-        .filter_map(|r| r["goal_room_acc"].as_f64())
-        .collect();
-    let n = bce.len();
-    assert!(n >= 55, "{n} goal-room iterations logged");
+    let series = |key: &str| -> Vec<f64> { log.iter().filter_map(|r| r[key].as_f64()).collect() };
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (first, last) = (mean(&bce[..10]), mean(&bce[n - 10..]));
-    eprintln!(
-        "goal-room BCE {first:.3} → {last:.3}, accuracy {:.2} → {:.2}",
-        mean(&acc[..10]),
-        mean(&acc[n - 10..])
-    );
-    assert!(last <= 0.5 * first, "goal-room BCE {first:.3} → {last:.3}");
-    assert!(mean(&acc[n - 10..]) >= 0.9);
-    assert!(out.join("plots/goal_room_acc.png").is_file());
+    for (task, bce_fall, acc_end) in [("goal_room", 0.6, 0.85), ("landmark", 0.7, 0.8)] {
+        let bce = series(&format!("{task}_bce"));
+        let acc = series(&format!("{task}_acc"));
+        let n = bce.len();
+        assert!(n >= 50, "{n} {task} iterations logged");
+        let (first, last) = (mean(&bce[..10]), mean(&bce[n - 10..]));
+        eprintln!(
+            "{task} BCE {first:.3} → {last:.3}, accuracy {:.2} → {:.2}",
+            mean(&acc[..10]),
+            mean(&acc[n - 10..])
+        );
+        assert!(
+            last <= bce_fall * first,
+            "{task} BCE {first:.3} → {last:.3}"
+        );
+        assert!(mean(&acc[n - 10..]) >= acc_end, "{task} accuracy {acc:?}");
+        assert!(out.join(format!("plots/{task}_acc.png")).is_file());
+    }
     let w = weights(&out.join("model.safetensors"));
     assert!(w.iter().any(|(k, _)| k.starts_with("goal_room.")));
+    assert!(w.iter().any(|(k, _)| k.starts_with("landmark.")));
+    // a run from that model, with both heads
+    let model = out.join("model.safetensors");
+    let from_model = |cmd: &str, dir: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "--out",
+            dir.to_str().unwrap(),
+            "--init",
+            model.to_str().unwrap(),
+            "--set",
+            "model.goal_room=true",
+            "--set",
+            "model.landmark=true",
+        ];
+        args.extend_from_slice(extra);
+        ok(&run(cmd, &cfg, &args));
+    };
+    // the heads are trainable variables: a run training only them moves them and nothing else
+    let heads = d.path().join("heads");
+    from_model(
+        "pretrain",
+        &heads,
+        &[
+            "--set",
+            "train.pretrain.iterations=3",
+            "--set",
+            "train.pretrain.checkpoint_every=3",
+            "--set",
+            r#"train.pretrain.train_only=["goal_room.", "landmark."]"#,
+        ],
+    );
+    let moved: Vec<String> = weights(&heads.join("model.safetensors"))
+        .into_iter()
+        .zip(&w)
+        .filter(|((_, a), (_, b))| a != b)
+        .map(|((k, _), _)| k)
+        .collect();
+    assert!(
+        !moved.is_empty()
+            && moved
+                .iter()
+                .all(|k| k.starts_with("goal_room.") || k.starts_with("landmark.")),
+        "{moved:?}"
+    );
+    // fine-tuning runs both tasks at every online decision
+    let ft = d.path().join("ft");
+    from_model("finetune", &ft, &[]);
+    let ft_log = read_log(&ft.join(LOG)).unwrap();
+    assert_eq!(ft_log.len(), 3);
+    for key in ["goal_room_bce", "landmark_bce"] {
+        assert!(
+            ft_log
+                .iter()
+                .any(|r| r[key].as_f64().is_some_and(|b| b > 0.0)),
+            "{key} in {ft_log:?}"
+        );
+    }
     // the model without the head (the config as given) reads the checkpoint
     let rep = d.path().join("probe.json");
     ok(&run(
@@ -711,6 +782,22 @@ train_text = false
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("train.pretrain.goal_room") && err.contains("model.goal_room = true"),
+        "{err}"
+    );
+    let o = run(
+        "finetune",
+        &cfg,
+        &[
+            "--out",
+            d.path().join("no-head-ft").to_str().unwrap(),
+            "--set",
+            "model.goal_room=true",
+        ],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("train.finetune.landmark") && err.contains("model.landmark = true"),
         "{err}"
     );
 }

@@ -17,7 +17,7 @@ use super::encoders::text::{BertConfig, KeyLayout, TextEncoder, TextTokenizer};
 use super::encoders::{load_rgb_encoder, EncoderError, RgbEncoder, RgbEncoderConfig};
 use super::grid_map::avg_pool_depth;
 use super::ModelConfig;
-use crate::train::goal_room::GoalRoomHead;
+use crate::train::goal_room::NodeHead;
 use crate::train::mlm::MlmHead;
 
 /// Which text encoder (`[encoders.text]`).
@@ -80,13 +80,14 @@ pub fn resolve(p: &Path) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
 }
 
-fn goal_room_head(
+/// A pretraining node head under `prefix` when `on`.
+fn node_head(
     vb: &VarBuilder,
     model: &ModelConfig,
-) -> candle_core::Result<Option<GoalRoomHead>> {
-    model
-        .goal_room
-        .then(|| GoalRoomHead::new(vb.pp("goal_room"), model.hidden))
+    on: bool,
+    prefix: &str,
+) -> candle_core::Result<Option<NodeHead>> {
+    on.then(|| NodeHead::new(vb.pp(prefix), model.hidden))
         .transpose()
 }
 
@@ -101,7 +102,9 @@ pub struct Agent {
     /// Pretraining's MLM head (tied to the text encoder's word embeddings).
     pub mlm: MlmHead,
     /// Pretraining's goal-room head (`model.goal_room`).
-    pub goal_room: Option<GoalRoomHead>,
+    pub goal_room: Option<NodeHead>,
+    /// Pretraining's landmark head (`model.landmark`).
+    pub landmark: Option<NodeHead>,
     pub model_cfg: ModelConfig,
     pub encoders_cfg: EncodersConfig,
     pub device: Device,
@@ -192,10 +195,12 @@ impl Agent {
         let depth = DepthEncoder::new(vb.pp("depth"), &enc.depth)?;
         let net = StBooster::new(vb.pp("booster"), model)?;
         let mlm = MlmHead::new(vb.pp("mlm"), &bert, model)?;
-        let goal_room = goal_room_head(&vb, model)?;
+        let goal_room = node_head(&vb, model, model.goal_room, "goal_room")?;
+        let landmark = node_head(&vb, model, model.landmark, "landmark")?;
         Ok(Agent {
             mlm,
             goal_room,
+            landmark,
             vars,
             net,
             rgb,
@@ -236,7 +241,8 @@ impl Agent {
         }
         Ok(Agent {
             mlm: MlmHead::new(vb.pp("mlm"), &bert, model)?,
-            goal_room: goal_room_head(&vb, model)?,
+            goal_room: node_head(&vb, model, model.goal_room, "goal_room")?,
+            landmark: node_head(&vb, model, model.landmark, "landmark")?,
             text: TextEncoder::new(vb.pp("text"), &bert)?,
             tokenizer: TextTokenizer::from_file(tokenizer, enc.text.max_tokens)?,
             depth: DepthEncoder::new(vb.pp("depth"), &enc.depth)?,
@@ -266,14 +272,19 @@ impl Agent {
     /// is not compared: it says whether fine-tuning ran the GAH, and evaluation uses it either
     /// way (`eval --gah` decides); nor is `model.mlm_context`, a pretraining task's input that
     /// navigation never reads (the language-to-vision layers it adds are left unread); nor
-    /// `model.goal_room`, a pretraining head navigation never reads.
+    /// `model.goal_room` and `model.landmark`, pretraining heads navigation never reads.
     pub fn load_checkpoint(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
             path,
             Some(&self.config_json()),
-            &["model.gah_use", "model.mlm_context", "model.goal_room"],
-            &["goal_room."],
+            &[
+                "model.gah_use",
+                "model.mlm_context",
+                "model.goal_room",
+                "model.landmark",
+            ],
+            &["goal_room.", "landmark."],
         )?)
     }
 
@@ -281,8 +292,8 @@ impl Agent {
     /// and the ablation switches (`model.ablation`) may differ too, so that every variant of the
     /// ablation starts from the same trained waypoint predictor or pretraining; so may
     /// `model.mlm_context`, and MLM's language-to-vision layers (`mlm.graph.*`, `mlm.grid.*`,
-    /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room`, whose
-    /// head (`goal_room.*`) starts fresh the same way.
+    /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room` and
+    /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way.
     pub fn init_from(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
@@ -293,8 +304,15 @@ impl Agent {
                 "model.ablation",
                 "model.mlm_context",
                 "model.goal_room",
+                "model.landmark",
             ],
-            &["mlm.graph.", "mlm.grid.", "mlm.to_text.", "goal_room."],
+            &[
+                "mlm.graph.",
+                "mlm.grid.",
+                "mlm.to_text.",
+                "goal_room.",
+                "landmark.",
+            ],
         )?)
     }
 

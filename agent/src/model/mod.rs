@@ -70,6 +70,11 @@ pub struct ModelConfig {
     /// of a checkpoint's config at `false`, so checkpoints from before it read the same.
     #[serde(default, skip_serializing_if = "is_false")]
     pub goal_room: bool,
+    /// The landmark head of pretraining's landmark grounding (`train.pretrain.landmark`;
+    /// `landmark.*`, a linear layer on `G̃^f`'s tokens; navigation never reads it). Left out
+    /// of a checkpoint's config at `false`, as `goal_room`.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub landmark: bool,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -150,6 +155,7 @@ impl ModelConfig {
             ablation: Ablation::default(),
             mlm_context: MlmContext::Text,
             goal_room: false,
+            landmark: false,
         }
     }
 }

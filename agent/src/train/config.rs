@@ -136,6 +136,11 @@ pub struct PretrainConfig {
     /// in a room of the kind the episode ends in (labels from the house layouts; needs
     /// `model.goal_room = true`); not in the paper (docs/DESIGN.md "Training"). 0 by default.
     pub goal_room: f64,
+    /// Landmark grounding: the weight of an auxiliary term added to every HSAP iteration, the
+    /// binary cross-entropy of each visited and ghost node of `G̃^f` telling whether a piece of
+    /// furniture the instruction names (kind and colour) stands within 1.5 m of it (needs
+    /// `model.landmark = true`); not in the paper (docs/DESIGN.md "Training"). 0 by default.
+    pub landmark: f64,
     /// Train the text encoder (else it is frozen, and MLM needs `model.mlm_context = "maps"`).
     pub train_text: bool,
     /// Variable-name prefixes: when given, only the trainable variables under them train (e.g.
@@ -162,6 +167,7 @@ impl Default for PretrainConfig {
             gahp: 1.0,
             contrast: 0.0,
             goal_room: 0.0,
+            landmark: 0.0,
             train_text: true,
             train_only: vec![],
             seed: 0,
@@ -196,6 +202,10 @@ pub struct FinetuneConfig {
     /// Train episodes used (0: all).
     pub episodes: usize,
     pub train_text: bool,
+    /// Goal-room prediction and landmark grounding at every decision of the online episodes, as
+    /// `train.pretrain.goal_room` / `train.pretrain.landmark` (needs the heads); 0 by default.
+    pub goal_room: f64,
+    pub landmark: f64,
     pub seed: u64,
 }
 
@@ -212,6 +222,8 @@ impl Default for FinetuneConfig {
             val_episodes: 30,
             episodes: 0,
             train_text: true,
+            goal_room: 0.0,
+            landmark: 0.0,
             seed: 0,
         }
     }

@@ -4,7 +4,9 @@
 //! r = 0.75^(⌊it / interval⌋ + 1), a sample of the policy's fused distribution otherwise
 //! (teacher forcing → student forcing). The GAH's stage runs during fine-tuning only when
 //! `model.gah_use = "also_finetune"`. Every `val_every` iterations the eval loop runs on the first
-//! `val_episodes` of val_unseen; the best SR's weights go to `DIR/best.safetensors`.
+//! `val_episodes` of val_unseen; the best SR's weights go to `DIR/best.safetensors`. With
+//! `train.finetune.goal_room` / `landmark`, the node-labelling tasks ([`super::node_aux`]) add
+//! their terms at every decision, as in pretraining.
 
 use std::time::Instant;
 
@@ -16,6 +18,7 @@ use stbooster_simbridge::{BridgeSimulator, Panorama, Simulator};
 use super::config::TrainConfig;
 use super::dropout::feature_dropout;
 use super::losses;
+use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::{teacher_ratio, LrSchedule};
 use super::pretrain::{encode_text, policy_vars};
 use super::rollout::{teacher_choice, walk_to};
@@ -59,6 +62,8 @@ struct EpisodeOut {
     success: bool,
     sim_s: f64,
     encode_s: f64,
+    goal_room: Option<AuxRecord>,
+    landmark: Option<AuxRecord>,
 }
 
 #[allow(clippy::too_many_arguments)] // the episode, the machinery and the schedule's state
@@ -73,8 +78,10 @@ fn run_episode(
     rng: &mut rand_chacha::ChaCha8Rng,
     graphs: &mut std::collections::BTreeMap<String, stbooster_scenes::viewpoints::ViewpointGraph>,
     data: &std::path::Path,
+    aux: Option<NodeAux>,
 ) -> std::result::Result<EpisodeOut, String> {
     let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
+    let mut aux = aux.map(|a| NodeAuxRun::new(a, goal, &ep.instruction.instruction_text));
     let mut sim_s = 0.0;
     let mut encode_s = 0.0;
     let t = Instant::now();
@@ -137,6 +144,9 @@ fn run_episode(
         };
         sim_s += t.elapsed().as_secs_f64();
         decisions += 1;
+        if let Some(a) = aux.as_mut() {
+            a.add(&out, &mem.topo).map_err(|e| e.to_string())?;
+        }
         if let Some((l, ok)) =
             losses::hsap(&out, teacher, tcfg.expert_loss).map_err(|e| e.to_string())?
         {
@@ -189,13 +199,20 @@ fn run_episode(
             .map_err(|e| e.to_string())?
             < 3.0;
     sim_s += t.elapsed().as_secs_f64();
+    let mut loss = losses::mean(&terms).map_err(|e| e.to_string())?;
+    let (goal_room, landmark) = match aux {
+        Some(a) => a.finish(&mut loss).map_err(|e| e.to_string())?,
+        None => (None, None),
+    };
     Ok(EpisodeOut {
-        loss: losses::mean(&terms).map_err(|e| e.to_string())?,
+        loss,
         correct,
         decisions,
         success,
         sim_s,
         encode_s,
+        goal_room,
+        landmark,
     })
 }
 
@@ -238,11 +255,19 @@ pub fn finetune(
         &agent.vars,
         policy_vars(agent, fc.train_text),
     )?;
+    node_aux::check_heads(agent, "finetune", fc.goal_room, fc.landmark)?;
     let mut pano = Panorama::new(sim.config());
     let mut graphs = std::collections::BTreeMap::new();
+    let mut houses = std::collections::HashMap::new();
     while tr.iteration < fc.iterations {
         let t0 = Instant::now();
         let ep = episodes[tr.rng.gen_range(0..episodes.len())];
+        if fc.goal_room > 0.0 || fc.landmark > 0.0 {
+            node_aux::load_houses(&mut houses, data, [ep.scene_id.as_str()])?;
+        }
+        let aux = houses
+            .get(&ep.scene_id)
+            .and_then(|h| NodeAux::of(agent, h, fc.goal_room, fc.landmark));
         let ratio = teacher_ratio(tr.iteration, fc.teacher_interval);
         let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
         let out = run_episode(
@@ -256,6 +281,7 @@ pub fn finetune(
             &mut tr.rng,
             &mut graphs,
             data,
+            aux,
         )
         .map_err(|e| TrainError::Invalid(format!("{batch}: {e}")))?;
         let forward_s = t0.elapsed().as_secs_f64() - out.sim_s - out.encode_s;
@@ -271,6 +297,10 @@ pub fn finetune(
             "sim_s": out.sim_s, "encode_s": out.encode_s, "forward_s": forward_s,
             "backward_s": s.backward_s, "optim_s": s.optim_s,
             "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
+            "goal_room_bce": out.goal_room.map(|g| g.bce),
+            "goal_room_acc": out.goal_room.map(|g| g.accuracy()),
+            "landmark_bce": out.landmark.map(|g| g.bce),
+            "landmark_acc": out.landmark.map(|g| g.accuracy()),
         });
         let validate =
             fc.val_every > 0 && (tr.iteration % fc.val_every == 0 || tr.iteration == fc.iterations);

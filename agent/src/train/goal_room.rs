@@ -8,28 +8,25 @@
 //! cross-modal layers (match the named room to what a node's views show) holds in houses never
 //! seen, where the policy's own use of the room names does not (docs/RESULTS.md §7).
 
-use std::collections::HashMap;
-use std::path::Path;
-
 use candle_core::{Tensor, D};
 use candle_nn::{Module, VarBuilder};
 use stbooster_scenes::catalogue::RoomKind;
 use stbooster_scenes::layout::House;
 use stbooster_scenes::P2;
 
-use super::state::{Result, TrainError};
 use crate::model::booster::PassOutput;
 use crate::model::topo_map::{NodeId, NodeKind, TopoMap};
 
-/// The head: `G̃^f` token → logit of "in a room of the goal's kind".
+/// A node head: `G̃^f` token → one logit (goal-room prediction: "in a room of the goal's kind";
+/// landmark grounding: "near a landmark the instruction names").
 #[derive(Debug, Clone)]
-pub struct GoalRoomHead {
+pub struct NodeHead {
     linear: candle_nn::Linear,
 }
 
-impl GoalRoomHead {
+impl NodeHead {
     pub fn new(vb: VarBuilder, hidden: usize) -> candle_core::Result<Self> {
-        Ok(GoalRoomHead {
+        Ok(NodeHead {
             linear: candle_nn::linear(hidden, 1, vb.pp("linear"))?,
         })
     }
@@ -56,6 +53,16 @@ pub fn labels(
     topo: &TopoMap,
     tokens: &[NodeId],
 ) -> Vec<Option<bool>> {
+    node_labels(topo, tokens, |p| kind_at(house, p).map(|k| k == goal))
+}
+
+/// Per token: `label` of the node's position (habitat frame) for a visited or ghost node,
+/// `None` for the stop node.
+pub fn node_labels(
+    topo: &TopoMap,
+    tokens: &[NodeId],
+    label: impl Fn([f64; 3]) -> Option<bool>,
+) -> Vec<Option<bool>> {
     tokens
         .iter()
         .map(|&id| {
@@ -63,7 +70,7 @@ pub fn labels(
             if n.kind == NodeKind::Stop {
                 return None;
             }
-            kind_at(house, n.position).map(|k| k == goal)
+            label(n.position)
         })
         .collect()
 }
@@ -84,7 +91,7 @@ pub struct GoalRoomTerm {
 
 /// The term of one pass, `None` when no token is labelled.
 pub fn term(
-    head: &GoalRoomHead,
+    head: &NodeHead,
     out: &PassOutput,
     labels: &[Option<bool>],
 ) -> candle_core::Result<Option<GoalRoomTerm>> {
@@ -121,26 +128,6 @@ pub fn term(
         correct,
         labelled: idx.len(),
     }))
-}
-
-/// The layouts of the rollouts' houses, read once from `data/scenes/<id>/house.json`.
-pub fn load_houses<'a>(
-    data: &Path,
-    scenes: impl IntoIterator<Item = &'a str>,
-) -> Result<HashMap<String, House>> {
-    let mut out = HashMap::new();
-    for s in scenes {
-        if out.contains_key(s) {
-            continue;
-        }
-        let path = data.join("scenes").join(s).join("house.json");
-        let bytes = std::fs::read(&path)
-            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
-        let house: House = serde_json::from_slice(&bytes)
-            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
-        out.insert(s.to_string(), house);
-    }
-    Ok(out)
 }
 
 #[cfg(test)]

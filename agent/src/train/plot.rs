@@ -23,6 +23,8 @@ pub const CURVES: &[&str] = &[
     "contrast_ratio",
     "goal_room_bce",
     "goal_room_acc",
+    "landmark_bce",
+    "landmark_acc",
     "teacher_ratio",
     "episode_success",
     "val_SR",

@@ -15,9 +15,9 @@ use rand::Rng;
 
 use super::config::TrainConfig;
 use super::dropout::feature_dropout;
-use super::goal_room::{self, GoalRoomHead};
 use super::losses;
 use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
+use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::LrSchedule;
 use super::rollout::{FeatureCache, Rollout};
 use super::state::{poison_for_test, select_vars, Result, RunSpec, TrainError, Trainer};
@@ -69,9 +69,11 @@ pub fn draw_task(weights: [f64; 4], rng: &mut impl Rng) -> Task {
 }
 
 /// The trainable variables of pretraining and fine-tuning: ST-Booster without the waypoint
-/// predictor, the MLM head, and the text encoder when it trains.
+/// predictor, the MLM head, the auxiliary tasks' node heads, and the text encoder when it trains.
 pub fn policy_vars(agent: &Agent, train_text: bool) -> Vec<(String, candle_core::Var)> {
-    let mut inc = vec!["booster.", "mlm."];
+    // the node heads of the auxiliary tasks (present only when `model.goal_room` /
+    // `model.landmark` build them) train with the layers their terms reach
+    let mut inc = vec!["booster.", "mlm.", "goal_room.", "landmark."];
     if train_text {
         inc.push("text.");
     }
@@ -126,22 +128,15 @@ pub struct RolloutLoss {
     pub decisions: usize,
     /// The last step's pass (MLM over the maps reads its `G̃^f` and `M̃^f`).
     pub last: Option<PassOutput>,
-    /// Goal-room prediction (HSAP with [`GoalRoomAux`]): its mean term over the decisions
-    /// (already in `loss`, weighted), the nodes right and the nodes labelled.
-    pub goal_room: Option<(f64, usize, usize)>,
-}
-
-/// Goal-room prediction for one rollout ([`super::goal_room`]): the head, the rollout's house
-/// and the term's weight in the loss.
-#[derive(Debug, Clone, Copy)]
-pub struct GoalRoomAux<'a> {
-    pub head: &'a GoalRoomHead,
-    pub house: &'a stbooster_scenes::layout::House,
-    pub weight: f64,
+    /// Goal-room prediction (HSAP with [`NodeAux::goal_room`]): its mean term over the
+    /// decisions (already in `loss`, weighted) and accuracy.
+    pub goal_room: Option<AuxRecord>,
+    /// Landmark grounding (HSAP with [`NodeAux::landmark`]): the same.
+    pub landmark: Option<AuxRecord>,
 }
 
 /// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved);
-/// with `aux`, HSAP adds goal-room prediction at every decision.
+/// with `aux`, HSAP adds its tasks' terms at every decision.
 #[allow(clippy::too_many_arguments)]
 pub fn rollout_loss(
     agent: &Agent,
@@ -150,7 +145,7 @@ pub fn rollout_loss(
     text: &EncodedText,
     task: Task,
     tcfg: &TrainConfig,
-    aux: Option<GoalRoomAux>,
+    aux: Option<NodeAux>,
     rng: &mut impl Rng,
 ) -> Result<RolloutLoss> {
     let net = &agent.net;
@@ -158,12 +153,12 @@ pub fn rollout_loss(
     let mut terms = vec![];
     let mut correct = 0;
     let mut last = None;
-    // the kind of room the episode ends in (the last reference waypoint's)
-    let goal = aux.filter(|_| task == Task::Hsap).and_then(|a| {
-        let g = r.steps.last()?.next_reference;
-        Some((a, goal_room::kind_at(a.house, g)?))
-    });
-    let (mut gr_terms, mut gr_correct, mut gr_labelled) = (vec![], 0, 0);
+    // the episode ends at the last reference waypoint
+    let goal = r.steps.last().map(|s| s.next_reference);
+    let mut aux = aux
+        .filter(|_| task == Task::Hsap)
+        .zip(goal)
+        .map(|(a, g)| NodeAuxRun::new(a, g, &r.instruction));
     for (k, s) in r.steps.iter().enumerate() {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
@@ -193,13 +188,8 @@ pub fn rollout_loss(
                     terms.push(l);
                     correct += ok as usize;
                 }
-                if let Some((a, kind)) = goal {
-                    let labels = goal_room::labels(a.house, kind, &mem.topo, &out.tokens);
-                    if let Some(t) = goal_room::term(a.head, &out, &labels)? {
-                        gr_terms.push(t.loss);
-                        gr_correct += t.correct;
-                        gr_labelled += t.labelled;
-                    }
+                if let Some(a) = aux.as_mut() {
+                    a.add(&out, &mem.topo)?;
                 }
             }
             Task::Gahp => terms.push(losses::gahp(
@@ -216,20 +206,17 @@ pub fn rollout_loss(
         }
     }
     let mut loss = losses::mean(&terms)?;
-    let mut goal_room = None;
-    if let (Some((a, _)), Some(g)) = (goal, losses::mean(&gr_terms)?) {
-        goal_room = Some((g.to_scalar::<f32>()? as f64, gr_correct, gr_labelled));
-        loss = Some(match loss {
-            Some(l) => (l + (g * a.weight)?)?,
-            None => (g * a.weight)?,
-        });
-    }
+    let (goal_room, landmark) = match aux {
+        Some(a) => a.finish(&mut loss)?,
+        None => (None, None),
+    };
     Ok(RolloutLoss {
         loss,
         correct,
         decisions: r.steps.len(),
         last,
         goal_room,
+        landmark,
     })
 }
 
@@ -462,23 +449,17 @@ pub fn pretrain(
     } else {
         vec![]
     };
-    let houses = if pc.goal_room > 0.0 {
-        if agent.goal_room.is_none() {
-            return Err(TrainError::Invalid(format!(
-                "train.pretrain.goal_room = {} needs the goal-room head: set model.goal_room = true",
-                pc.goal_room
-            )));
-        }
-        goal_room::load_houses(&run.data, rollouts.iter().map(|r| r.scene_id.as_str()))?
-    } else {
-        Default::default()
-    };
-    let aux_of = |r: &Rollout| -> Option<GoalRoomAux> {
-        Some(GoalRoomAux {
-            head: agent.goal_room.as_ref()?,
-            house: houses.get(&r.scene_id)?,
-            weight: pc.goal_room,
-        })
+    node_aux::check_heads(agent, "pretrain", pc.goal_room, pc.landmark)?;
+    let mut houses = Default::default();
+    if pc.goal_room > 0.0 || pc.landmark > 0.0 {
+        node_aux::load_houses(
+            &mut houses,
+            &run.data,
+            rollouts.iter().map(|r| r.scene_id.as_str()),
+        )?;
+    }
+    let aux_of = |r: &Rollout| -> Option<NodeAux> {
+        NodeAux::of(agent, houses.get(&r.scene_id)?, pc.goal_room, pc.landmark)
     };
     let mut texts: std::collections::HashMap<String, EncodedText> = Default::default();
     // a frozen text encoder gives the same tokens every time: encode each once
@@ -499,7 +480,7 @@ pub fn pretrain(
         let r = &rollouts[k];
         let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
         let mut ratio = None;
-        let mut goal_room_rec = None;
+        let (mut goal_room_rec, mut landmark_rec) = (None, None);
         let (loss, acc) = match task {
             Task::Mlm => {
                 let l = match agent.model_cfg.mlm_context {
@@ -530,6 +511,7 @@ pub fn pretrain(
                 let acc = (task == Task::Hsap && rl.decisions > 0)
                     .then(|| rl.correct as f64 / rl.decisions as f64);
                 goal_room_rec = rl.goal_room;
+                landmark_rec = rl.landmark;
                 (rl.loss, acc)
             }
         };
@@ -548,8 +530,10 @@ pub fn pretrain(
             "contrast_ratio": ratio,
             "contrast_acc": ratio.map(|x| if x > 0.0 { 1.0 } else { 0.0 }),
             "mlm_acc": if task == Task::Mlm { acc } else { None },
-            "goal_room_bce": goal_room_rec.map(|g| g.0),
-            "goal_room_acc": goal_room_rec.map(|g| g.1 as f64 / g.2.max(1) as f64),
+            "goal_room_bce": goal_room_rec.map(|g| g.bce),
+            "goal_room_acc": goal_room_rec.map(|g| g.accuracy()),
+            "landmark_bce": landmark_rec.map(|g| g.bce),
+            "landmark_acc": landmark_rec.map(|g| g.accuracy()),
             "lr": s.lr,
             "grad_norm": s.grad_norm,
             "split": r.split,

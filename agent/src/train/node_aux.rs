@@ -1,0 +1,191 @@
+//! The node-labelling auxiliary tasks (not in the paper): goal-room prediction
+//! ([`super::goal_room`]) and landmark grounding ([`super::landmark`]). At every HSAP decision —
+//! of pretraining's teacher-forced rollouts and of fine-tuning's online episodes alike — each
+//! task labels the visited and ghost tokens of the fused graph `G̃^f` from the house layout,
+//! scores them with its [`NodeHead`], and adds its weighted mean binary cross-entropy over the
+//! episode to the loss.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use stbooster_scenes::catalogue::RoomKind;
+use stbooster_scenes::layout::House;
+
+use super::goal_room::{self, NodeHead};
+use super::landmark::{self, Mention};
+use super::losses;
+use super::state::{Result, TrainError};
+use crate::model::agent::Agent;
+use crate::model::booster::PassOutput;
+use crate::model::topo_map::TopoMap;
+
+/// The tasks of one episode: its house, and each task's head and weight (`None`: off).
+#[derive(Debug, Clone, Copy)]
+pub struct NodeAux<'a> {
+    pub house: &'a House,
+    pub goal_room: Option<(&'a NodeHead, f64)>,
+    pub landmark: Option<(&'a NodeHead, f64)>,
+}
+
+impl<'a> NodeAux<'a> {
+    /// The tasks with a positive weight (and their head: [`check_heads`]); `None` when neither.
+    pub fn of(agent: &'a Agent, house: &'a House, goal_room: f64, landmark: f64) -> Option<Self> {
+        fn on(head: &Option<NodeHead>, w: f64) -> Option<(&NodeHead, f64)> {
+            head.as_ref().filter(|_| w > 0.0).map(|h| (h, w))
+        }
+        let a = NodeAux {
+            house,
+            goal_room: on(&agent.goal_room, goal_room),
+            landmark: on(&agent.landmark, landmark),
+        };
+        (a.goal_room.is_some() || a.landmark.is_some()).then_some(a)
+    }
+}
+
+/// Refuses a weight without its head, naming `train.<stage>.<task>` and the switch; refuses a
+/// negative or non-finite weight.
+pub fn check_heads(agent: &Agent, stage: &str, goal_room: f64, landmark: f64) -> Result<()> {
+    for (name, weight, head) in [
+        ("goal_room", goal_room, &agent.goal_room),
+        ("landmark", landmark, &agent.landmark),
+    ] {
+        if !(weight >= 0.0 && weight.is_finite()) {
+            return Err(TrainError::Invalid(format!(
+                "train.{stage}.{name} = {weight} must be ≥ 0"
+            )));
+        }
+        if weight > 0.0 && head.is_none() {
+            return Err(TrainError::Invalid(format!(
+                "train.{stage}.{name} = {weight} needs the {name} head: set model.{name} = true"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The houses of `scenes`, read once each from `data/scenes/<id>/house.json` into `houses`.
+pub fn load_houses<'s>(
+    houses: &mut HashMap<String, House>,
+    data: &Path,
+    scenes: impl IntoIterator<Item = &'s str>,
+) -> Result<()> {
+    for s in scenes {
+        if houses.contains_key(s) {
+            continue;
+        }
+        let path = data.join("scenes").join(s).join("house.json");
+        let bytes = std::fs::read(&path)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
+        let house: House = serde_json::from_slice(&bytes)
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
+        houses.insert(s.to_string(), house);
+    }
+    Ok(())
+}
+
+/// One task's mean binary cross-entropy over an episode and its counts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AuxRecord {
+    pub bce: f64,
+    pub correct: usize,
+    pub labelled: usize,
+}
+
+impl AuxRecord {
+    pub fn accuracy(&self) -> f64 {
+        self.correct as f64 / self.labelled.max(1) as f64
+    }
+}
+
+/// One task's terms over an episode's decisions.
+#[derive(Default)]
+struct Terms {
+    terms: Vec<candle_core::Tensor>,
+    correct: usize,
+    labelled: usize,
+}
+
+impl Terms {
+    fn add(&mut self, head: &NodeHead, out: &PassOutput, labels: &[Option<bool>]) -> Result<()> {
+        if let Some(t) = goal_room::term(head, out, labels)? {
+            self.terms.push(t.loss);
+            self.correct += t.correct;
+            self.labelled += t.labelled;
+        }
+        Ok(())
+    }
+
+    fn finish(
+        self,
+        weight: f64,
+        loss: &mut Option<candle_core::Tensor>,
+    ) -> Result<Option<AuxRecord>> {
+        let Some(g) = losses::mean(&self.terms)? else {
+            return Ok(None);
+        };
+        let rec = AuxRecord {
+            bce: g.to_scalar::<f32>()? as f64,
+            correct: self.correct,
+            labelled: self.labelled,
+        };
+        let w = (g * weight)?;
+        *loss = Some(match loss.take() {
+            Some(l) => (l + w)?,
+            None => w,
+        });
+        Ok(Some(rec))
+    }
+}
+
+/// The tasks over one episode: what they label by (the goal's kind of room, the instruction's
+/// landmarks) and their terms so far.
+pub struct NodeAuxRun<'a> {
+    aux: NodeAux<'a>,
+    goal: Option<RoomKind>,
+    mentions: Vec<Mention>,
+    goal_room: Terms,
+    landmark: Terms,
+}
+
+impl<'a> NodeAuxRun<'a> {
+    /// `goal`: where the episode ends (habitat frame); `instruction`: its text.
+    pub fn new(aux: NodeAux<'a>, goal: [f64; 3], instruction: &str) -> Self {
+        NodeAuxRun {
+            goal: goal_room::kind_at(aux.house, goal),
+            mentions: landmark::mentions(instruction),
+            aux,
+            goal_room: Terms::default(),
+            landmark: Terms::default(),
+        }
+    }
+
+    /// One decision's pass on the map `topo`.
+    pub fn add(&mut self, out: &PassOutput, topo: &TopoMap) -> Result<()> {
+        let house = self.aux.house;
+        if let (Some((head, _)), Some(kind)) = (self.aux.goal_room, self.goal) {
+            let labels = goal_room::labels(house, kind, topo, &out.tokens);
+            self.goal_room.add(head, out, &labels)?;
+        }
+        if let Some((head, _)) = self.aux.landmark {
+            let labels = landmark::labels(house, &self.mentions, topo, &out.tokens);
+            self.landmark.add(head, out, &labels)?;
+        }
+        Ok(())
+    }
+
+    /// Adds each task's weighted mean term to `loss`; returns (goal room, landmark).
+    pub fn finish(
+        self,
+        loss: &mut Option<candle_core::Tensor>,
+    ) -> Result<(Option<AuxRecord>, Option<AuxRecord>)> {
+        let gr = match self.aux.goal_room {
+            Some((_, w)) => self.goal_room.finish(w, loss)?,
+            None => None,
+        };
+        let lm = match self.aux.landmark {
+            Some((_, w)) => self.landmark.finish(w, loss)?,
+            None => None,
+        };
+        Ok((gr, lm))
+    }
+}
