@@ -784,6 +784,8 @@ landmark = 1.0
         err.contains("train.pretrain.goal_room") && err.contains("model.goal_room = true"),
         "{err}"
     );
+    // refused before anything is written
+    assert!(!d.path().join("no-head").exists());
     let o = run(
         "finetune",
         &cfg,
@@ -800,4 +802,5 @@ landmark = 1.0
         err.contains("train.finetune.landmark") && err.contains("model.landmark = true"),
         "{err}"
     );
+    assert!(!d.path().join("no-head-ft").exists());
 }

@@ -235,6 +235,8 @@ pub fn finetune(
     if episodes.is_empty() {
         return Err(TrainError::Invalid("finetune: no train episodes".into()));
     }
+    // refused before the run directory is opened
+    node_aux::check_heads(agent, "finetune", fc.goal_room, fc.landmark)?;
     let cfg_json = agent.config_json();
     let mut tr = Trainer::open(
         RunSpec {
@@ -255,7 +257,6 @@ pub fn finetune(
         &agent.vars,
         policy_vars(agent, fc.train_text),
     )?;
-    node_aux::check_heads(agent, "finetune", fc.goal_room, fc.landmark)?;
     let mut pano = Panorama::new(sim.config());
     let mut graphs = std::collections::BTreeMap::new();
     let mut houses = std::collections::HashMap::new();

@@ -417,6 +417,8 @@ pub fn pretrain(
             "pretrain: no rollouts to train on".into(),
         ));
     }
+    // refused before the run directory is opened
+    node_aux::check_heads(agent, "pretrain", pc.goal_room, pc.landmark)?;
     let cfg_json = agent.config_json();
     let mut tr = Trainer::open(
         RunSpec {
@@ -449,7 +451,6 @@ pub fn pretrain(
     } else {
         vec![]
     };
-    node_aux::check_heads(agent, "pretrain", pc.goal_room, pc.landmark)?;
     let mut houses = Default::default();
     if pc.goal_room > 0.0 || pc.landmark > 0.0 {
         node_aux::load_houses(
