@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod config;
 pub mod control;
+pub mod episode;
 pub mod eval;
 pub mod io;
 pub mod model;

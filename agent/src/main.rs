@@ -1067,10 +1067,10 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
             continue;
         };
         if !tops.contains_key(&rec.scene_id) {
-            if runner.sim.load_scene(&rec.scene_id).is_err() {
+            if runner.sim_mut().load_scene(&rec.scene_id).is_err() {
                 continue; // a missing scene is already this episode's error
             }
-            tops.insert(rec.scene_id.clone(), runner.sim.topdown(600)?);
+            tops.insert(rec.scene_id.clone(), runner.sim_mut().topdown(600)?);
         }
         let goal = ep
             .goals

@@ -6,8 +6,10 @@
 pub mod bridge;
 pub mod error;
 pub mod python;
+pub mod replay;
 pub mod sim;
 
 pub use bridge::BridgeSimulator;
 pub use error::SimError;
+pub use replay::{FakeSimulator, Recorder, Recording};
 pub use sim::{BackendKind, Panorama, Pose, SimConfig, Simulator, StepOutcome, TopDown, VIEWS};

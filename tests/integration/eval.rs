@@ -537,3 +537,56 @@ fn the_language_ablation_gives_no_or_another_episodes_instruction() {
     );
     assert!(records(&empty).iter().all(|r| r.instruction.is_empty()));
 }
+
+/// The episode driver over a recording: ST-Booster run on the real bridge through a
+/// [`Recorder`], then on a [`FakeSimulator`] replaying what was recorded, gives the same records
+/// bit for bit (the replay is what the agent's Python-free unit tests stand on).
+#[test]
+fn a_recorded_stbooster_run_replays_bit_for_bit_without_the_bridge() {
+    use stbooster::eval::run::{AgentKind, EvalConfig, Runner};
+    use stbooster::model::agent::Agent;
+    use stbooster_scenes::episodes::load_split;
+    use stbooster_scenes::generate::episodes_dir;
+    use stbooster_simbridge::{BridgeSimulator, FakeSimulator, Recorder};
+
+    let cfg =
+        stbooster::config::Config::load(&crate::common::repo().join("configs/tiny.toml")).unwrap();
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu).unwrap();
+    let data = small_data();
+    let eps = load_split(&episodes_dir(data), "val_unseen")
+        .unwrap()
+        .episodes;
+    let eps = &eps[..2];
+    // ST-Booster (untrained: it may stop early) on the predictor's and on oracle candidates,
+    // which render every decision's panorama, and the teacher on oracle candidates, which walks
+    use stbooster::episode::CandidateSource::{Oracle, Predictor};
+    let (mut panoramas, mut steps) = (0, 0);
+    for (kind, candidates) in [
+        (AgentKind::Stbooster, Predictor),
+        (AgentKind::Stbooster, Oracle),
+        (AgentKind::Teacher, Oracle),
+    ] {
+        let sim = Recorder::new(BridgeSimulator::new(&cfg.sim, data).unwrap());
+        let ecfg = EvalConfig {
+            candidates,
+            ..EvalConfig::default()
+        };
+        let mut live = Runner::new(sim, Some(&agent), kind, ecfg.clone(), data).unwrap();
+        let want: Vec<_> = eps.iter().map(|e| live.run_episode(e, &[])).collect();
+        let recording = live.sim_mut().recording.clone();
+        panoramas += recording.panoramas();
+        steps += recording.steps();
+        let fake = FakeSimulator::new(&cfg.sim, data, recording).unwrap();
+        let mut replay = Runner::new(fake, Some(&agent), kind, ecfg, data).unwrap();
+        let got: Vec<_> = eps.iter().map(|e| replay.run_episode(e, &[])).collect();
+        for r in &want {
+            assert!(r.error.is_none(), "{:?}", r.error);
+            assert!(!r.decisions.is_empty());
+        }
+        assert_eq!(got, want, "{kind:?} on {candidates:?} candidates");
+    }
+    assert!(
+        panoramas > 0 && steps > 0,
+        "{panoramas} panoramas, {steps} steps"
+    );
+}

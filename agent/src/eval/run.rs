@@ -6,27 +6,27 @@
 //! candidate or STOP). Candidates come from the waypoint predictor or, as an oracle, from the
 //! viewpoint graph's neighbours of the nearest viewpoint (CWP's training targets).
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use stbooster_scenes::episodes::{read_json, Episode};
-use stbooster_scenes::generate::scene_dir;
-use stbooster_scenes::viewpoints::ViewpointGraph;
-use stbooster_scenes::Action;
+use stbooster_scenes::episodes::Episode;
 use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, SimError, Simulator};
 
 use super::disturb::{disturb_waypoints, local_noise, memory_decay, DisturbConfig};
 use super::metrics::episode_metrics;
 use super::record::{DecisionRecord, EpisodeRecord, RecordedCandidate};
-use crate::control::go_through;
+pub use crate::episode::CandidateSource;
+use crate::episode::{
+    add_to_map, drive, fxhash, teacher_choice, DecisionPoint, EpisodeError, Limits, Navigator,
+    Outcome, ShortestPath, ViewpointGraphs,
+};
 use crate::model::agent::Agent;
 use crate::model::booster::{Choice, EncodedText, Memory};
-use crate::model::grid_map::{ego_to_world, world_to_ego};
+use crate::model::grid_map::ego_to_world;
 use crate::model::policy::{argmax, NodeKind as TokenKind};
-use crate::model::topo_map::{NodeKind, TopoMap};
+use crate::model::topo_map::{NodeId, TopoMap};
 use crate::model::waypoint::{nms, Candidate, WaypointConfig};
 
 /// Which agent runs the loop.
@@ -48,17 +48,6 @@ impl AgentKind {
             AgentKind::Random => "random",
         }
     }
-}
-
-/// Where candidate waypoints come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum CandidateSource {
-    /// The waypoint predictor (needs the model).
-    #[default]
-    Predictor,
-    /// The viewpoint graph's neighbours of the viewpoint nearest the agent.
-    Oracle,
 }
 
 fn default_decisions() -> usize {
@@ -210,37 +199,21 @@ impl Default for EvalConfig {
 }
 
 /// Runs episodes on one simulator.
-pub struct Runner<'a> {
-    pub sim: BridgeSimulator,
+pub struct Runner<'a, S: Simulator = BridgeSimulator> {
+    sim: S,
     agent: Option<&'a Agent>,
     kind: AgentKind,
     cfg: EvalConfig,
     use_gah: bool,
-    data: PathBuf,
-    graphs: HashMap<String, ViewpointGraph>,
+    graphs: ViewpointGraphs,
     wp: WaypointConfig,
     pano: Panorama,
     disturb: DisturbConfig,
 }
 
-impl std::fmt::Debug for Runner<'_> {
+impl<S: Simulator> std::fmt::Debug for Runner<'_, S> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Runner").field("kind", &self.kind).finish()
-    }
-}
-
-pub fn candidate_at(pose: &Pose, q: [f64; 3], wp: &WaypointConfig) -> Candidate {
-    let (fwd, left) = world_to_ego(pose.position, pose.heading, q);
-    let angle = left.atan2(fwd).rem_euclid(std::f64::consts::TAU);
-    let dist = fwd.hypot(left);
-    let a = ((angle.to_degrees() / wp.angle_bin_deg).round() as usize) % wp.angle_bins;
-    let d = ((dist / wp.distance_bin_m).round() as usize).clamp(1, wp.distance_bins) - 1;
-    Candidate {
-        angle_bin: a,
-        distance_bin: d,
-        angle_rad: angle,
-        distance_m: dist,
-        score: 1.0,
     }
 }
 
@@ -268,10 +241,10 @@ fn node_positions(topo: &TopoMap) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
     (pos(topo.visited()), pos(topo.ghosts()))
 }
 
-impl<'a> Runner<'a> {
+impl<'a, S: Simulator> Runner<'a, S> {
     /// `agent` is needed for `stbooster` and for predictor candidates.
     pub fn new(
-        sim: BridgeSimulator,
+        sim: S,
         agent: Option<&'a Agent>,
         kind: AgentKind,
         cfg: EvalConfig,
@@ -294,8 +267,7 @@ impl<'a> Runner<'a> {
             kind,
             cfg,
             use_gah,
-            data: data.to_path_buf(),
-            graphs: HashMap::new(),
+            graphs: ViewpointGraphs::new(data),
             wp,
             pano,
             disturb: DisturbConfig::default(),
@@ -307,26 +279,16 @@ impl<'a> Runner<'a> {
         self.disturb = d;
     }
 
-    fn graph(&mut self, scene: &str) -> Result<&ViewpointGraph, String> {
-        if !self.graphs.contains_key(scene) {
-            let p = scene_dir(&self.data, scene).join("viewpoints.json");
-            let g: ViewpointGraph = read_json(&p).map_err(|e| e.to_string())?;
-            self.graphs.insert(scene.to_string(), g);
-        }
-        Ok(&self.graphs[scene])
-    }
-
-    fn oracle(&mut self, scene: &str, pose: &Pose) -> Result<Vec<Candidate>, String> {
-        let wp = self.wp.clone();
-        let g = self.graph(scene)?;
-        oracle_candidates(g, pose, &wp)
+    /// The simulator the episodes run on.
+    pub fn sim_mut(&mut self) -> &mut S {
+        &mut self.sim
     }
 
     /// Runs one episode; failures become the record's `error`, never a panic.
     pub fn run_episode(&mut self, ep: &Episode, reference: &[[f64; 3]]) -> EpisodeRecord {
         let mut rec = EpisodeRecord::empty(ep, None);
         if let Err(e) = self.run_inner(ep, reference, &mut rec) {
-            rec.error = Some(e);
+            rec.error = Some(e.to_string());
         }
         rec
     }
@@ -336,25 +298,22 @@ impl<'a> Runner<'a> {
         ep: &Episode,
         reference: &[[f64; 3]],
         rec: &mut EpisodeRecord,
-    ) -> Result<(), String> {
+    ) -> Result<(), EpisodeError> {
         let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
-        let pose = self.sim.reset(ep).map_err(|e| e.to_string())?;
+        let pose = self.sim.reset(ep)?;
         rec.trajectory.push(pose.position);
-        match self.kind {
-            AgentKind::ShortestPath => {
-                while rec.actions.len() < self.cfg.max_actions {
-                    let a = self.sim.next_action(goal).map_err(|e| e.to_string())?;
-                    rec.actions.push(a.code());
-                    if a == Action::Stop {
-                        rec.stopped = true;
-                        break;
-                    }
-                    let s = self.sim.step(a).map_err(|e| e.to_string())?;
-                    rec.trajectory.push(s.pose.position);
-                }
-            }
-            _ => self.decision_loop(ep, goal, rec)?,
-        }
+        let limits = Limits {
+            max_decisions: self.cfg.max_decisions,
+            max_actions: self.cfg.max_actions,
+            stop_when_spent: true,
+        };
+        let out = match self.kind {
+            AgentKind::ShortestPath => drive(&mut self.sim, &mut ShortestPath::new(goal), limits)?,
+            _ => self.decision_loop(ep, goal, limits, &mut rec.decisions)?,
+        };
+        rec.actions.extend(out.actions.iter().map(|a| a.code()));
+        rec.trajectory.extend(out.positions);
+        rec.stopped = out.stopped;
         let sim = &mut self.sim;
         let mut geo = |p: [f64; 3]| sim.geodesic_distance(p, goal).unwrap_or(f64::INFINITY);
         let reference = if reference.is_empty() {
@@ -383,8 +342,9 @@ impl<'a> Runner<'a> {
         &mut self,
         ep: &Episode,
         goal: [f64; 3],
-        rec: &mut EpisodeRecord,
-    ) -> Result<(), String> {
+        limits: Limits,
+        records: &mut Vec<DecisionRecord>,
+    ) -> Result<Outcome, EpisodeError> {
         let need_model =
             self.kind == AgentKind::Stbooster || self.cfg.candidates == CandidateSource::Predictor;
         let agent = match (need_model, self.agent) {
@@ -394,253 +354,259 @@ impl<'a> Runner<'a> {
             }
             (false, _) => None,
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id));
+        let seed = self.cfg.seed ^ fxhash(&ep.episode_id.to_string());
         // the disturbances draw from their own stream, so a clean run's choices do not move
-        let mut drng =
-            ChaCha8Rng::seed_from_u64(self.cfg.seed ^ fxhash(&rec.episode_id) ^ 0x00D1_570B);
-        let dist = self.disturb.clone();
-        let wp = self.wp.clone();
-        // the model's memory, or a feature-less map for the model-free agents
-        let mut model_state: Option<(Memory, EncodedText)> = match (self.kind, agent) {
-            (AgentKind::Stbooster, Some(a)) => Some(
-                a.start(&ep.instruction.instruction_text)
-                    .map_err(|e| e.to_string())?,
-            ),
-            _ => None,
+        let senses = Senses {
+            agent,
+            pano: &mut self.pano,
+            graphs: &mut self.graphs,
+            source: self.cfg.candidates,
+            scene: &ep.scene_id,
+            wp: &self.wp,
+            disturb: &self.disturb,
+            drng: ChaCha8Rng::seed_from_u64(seed ^ 0x00D1_570B),
         };
-        let mut topo = TopoMap::new(1);
-        for t in 0..self.cfg.max_decisions {
-            let pose = self.sim.pose().map_err(|e| e.to_string())?;
-            let last = t + 1 == self.cfg.max_decisions || rec.actions.len() >= self.cfg.max_actions;
-            let oracle = if self.cfg.candidates == CandidateSource::Oracle {
-                let mut c = self.oracle(&ep.scene_id, &pose)?;
-                disturb_waypoints(&mut c, dist.waypoint_ratio, &wp, &mut drng);
-                Some(c)
-            } else {
-                None
-            };
-            let (mut dec, choice) = match (&mut model_state, agent) {
-                (Some((mem, text)), Some(a)) => {
-                    self.sim
-                        .panorama(&mut self.pano)
-                        .map_err(|e| e.to_string())?;
-                    local_noise(&mut self.pano, dist.noise_level, &mut drng);
-                    let predicted = oracle.is_none() && dist.waypoint_ratio > 0.0;
-                    let mut perturb = |c: &mut Vec<Candidate>| {
-                        disturb_waypoints(c, dist.waypoint_ratio, &wp, &mut drng)
-                    };
-                    let perturb: Option<crate::model::booster::Perturb> =
-                        if predicted { Some(&mut perturb) } else { None };
-                    let (d, out) = a
-                        .decide_with(
-                            mem,
-                            text,
-                            &self.pano,
-                            pose,
-                            crate::model::booster::DecideOptions {
-                                use_gah: self.use_gah,
-                                gah_only: self.cfg.gah == GahEval::Only,
-                                given: oracle.as_deref(),
-                                perturb,
-                                expert: self.cfg.expert,
-                                gah_delta: self.cfg.gah_delta,
-                                gah_noise: (self.cfg.gah == GahEval::Noise).then(|| {
-                                    self.cfg.seed ^ fxhash(&rec.episode_id) ^ ((t as u64) << 32)
-                                }),
-                            },
-                        )
-                        .map_err(|e| e.to_string())?;
-                    let g: Vec<f32> = out.logits.graph.to_vec1().map_err(|e| e.to_string())?;
-                    let local: Vec<f32> = out.logits.grid.to_vec1().map_err(|e| e.to_string())?;
-                    let best_g = argmax(&g);
-                    let mut best_l = (local[out.layout.centre_cell], 0usize);
-                    for &(node, cell) in &out.layout.current {
-                        if local[cell] > best_l.0 {
-                            best_l = (local[cell], node);
-                        }
-                    }
-                    let (visited, ghosts) = node_positions(&mem.topo);
-                    let rec_d = DecisionRecord {
-                        step: t,
-                        position: pose.position,
-                        heading: pose.heading,
-                        candidates: recorded(&pose, &d.candidates),
-                        fused_candidates: recorded(&pose, &d.fused_candidates),
-                        chosen: None,
-                        gamma: Some(d.gamma),
-                        stop_prob: Some(d.stop_prob),
-                        visited_nodes: visited,
-                        ghost_nodes: ghosts,
-                        gah: d.gah.clone(),
-                        experts_agree: Some(
-                            best_g == best_l.1 && out.layout.kinds[best_g] != TokenKind::Visited,
-                        ),
-                    };
-                    let choice = match d.choice {
-                        Choice::Ghost { node, position } => Some((node, position)),
-                        Choice::Stop => None,
-                    };
-                    (rec_d, choice)
-                }
-                _ => {
-                    let cands = match (oracle, agent) {
-                        (Some(c), _) => c,
-                        (None, Some(a)) => {
-                            self.sim
-                                .panorama(&mut self.pano)
-                                .map_err(|e| e.to_string())?;
-                            local_noise(&mut self.pano, dist.noise_level, &mut drng);
-                            let obs = a.observe(&self.pano, pose).map_err(|e| e.to_string())?;
-                            let (_, p) = a.net.perceive(&obs).map_err(|e| e.to_string())?;
-                            let mut c = nms(
-                                &p.to_vec1::<f32>().map_err(|e| e.to_string())?,
-                                &a.model_cfg.waypoint,
-                            );
-                            disturb_waypoints(&mut c, dist.waypoint_ratio, &wp, &mut drng);
-                            c
-                        }
-                        (None, None) => return Err("no candidate source".into()),
-                    };
-                    let cur = topo.add_visited(pose.position, t, vec![0.0]);
-                    let mut current = vec![];
-                    for c in &cands {
-                        let (f, l) = c.ego();
-                        let id = topo.add_candidate(
-                            cur,
-                            ego_to_world(pose.position, pose.heading, f, l),
-                            &[0.0],
-                        );
-                        if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost)
-                            && !current.contains(&id)
-                        {
-                            current.push(id);
-                        }
-                    }
-                    let choice = match self.kind {
-                        AgentKind::Teacher => {
-                            let here = self
-                                .sim
-                                .geodesic_distance(pose.position, goal)
-                                .map_err(|e| e.to_string())?;
-                            if here < self.cfg.teacher_stop_m {
-                                None
-                            } else {
-                                let mut best: Option<(f64, usize, [f64; 3])> = None;
-                                for g in topo.ghosts() {
-                                    let p =
-                                        topo.node(g).map(|n| n.position).ok_or("ghost vanished")?;
-                                    let d = self
-                                        .sim
-                                        .geodesic_distance(p, goal)
-                                        .map_err(|e| e.to_string())?;
-                                    if best.is_none_or(|b| d < b.0) {
-                                        best = Some((d, g, p));
-                                    }
-                                }
-                                best.map(|(_, g, p)| (g, p))
-                            }
-                        }
-                        _ => {
-                            let k = rng.gen_range(0..=current.len());
-                            current
-                                .get(k)
-                                .and_then(|&g| topo.node(g).map(|n| (g, n.position)))
-                        }
-                    };
-                    let (visited, ghosts) = node_positions(&topo);
-                    let rc = recorded(&pose, &cands);
-                    (
-                        DecisionRecord {
-                            step: t,
-                            position: pose.position,
-                            heading: pose.heading,
-                            candidates: rc.clone(),
-                            fused_candidates: rc,
-                            chosen: None,
-                            gamma: None,
-                            stop_prob: None,
-                            visited_nodes: visited,
-                            ghost_nodes: ghosts,
-                            gah: None,
-                            experts_agree: None,
-                        },
-                        choice,
-                    )
-                }
-            };
-            let choice = if last { None } else { choice };
-            dec.chosen = choice.map(|c| c.1);
-            rec.decisions.push(dec);
-            let Some((ghost, target)) = choice else {
-                rec.stopped = true;
-                rec.actions.push(Action::Stop.code());
-                break;
-            };
-            // walk the graph: visited nodes on the shortest path, then the ghost
-            let map = match &model_state {
-                Some((mem, _)) => &mem.topo,
-                None => &topo,
-            };
-            let cur = map.current().ok_or("no current node")?;
-            let mut targets: Vec<[f64; 3]> = map
-                .path(cur, ghost)
-                .unwrap_or_default()
-                .into_iter()
-                .skip(1)
-                .filter_map(|id| map.node(id).map(|n| n.position))
-                .collect();
-            if targets.last() != Some(&target) {
-                targets.push(target);
+        match (self.kind, agent) {
+            (AgentKind::Stbooster, Some(a)) => {
+                let (mem, text) = a.start(&ep.instruction.instruction_text)?;
+                let mut nav = BoosterNav {
+                    agent: a,
+                    mem,
+                    text,
+                    senses,
+                    cfg: &self.cfg,
+                    use_gah: self.use_gah,
+                    seed,
+                    records,
+                };
+                drive(&mut self.sim, &mut nav, limits)
             }
-            let budget = self.cfg.max_actions.saturating_sub(rec.actions.len());
-            let ex = go_through(&mut self.sim, &targets, budget).map_err(|e| e.to_string())?;
-            rec.actions.extend(ex.actions.iter().map(|a| a.code()));
-            rec.trajectory.extend(ex.positions);
-            let map = match &mut model_state {
-                Some((mem, _)) => &mut mem.topo,
-                None => &mut topo,
-            };
-            map.remove_ghost(ghost);
-            if dist.memory_decay > 0.0 {
-                memory_decay(map, dist.memory_decay, &mut drng);
-            }
-            if ex.out_of_budget {
-                break;
+            (kind, _) => {
+                let chooser = match kind {
+                    AgentKind::Teacher => Chooser::Teacher {
+                        goal,
+                        stop_m: self.cfg.teacher_stop_m,
+                    },
+                    _ => Chooser::Random(Box::new(ChaCha8Rng::seed_from_u64(seed))),
+                };
+                let mut nav = MapNav {
+                    topo: TopoMap::new(1),
+                    senses,
+                    chooser,
+                    records,
+                };
+                drive(&mut self.sim, &mut nav, limits)
             }
         }
+    }
+}
+
+/// What evaluation's navigators see: candidates from the predictor (on a rendered, possibly
+/// noised panorama) or the viewpoint graph, with the robustness study's disturbances.
+struct Senses<'r> {
+    agent: Option<&'r Agent>,
+    pano: &'r mut Panorama,
+    graphs: &'r mut ViewpointGraphs,
+    source: CandidateSource,
+    scene: &'r str,
+    wp: &'r WaypointConfig,
+    disturb: &'r DisturbConfig,
+    drng: ChaCha8Rng,
+}
+
+impl Senses<'_> {
+    /// Oracle candidates (disturbed), or `None` for the predictor's.
+    fn oracle(&mut self, pose: &Pose) -> Result<Option<Vec<Candidate>>, EpisodeError> {
+        if self.source != CandidateSource::Oracle {
+            return Ok(None);
+        }
+        let mut c = self.graphs.oracle(self.scene, pose, self.wp)?;
+        disturb_waypoints(&mut c, self.disturb.waypoint_ratio, self.wp, &mut self.drng);
+        Ok(Some(c))
+    }
+
+    /// Renders the panorama at the current pose, with the local noise.
+    fn look(&mut self, sim: &mut dyn Simulator) -> Result<(), EpisodeError> {
+        sim.panorama(self.pano)?;
+        local_noise(self.pano, self.disturb.noise_level, &mut self.drng);
         Ok(())
     }
 }
 
-/// Oracle waypoints: the viewpoint graph's neighbours of the viewpoint nearest `pose` (CWP's
-/// training targets), as candidates in `pose`'s ego frame.
-pub fn oracle_candidates(
-    g: &ViewpointGraph,
-    pose: &Pose,
-    wp: &WaypointConfig,
-) -> Result<Vec<Candidate>, String> {
-    let p = pose.position;
-    let nearest = (0..g.viewpoints.len())
-        .min_by(|&a, &b| {
-            let d = |i: usize| {
-                let q = g.viewpoints[i].position;
-                (q[0] - p[0]).hypot(q[2] - p[2])
-            };
-            d(a).total_cmp(&d(b))
-        })
-        .ok_or("the scene has no viewpoints")?;
-    Ok(g.neighbours(nearest)
-        .map(|(j, _)| candidate_at(pose, g.viewpoints[j].position, wp))
-        .filter(|c| c.distance_m > 0.3)
-        .take(wp.max_candidates.max(1) * 2)
-        .collect())
+/// ST-Booster in evaluation: the model's memory and a record per decision.
+struct BoosterNav<'r> {
+    agent: &'r Agent,
+    mem: Memory,
+    text: EncodedText,
+    senses: Senses<'r>,
+    cfg: &'r EvalConfig,
+    use_gah: bool,
+    seed: u64,
+    records: &'r mut Vec<DecisionRecord>,
 }
 
-/// A stable hash of an episode id (FNV-1a), to seed per-episode randomness.
-fn fxhash(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    })
+impl Navigator for BoosterNav<'_> {
+    fn decide(
+        &mut self,
+        sim: &mut dyn Simulator,
+        at: &DecisionPoint,
+    ) -> Result<Option<NodeId>, EpisodeError> {
+        let (t, pose) = (at.step, at.pose);
+        let oracle = self.senses.oracle(&pose)?;
+        self.senses.look(sim)?;
+        let s = &mut self.senses;
+        let predicted = oracle.is_none() && s.disturb.waypoint_ratio > 0.0;
+        let (ratio, wp, drng) = (s.disturb.waypoint_ratio, s.wp, &mut s.drng);
+        let mut perturb = |c: &mut Vec<Candidate>| disturb_waypoints(c, ratio, wp, drng);
+        let perturb: Option<crate::model::booster::Perturb> =
+            if predicted { Some(&mut perturb) } else { None };
+        let (d, out) = self.agent.decide_with(
+            &mut self.mem,
+            &self.text,
+            s.pano,
+            pose,
+            crate::model::booster::DecideOptions {
+                use_gah: self.use_gah,
+                gah_only: self.cfg.gah == GahEval::Only,
+                given: oracle.as_deref(),
+                perturb,
+                expert: self.cfg.expert,
+                gah_delta: self.cfg.gah_delta,
+                gah_noise: (self.cfg.gah == GahEval::Noise)
+                    .then_some(self.seed ^ ((t as u64) << 32)),
+            },
+        )?;
+        let g: Vec<f32> = out.logits.graph.to_vec1()?;
+        let local: Vec<f32> = out.logits.grid.to_vec1()?;
+        let best_g = argmax(&g);
+        let mut best_l = (local[out.layout.centre_cell], 0usize);
+        for &(node, cell) in &out.layout.current {
+            if local[cell] > best_l.0 {
+                best_l = (local[cell], node);
+            }
+        }
+        let (visited, ghosts) = node_positions(&self.mem.topo);
+        self.records.push(DecisionRecord {
+            step: t,
+            position: pose.position,
+            heading: pose.heading,
+            candidates: recorded(&pose, &d.candidates),
+            fused_candidates: recorded(&pose, &d.fused_candidates),
+            chosen: None,
+            gamma: Some(d.gamma),
+            stop_prob: Some(d.stop_prob),
+            visited_nodes: visited,
+            ghost_nodes: ghosts,
+            gah: d.gah.clone(),
+            experts_agree: Some(
+                best_g == best_l.1 && out.layout.kinds[best_g] != TokenKind::Visited,
+            ),
+        });
+        Ok(match d.choice {
+            Choice::Ghost { node, .. } => Some(node),
+            Choice::Stop => None,
+        })
+    }
+
+    fn map(&mut self) -> &mut TopoMap {
+        &mut self.mem.topo
+    }
+
+    fn chose(&mut self, _at: &DecisionPoint, target: Option<[f64; 3]>) {
+        if let Some(d) = self.records.last_mut() {
+            d.chosen = target;
+        }
+    }
+
+    fn walked(&mut self, _ex: &crate::control::Executed) {
+        let s = &mut self.senses;
+        if s.disturb.memory_decay > 0.0 {
+            memory_decay(&mut self.mem.topo, s.disturb.memory_decay, &mut s.drng);
+        }
+    }
+}
+
+/// How the model-free navigators choose among their map's ghosts.
+enum Chooser {
+    /// SPEC §4's teacher.
+    Teacher { goal: [f64; 3], stop_m: f64 },
+    /// A random current candidate or STOP.
+    Random(Box<ChaCha8Rng>),
+}
+
+/// The teacher and the random agent: a feature-less map of the candidates.
+struct MapNav<'r> {
+    topo: TopoMap,
+    senses: Senses<'r>,
+    chooser: Chooser,
+    records: &'r mut Vec<DecisionRecord>,
+}
+
+impl Navigator for MapNav<'_> {
+    fn decide(
+        &mut self,
+        sim: &mut dyn Simulator,
+        at: &DecisionPoint,
+    ) -> Result<Option<NodeId>, EpisodeError> {
+        let (t, pose) = (at.step, at.pose);
+        let cands = match (self.senses.oracle(&pose)?, self.senses.agent) {
+            (Some(c), _) => c,
+            (None, Some(a)) => {
+                self.senses.look(sim)?;
+                let s = &mut self.senses;
+                let obs = a.observe(s.pano, pose)?;
+                let (_, p) = a.net.perceive(&obs)?;
+                let mut c = nms(&p.to_vec1::<f32>()?, &a.model_cfg.waypoint);
+                disturb_waypoints(&mut c, s.disturb.waypoint_ratio, s.wp, &mut s.drng);
+                c
+            }
+            (None, None) => return Err("no candidate source".into()),
+        };
+        let (_, current) = add_to_map(&mut self.topo, &pose, &cands, t);
+        let choice = match &mut self.chooser {
+            Chooser::Teacher { goal, stop_m } => {
+                teacher_choice(sim, &self.topo, pose.position, *goal, *stop_m)?
+            }
+            Chooser::Random(rng) => {
+                let k = rng.gen_range(0..=current.len());
+                current.get(k).copied()
+            }
+        };
+        let (visited, ghosts) = node_positions(&self.topo);
+        let rc = recorded(&pose, &cands);
+        self.records.push(DecisionRecord {
+            step: t,
+            position: pose.position,
+            heading: pose.heading,
+            candidates: rc.clone(),
+            fused_candidates: rc,
+            chosen: None,
+            gamma: None,
+            stop_prob: None,
+            visited_nodes: visited,
+            ghost_nodes: ghosts,
+            gah: None,
+            experts_agree: None,
+        });
+        Ok(choice)
+    }
+
+    fn map(&mut self) -> &mut TopoMap {
+        &mut self.topo
+    }
+
+    fn chose(&mut self, _at: &DecisionPoint, target: Option<[f64; 3]>) {
+        if let Some(d) = self.records.last_mut() {
+            d.chosen = target;
+        }
+    }
+
+    fn walked(&mut self, _ex: &crate::control::Executed) {
+        let s = &mut self.senses;
+        if s.disturb.memory_decay > 0.0 {
+            memory_decay(&mut self.topo, s.disturb.memory_decay, &mut s.drng);
+        }
+    }
 }
 
 #[cfg(test)]

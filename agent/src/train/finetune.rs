@@ -13,7 +13,7 @@ use std::time::Instant;
 use candle_core::D;
 use rand::Rng;
 use stbooster_scenes::episodes::Episode;
-use stbooster_simbridge::{BridgeSimulator, Panorama, Simulator};
+use stbooster_simbridge::{Panorama, Simulator};
 
 use super::config::TrainConfig;
 use super::dropout::feature_dropout;
@@ -21,14 +21,17 @@ use super::losses;
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::{teacher_ratio, LrSchedule};
 use super::pretrain::{encode_text, policy_vars};
-use super::rollout::{teacher_choice, walk_to};
 use super::state::{poison_for_test, Result, RunSpec, TrainError, Trainer};
+use crate::episode::{
+    drive, teacher_choice, CandidateSource, DecisionPoint, EpisodeError, Limits, Navigator,
+    ViewpointGraphs,
+};
 use crate::eval::record::Summary;
-use crate::eval::run::{oracle_candidates, CandidateSource, EvalConfig, Runner};
+use crate::eval::run::{EvalConfig, Runner};
 use crate::model::agent::Agent;
-use crate::model::booster::{DecideOptions, GahUse, Observation};
+use crate::model::booster::{DecideOptions, EncodedText, GahUse, Memory, Observation};
 use crate::model::nn::softmax;
-use crate::model::topo_map::STOP;
+use crate::model::topo_map::{NodeId, TopoMap, STOP};
 
 /// Validation episodes with their dense references.
 pub struct Validation<'a> {
@@ -66,103 +69,91 @@ struct EpisodeOut {
     landmark: Option<AuxRecord>,
 }
 
-#[allow(clippy::too_many_arguments)] // the episode, the machinery and the schedule's state
-fn run_episode(
-    agent: &Agent,
-    sim: &mut BridgeSimulator,
-    pano: &mut Panorama,
-    ep: &Episode,
-    ecfg: &EvalConfig,
-    tcfg: &TrainConfig,
+/// The student in fine-tuning: the model's memory, HSAP against the teacher on the live map at
+/// every decision, and the executed action the teacher's with probability `ratio`, else a sample
+/// of the policy's fused distribution.
+struct Student<'r> {
+    agent: &'r Agent,
+    mem: Memory,
+    text: EncodedText,
+    pano: &'r mut Panorama,
+    ep: &'r Episode,
+    goal: [f64; 3],
+    ecfg: &'r EvalConfig,
+    tcfg: &'r TrainConfig,
     ratio: f64,
-    rng: &mut rand_chacha::ChaCha8Rng,
-    graphs: &mut std::collections::BTreeMap<String, stbooster_scenes::viewpoints::ViewpointGraph>,
-    data: &std::path::Path,
-    aux: Option<NodeAux>,
-) -> std::result::Result<EpisodeOut, String> {
-    let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
-    let mut aux = aux.map(|a| NodeAuxRun::new(a, goal, &ep.instruction.instruction_text));
-    let mut sim_s = 0.0;
-    let mut encode_s = 0.0;
-    let t = Instant::now();
-    sim.reset(ep).map_err(|e| e.to_string())?;
-    sim_s += t.elapsed().as_secs_f64();
-    let text = encode_text(
-        agent,
-        &ep.instruction.instruction_text,
-        tcfg.finetune.train_text,
-    )
-    .map_err(|e| e.to_string())?;
-    let mut mem = agent.net.memory();
-    let use_gah = agent.model_cfg.gah_use == GahUse::AlsoFinetune;
-    let (mut terms, mut correct, mut decisions, mut actions) = (vec![], 0, 0, 0usize);
-    let mut stopped = false;
-    for step in 0..ecfg.max_decisions {
+    rng: &'r mut rand_chacha::ChaCha8Rng,
+    graphs: &'r mut ViewpointGraphs,
+    aux: Option<NodeAuxRun<'r>>,
+    use_gah: bool,
+    terms: Vec<candle_core::Tensor>,
+    correct: usize,
+    sim_s: f64,
+    encode_s: f64,
+    /// When the last walk began.
+    walk_start: Instant,
+}
+
+impl Navigator for Student<'_> {
+    fn decide(
+        &mut self,
+        sim: &mut dyn Simulator,
+        at: &DecisionPoint,
+    ) -> std::result::Result<Option<NodeId>, EpisodeError> {
         let t = Instant::now();
-        let pose = sim.pose().map_err(|e| e.to_string())?;
-        sim.panorama(pano).map_err(|e| e.to_string())?;
-        sim_s += t.elapsed().as_secs_f64();
+        let pose = at.pose;
+        sim.panorama(self.pano)?;
+        self.sim_s += t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let obs = detached(agent.observe(pano, pose).map_err(|e| e.to_string())?);
-        let obs = feature_dropout(&obs, tcfg.feat_dropout, rng).map_err(|e| e.to_string())?;
-        encode_s += t.elapsed().as_secs_f64();
-        let given = match ecfg.candidates {
+        let obs = detached(self.agent.observe(self.pano, pose)?);
+        let obs = feature_dropout(&obs, self.tcfg.feat_dropout, self.rng)?;
+        self.encode_s += t.elapsed().as_secs_f64();
+        let given = match self.ecfg.candidates {
             CandidateSource::Predictor => None,
-            CandidateSource::Oracle => {
-                if !graphs.contains_key(&ep.scene_id) {
-                    let g = super::waypoints::load_graphs(data, std::slice::from_ref(&ep.scene_id))
-                        .map_err(|e| e.to_string())?;
-                    graphs.extend(g);
-                }
-                Some(oracle_candidates(
-                    &graphs[&ep.scene_id],
-                    &pose,
-                    &agent.model_cfg.waypoint,
-                )?)
-            }
+            CandidateSource::Oracle => Some(self.graphs.oracle(
+                &self.ep.scene_id,
+                &pose,
+                &self.agent.model_cfg.waypoint,
+            )?),
         };
-        let (_, out) = agent
-            .net
-            .decide_with(
-                &mut mem,
-                &text,
-                &obs,
-                DecideOptions {
-                    use_gah: use_gah && given.is_none(),
-                    given: given.as_deref(),
-                    ..Default::default()
-                },
-            )
-            .map_err(|e| e.to_string())?;
+        let (_, out) = self.agent.net.decide_with(
+            &mut self.mem,
+            &self.text,
+            &obs,
+            DecideOptions {
+                use_gah: self.use_gah && given.is_none(),
+                given: given.as_deref(),
+                ..Default::default()
+            },
+        )?;
         let t = Instant::now();
-        let last = step + 1 == ecfg.max_decisions;
-        let teacher = if last {
+        let teacher = if at.last {
             None
         } else {
-            teacher_choice(sim, &mem.topo, pose.position, goal, ecfg.teacher_stop_m)
-                .map_err(|e| e.to_string())?
+            teacher_choice(
+                sim,
+                &self.mem.topo,
+                pose.position,
+                self.goal,
+                self.ecfg.teacher_stop_m,
+            )?
         };
-        sim_s += t.elapsed().as_secs_f64();
-        decisions += 1;
-        if let Some(a) = aux.as_mut() {
-            a.add(&out, &mem.topo).map_err(|e| e.to_string())?;
+        self.sim_s += t.elapsed().as_secs_f64();
+        if let Some(a) = self.aux.as_mut() {
+            a.add(&out, &self.mem.topo).map_err(EpisodeError::other)?;
         }
-        if let Some((l, ok)) =
-            losses::hsap(&out, teacher, tcfg.expert_loss).map_err(|e| e.to_string())?
-        {
-            terms.push(l);
-            correct += ok as usize;
+        if let Some((l, ok)) = losses::hsap(&out, teacher, self.tcfg.expert_loss)? {
+            self.terms.push(l);
+            self.correct += ok as usize;
         }
         // the executed action: the teacher's with probability r, else a sample of the policy
-        let executed = if last {
+        let executed = if at.last {
             None
-        } else if rng.gen_bool(ratio.clamp(0.0, 1.0)) {
+        } else if self.rng.gen_bool(self.ratio.clamp(0.0, 1.0)) {
             teacher
         } else {
-            let p: Vec<f32> = softmax(&out.logits.fused.detach(), D::Minus1)
-                .and_then(|p| p.to_vec1())
-                .map_err(|e| e.to_string())?;
-            let mut x: f32 = rng.gen();
+            let p: Vec<f32> = softmax(&out.logits.fused.detach(), D::Minus1)?.to_vec1()?;
+            let mut x: f32 = self.rng.gen();
             let mut k = p.len() - 1;
             for (i, v) in p.iter().enumerate() {
                 if x < *v {
@@ -174,43 +165,92 @@ fn run_episode(
             match out.tokens[k] {
                 STOP => None,
                 id => Some(id).filter(|&id| {
-                    mem.topo
+                    self.mem
+                        .topo
                         .node(id)
                         .is_some_and(|n| n.kind == crate::model::topo_map::NodeKind::Ghost)
                 }),
             }
         };
-        let t = Instant::now();
-        let Some(g) = executed else {
-            stopped = true;
-            break;
-        };
-        let out_of_budget = walk_to(sim, &mut mem.topo, g, ecfg.max_actions, &mut actions)?;
-        sim_s += t.elapsed().as_secs_f64();
-        if out_of_budget {
-            break;
-        }
+        self.walk_start = Instant::now();
+        Ok(executed)
     }
+
+    fn map(&mut self) -> &mut TopoMap {
+        &mut self.mem.topo
+    }
+
+    fn walked(&mut self, _ex: &crate::control::Executed) {
+        self.sim_s += self.walk_start.elapsed().as_secs_f64();
+    }
+}
+
+#[allow(clippy::too_many_arguments)] // the episode, the machinery and the schedule's state
+fn run_episode(
+    agent: &Agent,
+    sim: &mut dyn Simulator,
+    pano: &mut Panorama,
+    ep: &Episode,
+    ecfg: &EvalConfig,
+    tcfg: &TrainConfig,
+    ratio: f64,
+    rng: &mut rand_chacha::ChaCha8Rng,
+    graphs: &mut ViewpointGraphs,
+    aux: Option<NodeAux>,
+) -> std::result::Result<EpisodeOut, EpisodeError> {
+    let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
+    let aux = aux.map(|a| NodeAuxRun::new(a, goal, &ep.instruction.instruction_text));
     let t = Instant::now();
-    let end = sim.pose().map_err(|e| e.to_string())?.position;
-    let success = stopped
-        && sim
-            .geodesic_distance(end, goal)
-            .map_err(|e| e.to_string())?
-            < 3.0;
-    sim_s += t.elapsed().as_secs_f64();
-    let mut loss = losses::mean(&terms).map_err(|e| e.to_string())?;
-    let (goal_room, landmark) = match aux {
-        Some(a) => a.finish(&mut loss).map_err(|e| e.to_string())?,
+    sim.reset(ep)?;
+    let sim_s = t.elapsed().as_secs_f64();
+    let text = encode_text(
+        agent,
+        &ep.instruction.instruction_text,
+        tcfg.finetune.train_text,
+    )
+    .map_err(EpisodeError::other)?;
+    let mut nav = Student {
+        agent,
+        mem: agent.net.memory(),
+        text,
+        pano,
+        ep,
+        goal,
+        ecfg,
+        tcfg,
+        ratio,
+        rng,
+        graphs,
+        aux,
+        use_gah: agent.model_cfg.gah_use == GahUse::AlsoFinetune,
+        terms: vec![],
+        correct: 0,
+        sim_s,
+        encode_s: 0.0,
+        walk_start: Instant::now(),
+    };
+    let limits = Limits {
+        max_decisions: ecfg.max_decisions,
+        max_actions: ecfg.max_actions,
+        stop_when_spent: false,
+    };
+    let outcome = drive(sim, &mut nav, limits)?;
+    let t = Instant::now();
+    let end = sim.pose()?.position;
+    let success = outcome.stopped && sim.geodesic_distance(end, goal)? < 3.0;
+    let sim_s = nav.sim_s + t.elapsed().as_secs_f64();
+    let mut loss = losses::mean(&nav.terms)?;
+    let (goal_room, landmark) = match nav.aux {
+        Some(a) => a.finish(&mut loss).map_err(EpisodeError::other)?,
         None => (None, None),
     };
     Ok(EpisodeOut {
         loss,
-        correct,
-        decisions,
+        correct: nav.correct,
+        decisions: outcome.decisions,
         success,
         sim_s,
-        encode_s,
+        encode_s: nav.encode_s,
         goal_room,
         landmark,
     })
@@ -222,7 +262,7 @@ pub fn finetune(
     agent: &Agent,
     tcfg: &TrainConfig,
     ecfg: &EvalConfig,
-    sim: &mut BridgeSimulator,
+    sim: &mut dyn Simulator,
     episodes: &[&Episode],
     data: &std::path::Path,
     dir: &std::path::Path,
@@ -258,7 +298,7 @@ pub fn finetune(
         policy_vars(agent, fc.train_text),
     )?;
     let mut pano = Panorama::new(sim.config());
-    let mut graphs = std::collections::BTreeMap::new();
+    let mut graphs = ViewpointGraphs::new(data);
     let mut houses = std::collections::HashMap::new();
     while tr.iteration < fc.iterations {
         let t0 = Instant::now();
@@ -281,7 +321,6 @@ pub fn finetune(
             ratio,
             &mut tr.rng,
             &mut graphs,
-            data,
             aux,
         )
         .map_err(|e| TrainError::Invalid(format!("{batch}: {e}")))?;

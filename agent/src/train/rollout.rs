@@ -15,45 +15,18 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
-use stbooster_scenes::episodes::{read_json, Episode};
-use stbooster_scenes::generate::scene_dir;
-use stbooster_scenes::viewpoints::ViewpointGraph;
-use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, SimError, Simulator};
+use stbooster_scenes::episodes::Episode;
+use stbooster_simbridge::{Panorama, Pose, Simulator};
 
 use super::state::{Result, TrainError};
-use crate::control::go_through;
-use crate::eval::run::{oracle_candidates, CandidateSource};
+use crate::episode::{
+    add_to_map, drive, teacher_choice, CandidateSource, DecisionPoint, EpisodeError, Limits,
+    Navigator, ViewpointGraphs,
+};
 use crate::model::agent::Agent;
 use crate::model::booster::Observation;
-use crate::model::grid_map::ego_to_world;
-use crate::model::topo_map::{NodeId, NodeKind, TopoMap};
+use crate::model::topo_map::{NodeId, TopoMap};
 use crate::model::waypoint::{heatmap_probs, nms, Candidate};
-
-/// SPEC §4's teacher on map `topo` at `pos`: `None` (STOP) within `stop_m` geodesic metres of
-/// the goal, else the ghost whose position is geodesically nearest the goal (`None` when there is
-/// no ghost).
-pub fn teacher_choice(
-    sim: &mut dyn Simulator,
-    topo: &TopoMap,
-    pos: [f64; 3],
-    goal: [f64; 3],
-    stop_m: f64,
-) -> std::result::Result<Option<NodeId>, SimError> {
-    if sim.geodesic_distance(pos, goal)? < stop_m {
-        return Ok(None);
-    }
-    let mut best: Option<(f64, NodeId)> = None;
-    for g in topo.ghosts() {
-        let Some(p) = topo.node(g).map(|n| n.position) else {
-            continue;
-        };
-        let d = sim.geodesic_distance(p, goal)?;
-        if best.is_none_or(|b| d < b.0) {
-            best = Some((d, g));
-        }
-    }
-    Ok(best.map(|b| b.1))
-}
 
 /// The GAHP target's point: the reference point after the one nearest `pos` (the last point
 /// when the nearest is the last).
@@ -307,49 +280,6 @@ pub fn predict_candidates(agent: &Agent, obs: &Observation) -> Result<Vec<Candid
     Ok(nms(&p, &agent.model_cfg.waypoint))
 }
 
-/// Adds a decision's visited node and ghosts to a feature-less map, as [`crate::model::booster::StBooster::update`]
-/// does (same ids). Returns the current node.
-pub fn add_to_map(topo: &mut TopoMap, pose: &Pose, cands: &[Candidate], step: usize) -> NodeId {
-    let feat = vec![0.0; topo.feat_dim()];
-    let cur = topo.add_visited(pose.position, step, feat.clone());
-    for c in cands {
-        let (f, l) = c.ego();
-        topo.add_candidate(cur, ego_to_world(pose.position, pose.heading, f, l), &feat);
-    }
-    cur
-}
-
-/// Walks the map to `ghost` through the controller; returns whether the action budget ran out.
-pub fn walk_to(
-    sim: &mut dyn Simulator,
-    topo: &mut TopoMap,
-    ghost: NodeId,
-    budget: usize,
-    actions: &mut usize,
-) -> std::result::Result<bool, String> {
-    let cur = topo.current().ok_or("no current node")?;
-    let target = topo
-        .node(ghost)
-        .filter(|n| n.kind == NodeKind::Ghost)
-        .map(|n| n.position)
-        .ok_or("the chosen node is not a ghost")?;
-    let mut targets: Vec<[f64; 3]> = topo
-        .path(cur, ghost)
-        .unwrap_or_default()
-        .into_iter()
-        .skip(1)
-        .filter_map(|id| topo.node(id).map(|n| n.position))
-        .collect();
-    if targets.last() != Some(&target) {
-        targets.push(target);
-    }
-    let ex =
-        go_through(sim, &targets, budget.saturating_sub(*actions)).map_err(|e| e.to_string())?;
-    *actions += ex.actions.len();
-    topo.remove_ghost(ghost);
-    Ok(ex.out_of_budget)
-}
-
 /// What rollouts to record.
 #[derive(Debug, Clone)]
 pub struct RolloutSpec<'a> {
@@ -380,32 +310,20 @@ pub fn build_rollouts(
     spec: &RolloutSpec,
     episodes: &[&Episode],
     agent: &Agent,
-    sim: &mut BridgeSimulator,
+    sim: &mut dyn Simulator,
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<Rollout>> {
     let file = spec.file();
     let mut have = cache.rollouts(&file)?;
     let mut pano = Panorama::new(sim.config());
-    let mut graphs: BTreeMap<String, ViewpointGraph> = BTreeMap::new();
+    let mut graphs = ViewpointGraphs::new(spec.data);
     for (i, ep) in episodes.iter().enumerate() {
         let id = ep.episode_id.to_string();
         if have.contains_key(&id) {
             progress(i + 1);
             continue;
         }
-        let graph = match spec.source {
-            CandidateSource::Predictor => None,
-            CandidateSource::Oracle => {
-                if !graphs.contains_key(&ep.scene_id) {
-                    let p = scene_dir(spec.data, &ep.scene_id).join("viewpoints.json");
-                    let g: ViewpointGraph = read_json(&p)
-                        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
-                    graphs.insert(ep.scene_id.clone(), g);
-                }
-                graphs.get(&ep.scene_id)
-            }
-        };
-        let r = record_rollout(cache, spec, ep, agent, sim, &mut pano, graph)
+        let r = record_rollout(cache, spec, ep, agent, sim, &mut pano, &mut graphs)
             .map_err(|e| TrainError::Invalid(format!("episode {id}: {e}")))?;
         cache.append(&file, &r)?;
         have.insert(id, r);
@@ -428,61 +346,94 @@ fn record_rollout(
     spec: &RolloutSpec,
     ep: &Episode,
     agent: &Agent,
-    sim: &mut BridgeSimulator,
+    sim: &mut dyn Simulator,
     pano: &mut Panorama,
-    graph: Option<&ViewpointGraph>,
-) -> std::result::Result<Rollout, String> {
-    let (max_decisions, max_actions, stop_m) =
-        (spec.max_decisions, spec.max_actions, spec.teacher_stop_m);
+    graphs: &mut ViewpointGraphs,
+) -> std::result::Result<Rollout, EpisodeError> {
     let goal = ep.goals.first().ok_or("the episode has no goal")?.position;
-    sim.reset(ep).map_err(|e| e.to_string())?;
-    let mut topo = TopoMap::new(1);
-    let mut steps = vec![];
-    let mut actions = 0;
-    for t in 0..max_decisions {
-        let pose = sim.pose().map_err(|e| e.to_string())?;
-        let obs = if cache.has(&ep.scene_id, &pose) {
-            cache
-                .get(&ep.scene_id, pose, &agent.device)
-                .map_err(|e| e.to_string())?
+    sim.reset(ep)?;
+    let mut nav = TeacherRecorder {
+        cache,
+        agent,
+        pano,
+        graphs: (spec.source == CandidateSource::Oracle).then_some(graphs),
+        ep,
+        goal,
+        stop_m: spec.teacher_stop_m,
+        topo: TopoMap::new(1),
+        steps: vec![],
+    };
+    let limits = Limits {
+        max_decisions: spec.max_decisions,
+        max_actions: spec.max_actions,
+        stop_when_spent: false,
+    };
+    drive(sim, &mut nav, limits)?;
+    Ok(Rollout {
+        split: spec.split.to_string(),
+        episode_id: ep.episode_id.to_string(),
+        scene_id: ep.scene_id.clone(),
+        instruction: ep.instruction.instruction_text.clone(),
+        steps: nav.steps,
+    })
+}
+
+/// The teacher on a feature-less map, recording each decision and caching its encoded panorama.
+struct TeacherRecorder<'r> {
+    cache: &'r FeatureCache,
+    agent: &'r Agent,
+    pano: &'r mut Panorama,
+    /// Oracle candidates' graphs; `None` for the predictor's.
+    graphs: Option<&'r mut ViewpointGraphs>,
+    ep: &'r Episode,
+    goal: [f64; 3],
+    stop_m: f64,
+    topo: TopoMap,
+    steps: Vec<RolloutStep>,
+}
+
+impl Navigator for TeacherRecorder<'_> {
+    fn decide(
+        &mut self,
+        sim: &mut dyn Simulator,
+        at: &DecisionPoint,
+    ) -> std::result::Result<Option<NodeId>, EpisodeError> {
+        let (scene, pose) = (&self.ep.scene_id, at.pose);
+        let obs = if self.cache.has(scene, &pose) {
+            self.cache
+                .get(scene, pose, &self.agent.device)
+                .map_err(EpisodeError::other)?
         } else {
-            sim.panorama(pano).map_err(|e| e.to_string())?;
-            let o = agent.observe(pano, pose).map_err(|e| e.to_string())?;
-            cache.put(&ep.scene_id, &o).map_err(|e| e.to_string())?;
+            sim.panorama(self.pano)?;
+            let o = self.agent.observe(self.pano, pose)?;
+            self.cache.put(scene, &o).map_err(EpisodeError::other)?;
             o
         };
-        let cands = match graph {
-            Some(g) => oracle_candidates(g, &pose, &agent.model_cfg.waypoint)?,
-            None => predict_candidates(agent, &obs).map_err(|e| e.to_string())?,
+        let cands = match self.graphs.as_mut() {
+            Some(g) => g.oracle(scene, &pose, &self.agent.model_cfg.waypoint)?,
+            None => predict_candidates(self.agent, &obs).map_err(EpisodeError::other)?,
         };
-        add_to_map(&mut topo, &pose, &cands, t);
-        let last = t + 1 == max_decisions;
-        let teacher = if last {
+        add_to_map(&mut self.topo, &pose, &cands, at.step);
+        let teacher = if at.last {
             None
         } else {
-            teacher_choice(sim, &topo, pose.position, goal, stop_m).map_err(|e| e.to_string())?
+            teacher_choice(sim, &self.topo, pose.position, self.goal, self.stop_m)?
         };
         let next_reference =
-            next_reference_waypoint(&ep.reference_path, pose.position).unwrap_or(goal);
-        steps.push(RolloutStep {
+            next_reference_waypoint(&self.ep.reference_path, pose.position).unwrap_or(self.goal);
+        self.steps.push(RolloutStep {
             position: pose.position,
             heading: pose.heading,
             candidates: cands,
             teacher,
             next_reference,
         });
-        let Some(g) = teacher else { break };
-        if walk_to(sim, &mut topo, g, max_actions, &mut actions)? {
-            break;
-        }
+        Ok(teacher)
     }
-    Ok(Rollout {
-        split: spec.split.to_string(),
-        episode_id: ep.episode_id.to_string(),
-        scene_id: ep.scene_id.clone(),
-        instruction: ep.instruction.instruction_text.clone(),
-        steps,
-    })
+
+    fn map(&mut self) -> &mut TopoMap {
+        &mut self.topo
+    }
 }
 
 #[cfg(test)]
