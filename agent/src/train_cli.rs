@@ -298,8 +298,11 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     let val_file;
     let gt;
     let val = if fc.val_every > 0 && fc.val_episodes > 0 {
-        val_file = split(&s.data, "val_unseen")?;
-        gt = load_ground_truth(&episodes_dir(&s.data), "val_unseen").ok();
+        let vs = fc.val_split.as_str();
+        val_file = split(&s.data, vs).with_context(|| {
+            format!("train.finetune.val_split = {vs:?}: the data set has no such split (scene sets generated before it existed lack val_select: regenerate with `stbooster scenes generate`, or set train.finetune.val_every = 0)")
+        })?;
+        gt = load_ground_truth(&episodes_dir(&s.data), vs).ok();
         let vsim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
         let mut ecfg = s.cfg.eval.clone();
         ecfg.seed = fc.seed;
@@ -316,7 +319,11 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
                 (e, r)
             })
             .collect();
-        Some(Validation { runner, episodes })
+        Some(Validation {
+            runner,
+            episodes,
+            split: vs.to_string(),
+        })
     } else {
         None
     };

@@ -282,10 +282,11 @@ fn pretraining_reads_the_augmentation_split_and_refuses_an_evaluation_one() {
         .unwrap()
         .path();
     for split in ["train", TRAIN_AUG] {
-        let recorded = std::fs::read_to_string(key.join(format!("rollouts/{split}-oracle.jsonl")))
-            .unwrap()
-            .lines()
-            .count();
+        let recorded =
+            std::fs::read_to_string(key.join(format!("rollouts/v2/{split}-oracle.jsonl")))
+                .unwrap()
+                .lines()
+                .count();
         let episodes = load_split(&episodes_dir(small_data()), split)
             .unwrap()
             .episodes
@@ -803,4 +804,93 @@ landmark = 1.0
         "{err}"
     );
     assert!(!d.path().join("no-head-ft").exists());
+}
+
+/// A rollout cut by the decision cap keeps the teacher's choice as the label of its last
+/// decision (the agent is still made to stop there): only a decision within the teacher's stop
+/// radius is labelled STOP.
+#[test]
+fn the_capped_rollouts_last_label_is_the_teachers_not_stop() {
+    use stbooster::episode::CandidateSource;
+    use stbooster::model::agent::Agent;
+    use stbooster::train::rollout::{build_rollouts, FeatureCache, RolloutSpec};
+    use stbooster_scenes::episodes::load_split;
+    use stbooster_scenes::generate::episodes_dir;
+    use stbooster_simbridge::{BridgeSimulator, Simulator};
+
+    let cfg = stbooster::config::Config::load(&repo().join("configs/tiny.toml")).unwrap();
+    let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu).unwrap();
+    let data = small_data();
+    let d = tempfile::tempdir().unwrap();
+    let cache = FeatureCache::new(d.path(), "k");
+    let file = load_split(&episodes_dir(data), "train").unwrap();
+    let eps: Vec<_> = file.episodes.iter().collect();
+    let spec = RolloutSpec {
+        split: "train",
+        source: CandidateSource::Oracle,
+        data,
+        max_decisions: 2,
+        max_actions: 500,
+        teacher_stop_m: 1.5,
+    };
+    let mut sim = BridgeSimulator::new(&cfg.sim, data).unwrap();
+    let rollouts = build_rollouts(&cache, &spec, &eps, &agent, &mut sim, |_| {}).unwrap();
+    let mut far = 0;
+    for (r, ep) in rollouts.iter().zip(&eps) {
+        assert!(r.steps.len() <= 2);
+        let last = r.steps.last().unwrap();
+        sim.reset(ep).unwrap();
+        let goal = ep.goals[0].position;
+        let left = sim.geodesic_distance(last.position, goal).unwrap();
+        if left >= 1.5 {
+            far += 1;
+            assert_eq!(
+                r.steps.len(),
+                2,
+                "the teacher walks on while far from the goal"
+            );
+            assert!(
+                last.teacher.is_some(),
+                "{}: {left} m from the goal",
+                r.episode_id
+            );
+        } else {
+            assert!(last.teacher.is_none());
+        }
+    }
+    assert!(far > 0, "no rollout was cut by the cap");
+}
+
+/// Pretraining with B rollouts per optimiser step and GAHP from the HSAP pass: each iteration is
+/// one step over B draws, logged with their count and the GAHP term.
+#[test]
+fn pretraining_steps_on_batches_of_rollouts_with_gahp_from_the_hsap_pass() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(
+        d.path(),
+        "[train.pretrain]\niterations = 3\nbatch = 3\ngahp_with_hsap = 1.0\nmlm = 0.0\ngahp = 0.0\ntrain_text = false\n",
+    );
+    let out = d.path().join("pt");
+    ok(&run("pretrain", &cfg, &["--out", out.to_str().unwrap()]));
+    let log = read_log(&out.join(LOG)).unwrap();
+    assert_eq!(log.len(), 3);
+    for r in &log {
+        assert_eq!(r["batch"].as_u64(), Some(3));
+        assert_eq!(r["n_hsap"].as_u64(), Some(3));
+        assert!(r["gahp_with_hsap"]
+            .as_f64()
+            .is_some_and(|g| g.is_finite() && g >= 0.0));
+        assert!(r["loss"].as_f64().is_some_and(f64::is_finite));
+    }
+    // one rollout per step keeps the single task's record
+    let cfg1 = tiny_config(
+        d.path(),
+        "[train.pretrain]\niterations = 2\nmlm = 0.0\ngahp = 0.0\ntrain_text = false\n",
+    );
+    let out1 = d.path().join("pt1");
+    ok(&run("pretrain", &cfg1, &["--out", out1.to_str().unwrap()]));
+    let log = read_log(&out1.join(LOG)).unwrap();
+    assert!(log
+        .iter()
+        .all(|r| r["task"] == "hsap" && r.get("batch").is_none()));
 }

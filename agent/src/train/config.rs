@@ -55,6 +55,26 @@ impl TrainConfig {
                 self.expert_loss
             ));
         }
+        for (f, b) in [
+            ("pretrain.batch", self.pretrain.batch),
+            ("finetune.batch", self.finetune.batch),
+        ] {
+            if !(1..=4096).contains(&b) {
+                return Err(format!(
+                    "train.{f} = {b} must be in 1..=4096 rollouts per step"
+                ));
+            }
+        }
+        let v = &self.finetune.val_split;
+        if REPORTED_SPLITS.contains(&v.as_str()) || PRETRAIN_SPLITS.contains(&v.as_str()) {
+            return Err(format!(
+                "train.finetune.val_split = {v:?}: checkpoints are chosen on a split that is neither trained on nor reported ({REPORTED_SPLITS:?} are reported): use \"val_select\""
+            ));
+        }
+        let w = self.pretrain.gahp_with_hsap;
+        if !(w >= 0.0 && w.is_finite()) {
+            return Err(format!("train.pretrain.gahp_with_hsap = {w} must be ≥ 0"));
+        }
         let splits = &self.pretrain.splits;
         if splits.is_empty() {
             return Err("train.pretrain.splits is empty: name train and/or train_aug".into());
@@ -149,6 +169,13 @@ pub struct PretrainConfig {
     /// the navigation layers).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub train_only: Vec<String>,
+    /// Rollouts per optimiser step (their losses' gradients averaged, each rollout drawing its
+    /// own task); one iteration is one step.
+    pub batch: usize,
+    /// GAHP from the HSAP pass: the weight of the GAH's MSE against the next reference
+    /// waypoint added to every HSAP rollout (the pass computes the GAH anyway), so that GAHP
+    /// needs no iterations of its own (`gahp = 0` then); 0 by default.
+    pub gahp_with_hsap: f64,
     pub seed: u64,
 }
 
@@ -170,6 +197,8 @@ impl Default for PretrainConfig {
             landmark: 0.0,
             train_text: true,
             train_only: vec![],
+            batch: 1,
+            gahp_with_hsap: 0.0,
             seed: 0,
         }
     }
@@ -180,6 +209,9 @@ impl Default for PretrainConfig {
 fn is_train_only(s: &[String]) -> bool {
     s.len() == 1 && s[0] == "train"
 }
+
+/// The splits whose results are reported (docs/RESULTS.md): never used to choose a checkpoint.
+pub const REPORTED_SPLITS: [&str; 3] = ["val_seen", "val_unseen", "test"];
 
 /// The splits pretraining may read: never an evaluation split.
 pub const PRETRAIN_SPLITS: [&str; 2] = ["train", "train_aug"];
@@ -196,9 +228,13 @@ pub struct FinetuneConfig {
     pub log_every: u64,
     /// The sample ratio's interval: r = 0.75^(⌊it / interval⌋ + 1) (ETPNav: 3000).
     pub teacher_interval: u64,
-    /// Validate every this many iterations on the first `val_episodes` of val_unseen (0: never).
+    /// Validate every this many iterations on `val_episodes` of `val_split` (0: never); the best
+    /// SR's weights go to `best.safetensors`.
     pub val_every: u64,
     pub val_episodes: usize,
+    /// The split that chooses `best.safetensors`: the generator's `val_select` (unseen houses
+    /// that no result reports), never a split whose results are reported.
+    pub val_split: String,
     /// Train episodes used (0: all).
     pub episodes: usize,
     pub train_text: bool,
@@ -206,7 +242,23 @@ pub struct FinetuneConfig {
     /// `train.pretrain.goal_room` / `train.pretrain.landmark` (needs the heads); 0 by default.
     pub goal_room: f64,
     pub landmark: f64,
+    /// The student's action when the teacher's is not taken.
+    pub student: StudentAction,
+    /// Episodes per optimiser step (their losses' gradients averaged); one iteration is one step.
+    pub batch: usize,
     pub seed: u64,
+}
+
+/// `train.finetune.student`: what student forcing executes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum StudentAction {
+    /// The action evaluation takes (the paper's graph-first rule over both experts), so that
+    /// fine-tuning visits the states the evaluated policy reaches.
+    #[default]
+    Decide,
+    /// A sample of the fused distribution that HSAP trains.
+    Sample,
 }
 
 impl Default for FinetuneConfig {
@@ -220,10 +272,13 @@ impl Default for FinetuneConfig {
             teacher_interval: 3000,
             val_every: 200,
             val_episodes: 30,
+            val_split: "val_select".into(),
             episodes: 0,
             train_text: true,
             goal_room: 0.0,
             landmark: 0.0,
+            student: StudentAction::Decide,
+            batch: 1,
             seed: 0,
         }
     }

@@ -1,10 +1,14 @@
 //! `stbooster finetune` (SPEC §4): online in the simulator. One iteration is one train episode:
 //! at every decision HSAP against the teacher (computed on the live map with the simulator's
 //! geodesics), and the action executed is the teacher's with probability
-//! r = 0.75^(⌊it / interval⌋ + 1), a sample of the policy's fused distribution otherwise
-//! (teacher forcing → student forcing). The GAH's stage runs during fine-tuning only when
-//! `model.gah_use = "also_finetune"`. Every `val_every` iterations the eval loop runs on the first
-//! `val_episodes` of val_unseen; the best SR's weights go to `DIR/best.safetensors`. With
+//! r = 0.75^(⌊it / interval⌋ + 1), otherwise the policy's own action by the rule evaluation
+//! uses (`train.finetune.student = "decide"`, the default) or a sample of its fused distribution
+//! (`"sample"`, the rule before) (teacher forcing → student forcing). The HSAP label at the
+//! decision cap is the teacher's choice, not STOP (the agent is made to stop there anyway). The GAH's stage runs during fine-tuning only when
+//! `model.gah_use = "also_finetune"`. Every `val_every` iterations the eval loop runs on
+//! `val_episodes` of `train.finetune.val_split` (val_select: unseen houses no result reports);
+//! the best SR's weights go to `DIR/best.safetensors`. With `train.finetune.batch = B` one
+//! iteration (one optimiser step) runs B episodes and averages their gradients. With
 //! `train.finetune.goal_room` / `landmark`, the node-labelling tasks ([`super::node_aux`]) add
 //! their terms at every decision, as in pretraining.
 
@@ -15,13 +19,13 @@ use rand::Rng;
 use stbooster_scenes::episodes::Episode;
 use stbooster_simbridge::{Panorama, Simulator};
 
-use super::config::TrainConfig;
+use super::config::{StudentAction, TrainConfig};
 use super::dropout::feature_dropout;
 use super::losses;
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::{teacher_ratio, LrSchedule};
 use super::pretrain::{encode_text, policy_vars};
-use super::state::{poison_for_test, Result, RunSpec, TrainError, Trainer};
+use super::state::{poison_for_test, GradBatch, Result, RunSpec, TrainError, Trainer};
 use crate::episode::{
     drive, teacher_choice, CandidateSource, DecisionPoint, EpisodeError, Limits, Navigator,
     ViewpointGraphs,
@@ -29,7 +33,7 @@ use crate::episode::{
 use crate::eval::record::Summary;
 use crate::eval::run::{EvalConfig, Runner};
 use crate::model::agent::Agent;
-use crate::model::booster::{DecideOptions, EncodedText, GahUse, Memory, Observation};
+use crate::model::booster::{Choice, DecideOptions, EncodedText, GahUse, Memory, Observation};
 use crate::model::nn::softmax;
 use crate::model::topo_map::{NodeId, TopoMap, STOP};
 
@@ -37,6 +41,8 @@ use crate::model::topo_map::{NodeId, TopoMap, STOP};
 pub struct Validation<'a> {
     pub runner: Runner<'a>,
     pub episodes: Vec<(&'a Episode, Vec<[f64; 3]>)>,
+    /// The split's name (`train.finetune.val_split`).
+    pub split: String,
 }
 
 impl Validation<'_> {
@@ -46,7 +52,7 @@ impl Validation<'_> {
             .iter()
             .map(|(ep, r)| self.runner.run_episode(ep, r))
             .collect();
-        Summary::of("val_unseen", "stbooster", &recs)
+        Summary::of(&self.split, "stbooster", &recs)
     }
 }
 
@@ -116,7 +122,7 @@ impl Navigator for Student<'_> {
                 &self.agent.model_cfg.waypoint,
             )?),
         };
-        let (_, out) = self.agent.net.decide_with(
+        let (decision, out) = self.agent.net.decide_with(
             &mut self.mem,
             &self.text,
             &obs,
@@ -127,17 +133,14 @@ impl Navigator for Student<'_> {
             },
         )?;
         let t = Instant::now();
-        let teacher = if at.last {
-            None
-        } else {
-            teacher_choice(
-                sim,
-                &self.mem.topo,
-                pose.position,
-                self.goal,
-                self.ecfg.teacher_stop_m,
-            )?
-        };
+        // the label at the decision cap too (DUET): the driver makes the agent stop there anyway
+        let teacher = teacher_choice(
+            sim,
+            &self.mem.topo,
+            pose.position,
+            self.goal,
+            self.ecfg.teacher_stop_m,
+        )?;
         self.sim_s += t.elapsed().as_secs_f64();
         if let Some(a) = self.aux.as_mut() {
             a.add(&out, &self.mem.topo).map_err(EpisodeError::other)?;
@@ -151,6 +154,12 @@ impl Navigator for Student<'_> {
             None
         } else if self.rng.gen_bool(self.ratio.clamp(0.0, 1.0)) {
             teacher
+        } else if self.tcfg.finetune.student == StudentAction::Decide {
+            // the rule evaluation acts by, so that student forcing visits its states
+            match decision.choice {
+                Choice::Ghost { node, .. } => Some(node),
+                Choice::Stop => None,
+            }
         } else {
             let p: Vec<f32> = softmax(&out.logits.fused.detach(), D::Minus1)?.to_vec1()?;
             let mut x: f32 = self.rng.gen();
@@ -302,46 +311,77 @@ pub fn finetune(
     let mut houses = std::collections::HashMap::new();
     while tr.iteration < fc.iterations {
         let t0 = Instant::now();
-        let ep = episodes[tr.rng.gen_range(0..episodes.len())];
-        if fc.goal_room > 0.0 || fc.landmark > 0.0 {
-            node_aux::load_houses(&mut houses, data, [ep.scene_id.as_str()])?;
-        }
-        let aux = houses
-            .get(&ep.scene_id)
-            .and_then(|h| NodeAux::of(agent, h, fc.goal_room, fc.landmark));
         let ratio = teacher_ratio(tr.iteration, fc.teacher_interval);
-        let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
-        let out = run_episode(
-            agent,
-            sim,
-            &mut pano,
-            ep,
-            ecfg,
-            tcfg,
-            ratio,
-            &mut tr.rng,
-            &mut graphs,
-            aux,
-        )
-        .map_err(|e| TrainError::Invalid(format!("{batch}: {e}")))?;
-        let forward_s = t0.elapsed().as_secs_f64() - out.sim_s - out.encode_s;
-        let Some(loss) = out.loss else { continue };
-        let loss = poison_for_test(loss, tr.iteration)?;
-        let s = tr.step(&loss, &batch)?;
+        let mut gb = GradBatch::default();
+        let mut outs = Vec::with_capacity(fc.batch);
+        let mut names = Vec::with_capacity(fc.batch);
+        for _ in 0..fc.batch {
+            let ep = episodes[tr.rng.gen_range(0..episodes.len())];
+            if fc.goal_room > 0.0 || fc.landmark > 0.0 {
+                node_aux::load_houses(&mut houses, data, [ep.scene_id.as_str()])?;
+            }
+            let aux = houses
+                .get(&ep.scene_id)
+                .and_then(|h| NodeAux::of(agent, h, fc.goal_room, fc.landmark));
+            let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
+            let mut out = run_episode(
+                agent,
+                sim,
+                &mut pano,
+                ep,
+                ecfg,
+                tcfg,
+                ratio,
+                &mut tr.rng,
+                &mut graphs,
+                aux,
+            )
+            .map_err(|e| TrainError::Invalid(format!("{batch}: {e}")))?;
+            if let Some(loss) = out.loss.take() {
+                let loss = poison_for_test(loss, tr.iteration)?;
+                gb.add(&tr, &loss, 1.0 / fc.batch as f64, &batch)?;
+            }
+            names.push((ep.episode_id.to_string(), batch));
+            outs.push(out);
+        }
+        if gb.len == 0 {
+            continue;
+        }
+        let what = if fc.batch == 1 {
+            names[0].1.clone()
+        } else {
+            format!("a batch of {} episodes", fc.batch)
+        };
+        let (sim_s, encode_s) = (
+            outs.iter().map(|o| o.sim_s).sum::<f64>(),
+            outs.iter().map(|o| o.encode_s).sum::<f64>(),
+        );
+        let forward_s = t0.elapsed().as_secs_f64() - sim_s - encode_s - gb.backward_s;
+        let s = tr.apply(gb, &what)?;
+        let n = outs.len() as f64;
+        let mean = |f: &dyn Fn(&EpisodeOut) -> Option<f64>| -> Option<f64> {
+            let v: Vec<f64> = outs.iter().filter_map(f).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
         let mut rec = serde_json::json!({
             "loss": s.loss, "loss_hsap": s.loss,
-            "hsap_acc": out.correct as f64 / out.decisions.max(1) as f64,
-            "teacher_ratio": ratio, "episode_success": out.success as u8 as f64,
-            "decisions": out.decisions, "lr": s.lr, "grad_norm": s.grad_norm,
-            "episode": ep.episode_id.to_string(),
-            "sim_s": out.sim_s, "encode_s": out.encode_s, "forward_s": forward_s,
+            "hsap_acc": outs.iter().map(|o| o.correct as f64 / o.decisions.max(1) as f64).sum::<f64>() / n,
+            "teacher_ratio": ratio,
+            "episode_success": outs.iter().map(|o| o.success as u8 as f64).sum::<f64>() / n,
+            "decisions": if outs.len() == 1 { serde_json::json!(outs[0].decisions) } else { serde_json::json!(outs.iter().map(|o| o.decisions).sum::<usize>() as f64 / n) },
+            "lr": s.lr, "grad_norm": s.grad_norm,
+            "episode": names[0].0,
+            "sim_s": sim_s, "encode_s": encode_s, "forward_s": forward_s,
             "backward_s": s.backward_s, "optim_s": s.optim_s,
             "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
-            "goal_room_bce": out.goal_room.map(|g| g.bce),
-            "goal_room_acc": out.goal_room.map(|g| g.accuracy()),
-            "landmark_bce": out.landmark.map(|g| g.bce),
-            "landmark_acc": out.landmark.map(|g| g.accuracy()),
+            "goal_room_bce": mean(&|o| o.goal_room.map(|g| g.bce)),
+            "goal_room_acc": mean(&|o| o.goal_room.map(|g| g.accuracy())),
+            "landmark_bce": mean(&|o| o.landmark.map(|g| g.bce)),
+            "landmark_acc": mean(&|o| o.landmark.map(|g| g.accuracy())),
         });
+        if let (true, Some(o)) = (fc.batch > 1, rec.as_object_mut()) {
+            o.insert("batch".into(), fc.batch.into());
+        }
         let validate =
             fc.val_every > 0 && (tr.iteration % fc.val_every == 0 || tr.iteration == fc.iterations);
         if let (true, Some(v)) = (validate, val.as_mut()) {

@@ -4,7 +4,9 @@
 //! instruction (with `model.mlm_context = "maps"` over the fused maps of the rollout run with the
 //! masked instruction, the paper's Eq. MLM), HSAP (cross-entropy of the fused logits against the
 //! teacher at every decision of the rollout) or GAHP (MSE of the GAH against the next reference
-//! waypoint's bump).
+//! waypoint's bump). With `train.pretrain.batch = B` one iteration (one optimiser step) takes B
+//! such draws and averages their gradients (accumulated: one rollout's graph at a time); with
+//! `train.pretrain.gahp_with_hsap` every HSAP rollout adds GAHP from the same passes.
 //! The waypoint predictor and the depth encoder are frozen (trained by `train-waypoints`; the
 //! cached candidates and features depend on them); the RGB encoder is frozen always.
 
@@ -20,7 +22,7 @@ use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::LrSchedule;
 use super::rollout::{FeatureCache, Rollout};
-use super::state::{poison_for_test, select_vars, Result, RunSpec, TrainError, Trainer};
+use super::state::{poison_for_test, select_vars, GradBatch, Result, RunSpec, TrainError, Trainer};
 use crate::model::agent::Agent;
 use crate::model::booster::{DecideOptions, EncodedText, PassOutput};
 use crate::model::MlmContext;
@@ -133,6 +135,9 @@ pub struct RolloutLoss {
     pub goal_room: Option<AuxRecord>,
     /// Landmark grounding (HSAP with [`NodeAux::landmark`]): the same.
     pub landmark: Option<AuxRecord>,
+    /// GAHP from the HSAP pass (`train.pretrain.gahp_with_hsap`): its mean MSE over the
+    /// decisions (already in `loss`, weighted).
+    pub gahp: Option<f64>,
 }
 
 /// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved);
@@ -151,6 +156,7 @@ pub fn rollout_loss(
     let net = &agent.net;
     let mut mem = net.memory();
     let mut terms = vec![];
+    let (gahp_w, mut gahp_terms) = (tcfg.pretrain.gahp_with_hsap, vec![]);
     let mut correct = 0;
     let mut last = None;
     // the episode ends at the last reference waypoint
@@ -191,6 +197,14 @@ pub fn rollout_loss(
                 if let Some(a) = aux.as_mut() {
                     a.add(&out, &mem.topo)?;
                 }
+                if gahp_w > 0.0 {
+                    gahp_terms.push(losses::gahp(
+                        &agent.model_cfg,
+                        &out,
+                        &obs.pose,
+                        s.next_reference,
+                    )?);
+                }
             }
             Task::Gahp => terms.push(losses::gahp(
                 &agent.model_cfg,
@@ -206,6 +220,15 @@ pub fn rollout_loss(
         }
     }
     let mut loss = losses::mean(&terms)?;
+    let mut gahp = None;
+    if let Some(g) = losses::mean(&gahp_terms)? {
+        gahp = Some(g.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?);
+        let w = (g * gahp_w)?;
+        loss = Some(match loss {
+            Some(l) => (l + w)?,
+            None => w,
+        });
+    }
     let (goal_room, landmark) = match aux {
         Some(a) => a.finish(&mut loss)?,
         None => (None, None),
@@ -217,6 +240,7 @@ pub fn rollout_loss(
         last,
         goal_room,
         landmark,
+        gahp,
     })
 }
 
@@ -476,74 +500,83 @@ pub fn pretrain(
     };
     while tr.iteration < pc.iterations {
         let t0 = Instant::now();
-        let k = tr.rng.gen_range(0..rollouts.len());
-        let task = draw_task(weights, &mut tr.rng);
-        let r = &rollouts[k];
-        let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
-        let mut ratio = None;
-        let (mut goal_room_rec, mut landmark_rec) = (None, None);
-        let (loss, acc) = match task {
-            Task::Mlm => {
-                let l = match agent.model_cfg.mlm_context {
-                    MlmContext::Text => mlm_loss(agent, &r.instruction, &mut tr.rng)?,
-                    MlmContext::Maps => {
-                        mlm_maps_loss(agent, cache, r, tcfg, pc.train_text, &mut tr.rng)?
+        let mut gb = GradBatch::default();
+        let mut items: Vec<Item> = Vec::with_capacity(pc.batch);
+        let mut forward_s = 0.0;
+        for _ in 0..pc.batch {
+            let tf = Instant::now();
+            let k = tr.rng.gen_range(0..rollouts.len());
+            let task = draw_task(weights, &mut tr.rng);
+            let r = &rollouts[k];
+            let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
+            let mut item = Item {
+                task,
+                split: r.split.clone(),
+                episode: r.episode_id.clone(),
+                loss: None,
+                acc: None,
+                ratio: None,
+                goal_room: None,
+                landmark: None,
+                gahp: None,
+            };
+            let loss = match task {
+                Task::Mlm => {
+                    let l = match agent.model_cfg.mlm_context {
+                        MlmContext::Text => mlm_loss(agent, &r.instruction, &mut tr.rng)?,
+                        MlmContext::Maps => {
+                            mlm_maps_loss(agent, cache, r, tcfg, pc.train_text, &mut tr.rng)?
+                        }
+                    };
+                    l.map(|(l, a)| {
+                        item.acc = Some(a);
+                        l
+                    })
+                }
+                Task::Contrast => {
+                    let p = &partners[k];
+                    let other = &rollouts[p[tr.rng.gen_range(0..p.len())]];
+                    let (text, alt) = (text_of(&r.instruction)?, text_of(&other.instruction)?);
+                    let c = contrast_loss(agent, cache, r, &text, &alt, tcfg, &mut tr.rng)?;
+                    if c.loss.is_some() {
+                        item.ratio = Some(c.ratio);
                     }
-                };
-                match l {
-                    Some((l, a)) => (Some(l), Some(a)),
-                    None => (None, None),
+                    item.acc = (c.decisions > 0).then(|| c.correct as f64 / c.decisions as f64);
+                    c.loss
                 }
-            }
-            Task::Contrast => {
-                let p = &partners[k];
-                let other = &rollouts[p[tr.rng.gen_range(0..p.len())]];
-                let (text, alt) = (text_of(&r.instruction)?, text_of(&other.instruction)?);
-                let c = contrast_loss(agent, cache, r, &text, &alt, tcfg, &mut tr.rng)?;
-                if c.loss.is_some() {
-                    ratio = Some(c.ratio);
+                _ => {
+                    let text = text_of(&r.instruction)?;
+                    let rl =
+                        rollout_loss(agent, cache, r, &text, task, tcfg, aux_of(r), &mut tr.rng)?;
+                    item.acc = (task == Task::Hsap && rl.decisions > 0)
+                        .then(|| rl.correct as f64 / rl.decisions as f64);
+                    item.goal_room = rl.goal_room;
+                    item.landmark = rl.landmark;
+                    item.gahp = rl.gahp;
+                    rl.loss
                 }
-                let acc = (c.decisions > 0).then(|| c.correct as f64 / c.decisions as f64);
-                (c.loss, acc)
+            };
+            forward_s += tf.elapsed().as_secs_f64();
+            if let Some(loss) = loss {
+                // nothing to learn from (no masked token) adds nothing: the draw still
+                // advanced the RNG
+                let loss = poison_for_test(loss, tr.iteration)?;
+                item.loss = Some(loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?);
+                gb.add(&tr, &loss, 1.0 / pc.batch as f64, &batch)?;
             }
-            _ => {
-                let text = text_of(&r.instruction)?;
-                let rl = rollout_loss(agent, cache, r, &text, task, tcfg, aux_of(r), &mut tr.rng)?;
-                let acc = (task == Task::Hsap && rl.decisions > 0)
-                    .then(|| rl.correct as f64 / rl.decisions as f64);
-                goal_room_rec = rl.goal_room;
-                landmark_rec = rl.landmark;
-                (rl.loss, acc)
-            }
-        };
-        let forward_s = t0.elapsed().as_secs_f64();
-        let Some(loss) = loss else {
-            // nothing to learn from (no masked token): the draw still advanced the RNG
+            items.push(item);
+        }
+        if gb.len == 0 {
             continue;
+        }
+        let what = if pc.batch == 1 {
+            let i = &items[0];
+            format!("{} episode {} ({})", i.split, i.episode, i.task.name())
+        } else {
+            format!("a batch of {} rollouts", pc.batch)
         };
-        let loss = poison_for_test(loss, tr.iteration)?;
-        let s = tr.step(&loss, &batch)?;
-        let rec = serde_json::json!({
-            "task": task.name(),
-            "loss": s.loss,
-            format!("loss_{}", task.name()): s.loss,
-            "hsap_acc": if matches!(task, Task::Hsap | Task::Contrast) { acc } else { None },
-            "contrast_ratio": ratio,
-            "contrast_acc": ratio.map(|x| if x > 0.0 { 1.0 } else { 0.0 }),
-            "mlm_acc": if task == Task::Mlm { acc } else { None },
-            "goal_room_bce": goal_room_rec.map(|g| g.bce),
-            "goal_room_acc": goal_room_rec.map(|g| g.accuracy()),
-            "landmark_bce": landmark_rec.map(|g| g.bce),
-            "landmark_acc": landmark_rec.map(|g| g.accuracy()),
-            "lr": s.lr,
-            "grad_norm": s.grad_norm,
-            "split": r.split,
-            "episode": r.episode_id,
-            "forward_s": forward_s,
-            "backward_s": s.backward_s,
-            "optim_s": s.optim_s,
-            "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
-        });
+        let s = tr.apply(gb, &what)?;
+        let rec = step_record(&items, &s, forward_s, t0);
         tr.log(rec.clone())?;
         if tr.iteration % pc.checkpoint_every.max(1) == 0 || tr.iteration == pc.iterations {
             tr.checkpoint(&agent.vars)?;
@@ -551,6 +584,88 @@ pub fn pretrain(
         progress(tr.iteration, &rec);
     }
     Ok(tr)
+}
+
+/// One rollout of an optimiser step's batch, as logged.
+struct Item {
+    task: Task,
+    split: String,
+    episode: String,
+    /// `None`: nothing to learn from (no masked token).
+    loss: Option<f64>,
+    acc: Option<f64>,
+    ratio: Option<f64>,
+    goal_room: Option<AuxRecord>,
+    landmark: Option<AuxRecord>,
+    gahp: Option<f64>,
+}
+
+/// The mean of the values present, `None` when there is none.
+fn mean_of(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let v: Vec<f64> = v.flatten().collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// `train.jsonl`'s record of one optimiser step: with one rollout per step its task's fields as
+/// they always were; with a batch, each field's mean over the rollouts that have it, the tasks'
+/// counts and each task's mean loss.
+fn step_record(
+    items: &[Item],
+    s: &super::state::StepStats,
+    forward_s: f64,
+    t0: Instant,
+) -> serde_json::Value {
+    let hsap = |i: &&Item| matches!(i.task, Task::Hsap | Task::Contrast);
+    let acc = mean_of(items.iter().filter(hsap).map(|i| i.acc));
+    let mlm_acc = mean_of(items.iter().filter(|i| i.task == Task::Mlm).map(|i| i.acc));
+    let ratio = mean_of(items.iter().map(|i| i.ratio));
+    let contrast_acc = mean_of(
+        items
+            .iter()
+            .map(|i| i.ratio.map(|x| if x > 0.0 { 1.0 } else { 0.0 })),
+    );
+    let gr = |f: fn(&AuxRecord) -> f64, pick: fn(&Item) -> Option<AuxRecord>| {
+        mean_of(items.iter().map(|i| pick(i).map(|a| f(&a))))
+    };
+    let mut rec = serde_json::json!({
+        "task": if items.len() == 1 { items[0].task.name() } else { "batch" },
+        "loss": s.loss,
+        "hsap_acc": acc,
+        "contrast_ratio": ratio,
+        "contrast_acc": contrast_acc,
+        "mlm_acc": mlm_acc,
+        "goal_room_bce": gr(|a| a.bce, |i| i.goal_room),
+        "goal_room_acc": gr(|a| a.accuracy(), |i| i.goal_room),
+        "landmark_bce": gr(|a| a.bce, |i| i.landmark),
+        "landmark_acc": gr(|a| a.accuracy(), |i| i.landmark),
+        "lr": s.lr,
+        "grad_norm": s.grad_norm,
+        "split": items[0].split,
+        "episode": items[0].episode,
+        "forward_s": forward_s,
+        "backward_s": s.backward_s,
+        "optim_s": s.optim_s,
+        "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
+    });
+    if let Some(o) = rec.as_object_mut() {
+        if items.len() == 1 {
+            o.insert(format!("loss_{}", items[0].task.name()), s.loss.into());
+        } else {
+            o.insert("batch".into(), items.len().into());
+            for t in [Task::Mlm, Task::Hsap, Task::Gahp, Task::Contrast] {
+                let n = items.iter().filter(|i| i.task == t).count();
+                if n > 0 {
+                    o.insert(format!("n_{}", t.name()), n.into());
+                    let l = mean_of(items.iter().filter(|i| i.task == t).map(|i| i.loss));
+                    o.insert(format!("loss_{}", t.name()), l.into());
+                }
+            }
+        }
+        if let Some(g) = mean_of(items.iter().map(|i| i.gahp)) {
+            o.insert("gahp_with_hsap".into(), g.into());
+        }
+    }
+    rec
 }
 
 /// The episodes a pretraining or fine-tuning run (or its validation) uses: `n` of the split spread

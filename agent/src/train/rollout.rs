@@ -8,6 +8,10 @@
 //! panorama's encoded observation (pose quantised to 1 mm and 10⁻⁴ rad), `rollouts/<split>.jsonl`
 //! one line per episode (its decisions: pose, the predictor's candidates, the teacher's choice, the
 //! next reference waypoint), appended as each episode is recorded, so an interrupted build resumes.
+//! The last decision of a rollout cut by the decision cap keeps the teacher's choice as its label
+//! (the agent is still made to stop, as DUET forces only the executed action); rollouts recorded
+//! before that rule, which labelled it STOP, live in `rollouts/<split>.jsonl` and are not read:
+//! this format's files are `rollouts/v2/<split>.jsonl`.
 
 use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
@@ -43,7 +47,8 @@ pub struct RolloutStep {
     pub heading: f64,
     /// The predictor's candidates at this pose.
     pub candidates: Vec<Candidate>,
-    /// The teacher's ghost (a node id of the map the rollout builds), `None` = STOP.
+    /// The teacher's ghost (a node id of the map the rollout builds), `None` = STOP; at the
+    /// last decision of a capped rollout the label the teacher would give (the agent stopped).
     pub teacher: Option<NodeId>,
     /// The next reference waypoint (GAHP).
     pub next_reference: [f64; 3],
@@ -132,7 +137,10 @@ impl FeatureCache {
     }
 
     pub fn rollouts_path(&self, split: &str) -> PathBuf {
-        self.root.join("rollouts").join(format!("{split}.jsonl"))
+        self.root
+            .join("rollouts")
+            .join("v2")
+            .join(format!("{split}.jsonl"))
     }
 
     /// Stores an observation (atomically).
@@ -414,11 +422,8 @@ impl Navigator for TeacherRecorder<'_> {
             None => predict_candidates(self.agent, &obs).map_err(EpisodeError::other)?,
         };
         add_to_map(&mut self.topo, &pose, &cands, at.step);
-        let teacher = if at.last {
-            None
-        } else {
-            teacher_choice(sim, &self.topo, pose.position, self.goal, self.stop_m)?
-        };
+        // the label at the decision cap too: the driver makes the agent stop there anyway
+        let teacher = teacher_choice(sim, &self.topo, pose.position, self.goal, self.stop_m)?;
         let next_reference =
             next_reference_waypoint(&self.ep.reference_path, pose.position).unwrap_or(self.goal);
         self.steps.push(RolloutStep {

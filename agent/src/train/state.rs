@@ -140,6 +140,59 @@ pub struct StepStats {
     pub optim_s: f64,
 }
 
+/// The gradients of one optimiser step's losses, summed as each loss is added (its graph is
+/// freed after its backward, so a batch of B rollouts holds one rollout's graph at a time).
+#[derive(Debug, Default)]
+pub struct GradBatch {
+    grads: Option<candle_core::backprop::GradStore>,
+    /// The weighted sum of the losses added.
+    pub loss: f64,
+    pub backward_s: f64,
+    /// Losses added.
+    pub len: usize,
+}
+
+impl GradBatch {
+    /// Adds `weight · loss`'s gradients; a non-finite loss is refused before its backward.
+    pub fn add(&mut self, tr: &Trainer, loss: &Tensor, weight: f64, batch: &str) -> Result<()> {
+        let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite {
+                iteration: tr.iteration,
+                what: "loss",
+                value,
+                batch: batch.into(),
+            });
+        }
+        let t = Instant::now();
+        // a weight of 1 backpropagates the loss itself (bit for bit the single-loss step)
+        let g = if weight == 1.0 {
+            loss.backward()?
+        } else {
+            (loss * weight)?.backward()?
+        };
+        self.backward_s += t.elapsed().as_secs_f64();
+        self.loss += weight * value;
+        self.len += 1;
+        match self.grads.as_mut() {
+            None => self.grads = Some(g),
+            Some(acc) => {
+                for (_, v) in &tr.vars {
+                    let Some(x) = g.get(v.as_tensor()) else {
+                        continue;
+                    };
+                    let sum = match acc.get(v.as_tensor()) {
+                        Some(a) => (a + x)?,
+                        None => x.clone(),
+                    };
+                    acc.insert(v.as_tensor(), sum);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A training run: the directory, the optimiser, the schedule, the RNG and the iteration.
 #[derive(Debug)]
 pub struct Trainer {
@@ -251,18 +304,19 @@ impl Trainer {
     /// Backward, checks, clipping and one AdamW step on `loss`; `batch` names the batch in
     /// errors. A non-finite loss or gradient norm leaves the weights untouched.
     pub fn step(&mut self, loss: &Tensor, batch: &str) -> Result<StepStats> {
-        let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
-        if !value.is_finite() {
-            return Err(TrainError::NonFinite {
-                iteration: self.iteration,
-                what: "loss",
-                value,
-                batch: batch.into(),
-            });
-        }
-        let t = Instant::now();
-        let mut grads = loss.backward()?;
-        let backward_s = t.elapsed().as_secs_f64();
+        let mut b = GradBatch::default();
+        b.add(self, loss, 1.0, batch)?;
+        self.apply(b, batch)
+    }
+
+    /// Clipping and one AdamW step on a batch's summed gradients.
+    pub fn apply(&mut self, b: GradBatch, batch: &str) -> Result<StepStats> {
+        let Some(mut grads) = b.grads else {
+            return Err(TrainError::Invalid(format!(
+                "iteration {}: {batch}: no loss to step on",
+                self.iteration
+            )));
+        };
         let norm = clip_grad_norm(&mut grads, &self.vars, self.clip)?;
         if !norm.is_finite() {
             return Err(TrainError::NonFinite {
@@ -277,10 +331,10 @@ impl Trainer {
         self.opt.step(&grads, lr)?;
         self.iteration += 1;
         Ok(StepStats {
-            loss: value,
+            loss: b.loss,
             grad_norm: norm,
             lr,
-            backward_s,
+            backward_s: b.backward_s,
             optim_s: t.elapsed().as_secs_f64(),
         })
     }
@@ -470,6 +524,71 @@ mod tests {
                     .unwrap()
             })
             .collect()
+    }
+
+    /// A batch of two losses, weighted ½ each, steps exactly as the gradient of their mean,
+    /// and an empty batch is refused.
+    #[test]
+    fn a_batch_of_losses_steps_on_the_mean_of_their_gradients() {
+        let d = tempfile::tempdir().unwrap();
+        let weights = |batched: bool, dir: &Path| -> Vec<f32> {
+            let vm = VarMap::new();
+            let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+            let lin = linear(3, 1, vb.pp("head")).unwrap();
+            let vars = select_vars(&vm, &["head"], &[]);
+            let mut tr = Trainer::open(plain_spec(dir, 4), &vm, vars).unwrap();
+            let x1 = Tensor::new(&[[1f32, 2.0, -1.0], [0.5, 0.0, 3.0]], &Device::Cpu).unwrap();
+            let x2 = Tensor::new(&[[-2f32, 1.0, 0.5]], &Device::Cpu).unwrap();
+            let l1 = (lin.forward(&x1).unwrap() - 1.0)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap();
+            let l2 = lin.forward(&x2).unwrap().abs().unwrap().sum_all().unwrap();
+            if batched {
+                let mut b = GradBatch::default();
+                b.add(&tr, &l1, 0.5, "a").unwrap();
+                b.add(&tr, &l2, 0.5, "b").unwrap();
+                assert_eq!(b.len, 2);
+                let s = tr.apply(b, "ab").unwrap();
+                let want = 0.5 * (l1.to_scalar::<f32>().unwrap() + l2.to_scalar::<f32>().unwrap());
+                assert!((s.loss - want as f64).abs() < 1e-6);
+            } else {
+                let mean = ((l1 + l2).unwrap() * 0.5).unwrap();
+                tr.step(&mean, "mean").unwrap();
+            }
+            let w = vm.data().lock().unwrap();
+            let mut names: Vec<&String> = w.keys().collect();
+            names.sort();
+            names
+                .iter()
+                .flat_map(|n| {
+                    w[*n]
+                        .as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+                .collect()
+        };
+        let a = weights(true, &d.path().join("a"));
+        let b = weights(false, &d.path().join("b"));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-6, "{a:?} vs {b:?}");
+        }
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        linear(3, 1, vb.pp("head")).unwrap();
+        let vars = select_vars(&vm, &["head"], &[]);
+        let mut tr = Trainer::open(plain_spec(&d.path().join("c"), 4), &vm, vars).unwrap();
+        let e = tr
+            .apply(GradBatch::default(), "none")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no loss to step on"), "{e}");
     }
 
     #[test]
