@@ -48,7 +48,8 @@ pub struct ActionLogits {
     pub grid: Tensor,
     /// `γ`, `[1]`.
     pub gamma: Tensor,
-    /// BEVBert's fused logits over nodes, `[N]` (training target space).
+    /// BEVBert's fused logits over nodes, `[N]` (training target space), visited masked
+    /// whatever γ.
     pub fused: Tensor,
 }
 
@@ -111,9 +112,10 @@ impl Policy {
             .iter()
             .map(|k| (*k != NodeKind::Visited) as u8 as f32)
             .collect();
+        let keep = Tensor::from_vec(keep, n, dev)?;
+        let mask = Tensor::from_vec(mask, n, dev)?;
         let a_g = self.graph.forward(graph)?.squeeze(0)?.squeeze(D::Minus1)?;
-        let a_g = (a_g.broadcast_mul(&Tensor::from_vec(keep, n, dev)?)?
-            + Tensor::from_vec(mask.clone(), n, dev)?)?;
+        let a_g = (a_g.broadcast_mul(&keep)? + &mask)?;
         let a_m = self.grid.forward(grid)?.squeeze(0)?.squeeze(D::Minus1)?;
         let stop_tok = graph.get(0)?.get(0)?;
         let centre = grid.get(0)?.get(layout.centre_cell)?;
@@ -150,7 +152,10 @@ impl Policy {
             });
         }
         let local = Tensor::cat(&local, 0)?;
+        // visited nodes masked after the fusion: masking a^G alone would scale the mask by γ,
+        // which γ = 0 (grid-only) cancels
         let fused = (a_g.broadcast_mul(&gamma)? + local.broadcast_mul(&(1.0 - &gamma)?)?)?;
+        let fused = ((fused * &keep)? + &mask)?;
         Ok(ActionLogits {
             graph: a_g,
             grid: a_m,
@@ -266,6 +271,40 @@ mod tests {
             current: vec![(2, 5)],
             visited_cells: vec![],
             centre_cell: 4,
+        }
+    }
+
+    /// Visited nodes are masked in the fused logits whatever the gate: with γ = 0 (the grid-only
+    /// variant) the mask must not vanish with the graph expert's share, or a visited node enters
+    /// HSAP's cross-entropy and can win the fused argmax.
+    #[test]
+    fn visited_nodes_are_masked_in_the_fused_logits_for_every_gate() {
+        use crate::model::policy::TrainedExpert;
+        use candle_nn::VarMap;
+        for expert in [
+            TrainedExpert::Grid,
+            TrainedExpert::Graph,
+            TrainedExpert::Hybrid,
+        ] {
+            let mut cfg = crate::model::ModelConfig::tiny();
+            cfg.ablation.expert = expert;
+            let vm = VarMap::new();
+            let vb =
+                crate::model::init::seeded_builder(&vm, 9, candle_core::DType::F32, &Device::Cpu);
+            let policy = Policy::new(vb, &cfg).unwrap();
+            let graph = Tensor::randn(0f32, 1.0, (1, 4, cfg.hidden), &Device::Cpu).unwrap();
+            let grid = Tensor::randn(0f32, 1.0, (1, 9, cfg.hidden), &Device::Cpu).unwrap();
+            let l = policy.forward(&graph, &grid, &layout()).unwrap();
+            let fused: Vec<f32> = l.fused.to_vec1().unwrap();
+            assert_eq!(
+                fused[1], MASKED,
+                "{expert:?}: the visited node's fused logit"
+            );
+            assert!(
+                fused[0] > MASKED / 2.0 && fused[2] > MASKED / 2.0,
+                "{expert:?}: {fused:?}"
+            );
+            assert_ne!(decide_expert(&l, &layout(), Expert::Fused).unwrap(), 1);
         }
     }
 
