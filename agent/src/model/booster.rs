@@ -128,6 +128,38 @@ pub struct Decision {
     pub gah: Option<Vec<f32>>,
 }
 
+/// The ghosts one decision's candidates made or merged into (`current`, in the order they were
+/// first reached, no repeats) and, for each, the candidates that reached it (indices into the
+/// decision's candidate list). A candidate that lands on a visited node reaches no ghost, and
+/// several candidates of one step may merge into one ghost, so a ghost's position in `nodes` is
+/// not its candidate's index.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct CurrentGhosts {
+    pub nodes: Vec<NodeId>,
+    pub candidates: Vec<Vec<usize>>,
+}
+
+impl CurrentGhosts {
+    /// Records that candidate `k` reached ghost `id`.
+    fn push(&mut self, id: NodeId, k: usize) {
+        match self.nodes.iter().position(|&n| n == id) {
+            Some(i) => self.candidates[i].push(k),
+            None => {
+                self.nodes.push(id);
+                self.candidates.push(vec![k]);
+            }
+        }
+    }
+
+    /// The candidates that reached ghost `id` this step (empty for any other node).
+    pub fn candidates_of(&self, id: NodeId) -> &[usize] {
+        self.nodes
+            .iter()
+            .position(|&n| n == id)
+            .map_or(&[], |i| self.candidates[i].as_slice())
+    }
+}
+
 /// The tensors of one ST-Booster pass, kept for losses.
 #[derive(Debug, Clone)]
 pub struct PassOutput {
@@ -207,7 +239,8 @@ impl StBooster {
     }
 
     /// `Update(G, M, w)`: a visited node at the agent, candidates as ghosts, the panorama into the
-    /// grid. Returns the current node and the ghosts the candidates made or merged into.
+    /// grid. Returns the current node and the ghosts the candidates made or merged into, each
+    /// with the candidates that reached it.
     pub fn update(
         &self,
         topo: &mut TopoMap,
@@ -216,7 +249,7 @@ impl StBooster {
         views: &[f32],
         candidates: &[Candidate],
         step: usize,
-    ) -> (NodeId, Vec<NodeId>) {
+    ) -> (NodeId, CurrentGhosts) {
         let h = self.cfg.hidden;
         let mut mean = vec![0f32; h];
         for v in 0..12 {
@@ -225,14 +258,14 @@ impl StBooster {
             }
         }
         let cur = topo.add_visited(obs.pose.position, step, mean);
-        let mut current = vec![];
-        for c in candidates {
+        let mut current = CurrentGhosts::default();
+        for (k, c) in candidates.iter().enumerate() {
             let (fwd, left) = c.ego();
             let pos = ego_to_world(obs.pose.position, obs.pose.heading, fwd, left);
             let view = view_of_angle(c.angle_rad);
             let id = topo.add_candidate(cur, pos, &views[view * h..(view + 1) * h]);
-            if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) && !current.contains(&id) {
-                current.push(id);
+            if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) {
+                current.push(id, k);
             }
         }
         grid.update(
@@ -256,7 +289,9 @@ impl StBooster {
     }
 
     /// One ST-Booster call on maps `(topo, grid)` seen from `pose`; `live` are this step's view
-    /// embeddings (`[12, h]`, with their graph) so that gradients reach the panorama encoder.
+    /// embeddings (`[12, h]`, with their graph) so that gradients reach the panorama encoder:
+    /// each current ghost's through the views of the `candidates` that reached it (`current`,
+    /// from [`StBooster::update`] on the same `candidates`).
     #[allow(clippy::too_many_arguments)] // the maps, the step's ids and the live features
     pub fn pass(
         &self,
@@ -264,12 +299,13 @@ impl StBooster {
         grid: &GridMap,
         memory_cells: &HashMap<NodeId, Vec<f32>>,
         cur: NodeId,
-        current: &[NodeId],
+        current_ghosts: &CurrentGhosts,
         candidates: &[Candidate],
         pose: &Pose,
         live: &Tensor,
         text: &EncodedText,
     ) -> Result<PassOutput> {
+        let current = current_ghosts.nodes.as_slice();
         let dev = live.device();
         let h = self.cfg.hidden;
         let g = &self.cfg.grid;
@@ -285,11 +321,19 @@ impl StBooster {
             let node = topo.node(id);
             let row = if id == cur {
                 (&row + (&live_mean - live_mean.detach())?)?
-            } else if let Some(k) = current.iter().position(|&c| c == id) {
-                let view = view_of_angle(candidates.get(k).map_or(0.0, |c| c.angle_rad));
+            } else if current.contains(&id) {
+                // the stored value is the running mean over the ghost's k observations; each of
+                // this step's candidates that reached it carries its view's gradient, share 1/k
                 let merged = node.map_or(1, |n| n.positions.len().max(1)) as f64;
-                let l = live.get(view)?;
-                (&row + ((&l - l.detach())? / merged)?)?
+                let mut row = row;
+                for &k in current_ghosts.candidates_of(id) {
+                    let Some(c) = candidates.get(k) else {
+                        continue;
+                    };
+                    let l = live.get(view_of_angle(c.angle_rad))?;
+                    row = (&row + ((&l - l.detach())? / merged)?)?;
+                }
+                row
             } else {
                 row
             };
@@ -478,7 +522,7 @@ impl StBooster {
         views: &Tensor,
         views_v: &[f32],
         candidates: &[Candidate],
-    ) -> Result<(NodeId, Vec<NodeId>, Vec<PassOutput>)> {
+    ) -> Result<(NodeId, CurrentGhosts, Vec<PassOutput>)> {
         let (cur, cands) = self.update(
             &mut mem.topo,
             &mut mem.grid,
@@ -603,6 +647,7 @@ impl StBooster {
         let out = outs.remove(0);
         let chosen = if gah_only {
             cands
+                .nodes
                 .first()
                 .map(|&id| out.tokens.iter().position(|&t| t == id).unwrap_or(0))
                 .unwrap_or(0)
@@ -814,6 +859,98 @@ mod tests {
             )
         };
         assert_eq!(run(), run());
+    }
+
+    /// A candidate that adds no ghost (it lands on the visited node the agent stands on) does not
+    /// shift the next candidates' view embeddings: each current ghost's gradient reaches the view
+    /// of the candidate that made it, and a view no current ghost faces gets only the current
+    /// node's share (the mean over the 12 views), as every other unused view does.
+    #[test]
+    fn a_skipped_candidate_leaves_each_ghost_its_own_view_gradient() {
+        let cfg = ModelConfig::tiny();
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 4, DType::F32, &Device::Cpu);
+        let net = StBooster::new(vb, &cfg).unwrap();
+        let o = obs(0.0, 0.0, 0.0, 1, &cfg);
+        let (views, _) = net.perceive(&o).unwrap();
+        let views_v: Vec<f32> = views.flatten_all().unwrap().to_vec1().unwrap();
+        let live = candle_core::Var::from_tensor(&views.detach()).unwrap();
+        let cand = |angle_bin: usize, distance_bin: usize| Candidate {
+            angle_bin,
+            distance_bin,
+            angle_rad: cfg.waypoint.bin_angle_rad(angle_bin),
+            distance_m: cfg.waypoint.bin_distance_m(distance_bin),
+            score: 1.0,
+        };
+        // 90°, 0.25 m: on the current node (skipped); 180°, 2 m: a ghost
+        let w = vec![cand(30, 0), cand(60, 7)];
+        let (skipped, made) = (view_of_angle(w[0].angle_rad), view_of_angle(w[1].angle_rad));
+        let unused = (0..12).find(|v| *v != skipped && *v != made).unwrap();
+        let mut mem = net.memory();
+        let (cur, cands) = net.update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0);
+        assert_eq!(
+            cands.nodes.len(),
+            1,
+            "one ghost: the first candidate lands on the visited node"
+        );
+        assert_eq!(cands.candidates, vec![vec![1]]);
+        let t = text(&cfg);
+        let out = net
+            .pass(
+                &mem.topo,
+                &mem.grid,
+                &mem.cell_features,
+                cur,
+                &cands,
+                &w,
+                &o.pose,
+                live.as_tensor(),
+                &t,
+            )
+            .unwrap();
+        let g = out.logits.fused.sum_all().unwrap().backward().unwrap();
+        let g = g.get(live.as_tensor()).unwrap();
+        let row = |v: usize| g.get(v).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(
+            row(skipped),
+            row(unused),
+            "the skipped candidate's view got a ghost's gradient"
+        );
+        assert_ne!(
+            row(made),
+            row(unused),
+            "the ghost's own view got no gradient"
+        );
+        // two candidates of one step merging into one ghost (0° and 3°, 2 m: 0.1 m apart), then a
+        // third one at 180°: the third ghost is reached by candidate 2, not 1
+        let w = vec![cand(0, 7), cand(1, 7), cand(60, 7)];
+        let mut mem = net.memory();
+        let (cur, cands) = net.update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0);
+        assert_eq!(cands.candidates, vec![vec![0, 1], vec![2]]);
+        let out = net
+            .pass(
+                &mem.topo,
+                &mem.grid,
+                &mem.cell_features,
+                cur,
+                &cands,
+                &w,
+                &o.pose,
+                live.as_tensor(),
+                &t,
+            )
+            .unwrap();
+        let g = out.logits.fused.sum_all().unwrap().backward().unwrap();
+        let g = g.get(live.as_tensor()).unwrap();
+        let row = |v: usize| g.get(v).unwrap().to_vec1::<f32>().unwrap();
+        let third = view_of_angle(w[2].angle_rad);
+        let faced: Vec<usize> = w.iter().map(|c| view_of_angle(c.angle_rad)).collect();
+        let unused = (0..12).find(|v| !faced.contains(v)).unwrap();
+        assert_ne!(
+            row(third),
+            row(unused),
+            "the third ghost's view got no gradient"
+        );
     }
 
     /// Every trainable variable of the network receives a non-zero gradient from the training
