@@ -194,7 +194,7 @@ impl Agent {
             TextTokenizer::from_file(&resolve(&enc.text.tokenizer), enc.text.max_tokens)?;
         let depth = DepthEncoder::new(vb.pp("depth"), &enc.depth)?;
         let net = StBooster::new(vb.pp("booster"), model)?;
-        let mlm = MlmHead::new(vb.pp("mlm"), &bert, model)?;
+        let mlm = MlmHead::new(vb.pp("mlm"), &bert, model, net.dropout())?;
         let goal_room = node_head(&vb, model, model.goal_room, "goal_room")?;
         let landmark = node_head(&vb, model, model.landmark, "landmark")?;
         Ok(Agent {
@@ -239,14 +239,16 @@ impl Agent {
         if let Some(l) = enc.text.layers {
             bert.num_hidden_layers = l.min(bert.num_hidden_layers);
         }
+        // variables are drawn by name (seeded_builder), so the order of building does not matter
+        let net = StBooster::new(vb.pp("booster"), model)?;
         Ok(Agent {
-            mlm: MlmHead::new(vb.pp("mlm"), &bert, model)?,
+            mlm: MlmHead::new(vb.pp("mlm"), &bert, model, net.dropout())?,
             goal_room: node_head(&vb, model, model.goal_room, "goal_room")?,
             landmark: node_head(&vb, model, model.landmark, "landmark")?,
             text: TextEncoder::new(vb.pp("text"), &bert)?,
             tokenizer: TextTokenizer::from_file(tokenizer, enc.text.max_tokens)?,
             depth: DepthEncoder::new(vb.pp("depth"), &enc.depth)?,
-            net: StBooster::new(vb.pp("booster"), model)?,
+            net,
             vars,
             rgb,
             model_cfg: model.clone(),
@@ -272,7 +274,8 @@ impl Agent {
     /// is not compared: it says whether fine-tuning ran the GAH, and evaluation uses it either
     /// way (`eval --gah` decides); nor is `model.mlm_context`, a pretraining task's input that
     /// navigation never reads (the language-to-vision layers it adds are left unread); nor
-    /// `model.goal_room` and `model.landmark`, pretraining heads navigation never reads.
+    /// `model.goal_room` and `model.landmark`, pretraining heads navigation never reads; nor
+    /// `model.dropout`, which acts in training passes only and changes no weight.
     pub fn load_checkpoint(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
@@ -283,6 +286,7 @@ impl Agent {
                 "model.mlm_context",
                 "model.goal_room",
                 "model.landmark",
+                "model.dropout",
             ],
             &["goal_room.", "landmark."],
         )?)
@@ -293,7 +297,8 @@ impl Agent {
     /// ablation starts from the same trained waypoint predictor or pretraining; so may
     /// `model.mlm_context`, and MLM's language-to-vision layers (`mlm.graph.*`, `mlm.grid.*`,
     /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room` and
-    /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way.
+    /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way; so
+    /// may `model.dropout`.
     pub fn init_from(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
@@ -305,6 +310,7 @@ impl Agent {
                 "model.mlm_context",
                 "model.goal_room",
                 "model.landmark",
+                "model.dropout",
             ],
             &[
                 "mlm.graph.",

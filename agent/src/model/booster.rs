@@ -17,7 +17,7 @@ use super::cell2node::CellSource;
 use super::gah::{fuse, polar_resample, GahGrid, Hffn};
 use super::grid_map::{ego_to_world, world_to_ego, GridMap};
 use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
-use super::nn::{additive_mask, softmax, LinearLn};
+use super::nn::{additive_mask, softmax, Dropout, LinearLn};
 use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
 use super::pano::PanoEncoder;
 use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
@@ -183,6 +183,7 @@ pub struct StBooster {
     pub hffn: Hffn,
     pub policy: Policy,
     gah_grid: GahGrid,
+    dropout: Dropout,
     cfg: ModelConfig,
 }
 
@@ -196,25 +197,36 @@ impl StBooster {
             );
         }
         let h = cfg.hidden;
+        if !(0.0..1.0).contains(&cfg.dropout) {
+            candle_core::bail!("model.dropout = {} must be in [0, 1)", cfg.dropout);
+        }
+        let dropout = Dropout::new(cfg.dropout);
         Ok(StBooster {
-            pano: PanoEncoder::new(vb.pp("pano"), cfg)?,
-            waypoint: WaypointPredictor::new(vb.pp("waypoint"), &cfg.waypoint)?,
+            pano: PanoEncoder::new(vb.pp("pano"), cfg, &dropout)?,
+            waypoint: WaypointPredictor::new(vb.pp("waypoint"), &cfg.waypoint, &dropout)?,
             grid_in: LinearLn::new(vb.pp("grid_in"), cfg.rgb_patch_dim, h, cfg.layer_norm_eps)?,
             text_proj: if cfg.text_dim != h {
                 Some(linear(cfg.text_dim, h, vb.pp("text_proj"))?)
             } else {
                 None
             },
-            mgaf: Mgaf::new(vb.pp("mgaf"), cfg)?,
+            mgaf: Mgaf::new(vb.pp("mgaf"), cfg, &dropout)?,
             hffn: Hffn::new(vb.pp("hffn"), h, &cfg.grid, &cfg.gah)?,
             policy: Policy::new(vb.pp("policy"), cfg)?,
             gah_grid: GahGrid::new(&cfg.grid, &cfg.gah),
+            dropout,
             cfg: cfg.clone(),
         })
     }
 
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
+    }
+
+    /// The dropout switch of every transformer layer of the network (`model.dropout`): off
+    /// unless a training pass holds [`Dropout::train`]'s guard.
+    pub fn dropout(&self) -> &Dropout {
+        &self.dropout
     }
 
     /// A fresh episode memory.
@@ -951,6 +963,174 @@ mod tests {
             row(unused),
             "the third ghost's view got no gradient"
         );
+    }
+
+    /// BERT's init for every from-scratch transformer layer and embedding table: the linear maps
+    /// of attention (Q/K/V, output) and of the FFN normal with σ 0.02 and zero biases, LayerNorm
+    /// gain 1 and bias 0, the step and navigability embeddings σ 0.02 (candle's default is N(0, 1)).
+    #[test]
+    fn from_scratch_transformer_layers_and_embeddings_start_as_berts() {
+        let mut cfg = ModelConfig::tiny();
+        // big enough layers for a σ estimate to within a few per cent
+        (cfg.hidden, cfg.ffn, cfg.text_dim) = (64, 128, 64);
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 11, DType::F32, &Device::Cpu);
+        StBooster::new(vb, &cfg).unwrap();
+        let data = vm.data().lock().unwrap();
+        let transformer = |n: &str| {
+            n.contains(".attention.")
+                || n.contains(".cross_attention.")
+                || n.contains(".output.")
+                || n.contains(".intermediate.")
+        };
+        let mut checked = 0;
+        for (name, var) in data.iter() {
+            let v: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let std = (v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            let embedding = name.ends_with("step.weight") || name.ends_with("nav_type.weight");
+            if name.contains("LayerNorm") && transformer(name) {
+                let want = if name.ends_with("weight") { 1.0 } else { 0.0 };
+                assert!(v.iter().all(|x| *x == want), "{name}");
+            } else if transformer(name) && name.ends_with(".bias") {
+                assert!(v.iter().all(|x| *x == 0.0), "{name}: a bias starts at 0");
+            } else if (transformer(name) && name.ends_with(".weight")) || embedding {
+                assert!((std - 0.02).abs() < 0.003, "{name}: σ = {std}");
+            } else {
+                continue;
+            }
+            checked += 1;
+        }
+        // per layer: Q, K, V, output and FFN up / down (weight and bias), 2 LayerNorms
+        assert!(checked >= 16 * 6, "{checked} variables checked");
+    }
+
+    /// Dropout acts in training passes only: two identical short trainings (dropout 0.1, its
+    /// masks seeded by the run's seed and iteration) end with bit-identical weights, which differ
+    /// from those of the same training without dropout; outside a training pass the network's
+    /// outputs are those of the same weights with dropout 0.
+    #[test]
+    fn dropout_acts_in_training_passes_only_and_two_trainings_are_bit_identical() {
+        use crate::train::optim::LrSchedule;
+        use crate::train::state::{select_vars, RunSpec, Trainer};
+        let fixed_text = |cfg: &ModelConfig| {
+            let v: Vec<f32> = (0..5 * cfg.text_dim)
+                .map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0)
+                .collect();
+            EncodedText {
+                tokens: Tensor::from_vec(v, (1, 5, cfg.text_dim), &Device::Cpu).unwrap(),
+                mask: Tensor::ones((1, 5), DType::F32, &Device::Cpu).unwrap(),
+            }
+        };
+        let far = |cfg: &ModelConfig| -> Vec<Candidate> {
+            [(0usize, 7usize), (40, 9), (80, 5)]
+                .iter()
+                .map(|&(a, d)| Candidate {
+                    angle_bin: a,
+                    distance_bin: d,
+                    angle_rad: cfg.waypoint.bin_angle_rad(a),
+                    distance_m: cfg.waypoint.bin_distance_m(d),
+                    score: 1.0,
+                })
+                .collect()
+        };
+        let fused = |net: &StBooster, cfg: &ModelConfig| -> Vec<f32> {
+            let mut mem = net.memory();
+            let w = far(cfg);
+            let opts = DecideOptions {
+                given: Some(&w),
+                ..Default::default()
+            };
+            let o = obs(0.0, 0.0, 0.0, 1, cfg);
+            let (_, out) = net
+                .decide_with(&mut mem, &fixed_text(cfg), &o, opts)
+                .unwrap();
+            out.logits.fused.to_vec1().unwrap()
+        };
+        let train = |p: f64| {
+            let mut cfg = ModelConfig::tiny();
+            cfg.dropout = p;
+            let vm = VarMap::new();
+            let vb = crate::model::init::seeded_builder(&vm, 2, DType::F32, &Device::Cpu);
+            let net = StBooster::new(vb, &cfg).unwrap();
+            let dir = tempfile::tempdir().unwrap();
+            let spec = RunSpec {
+                stage: "test",
+                dir: dir.path(),
+                resume: false,
+                schedule: LrSchedule {
+                    peak: 1e-2,
+                    warmup: 0,
+                    total: 3,
+                    floor: 1.0,
+                },
+                clip: 5.0,
+                weight_decay: 0.01,
+                seed: 7,
+                config_json: "{}",
+            };
+            let mut tr = Trainer::open(spec, &vm, select_vars(&vm, &[""], &[])).unwrap();
+            while tr.iteration < 3 {
+                let guard = net.dropout().train(tr.dropout_seed());
+                assert!(net.dropout().is_training());
+                let mut mem = net.memory();
+                let w = far(&cfg);
+                let opts = DecideOptions {
+                    given: Some(&w),
+                    ..Default::default()
+                };
+                let o = obs(0.0, 0.0, 0.0, 1, &cfg);
+                let (_, out) = net
+                    .decide_with(&mut mem, &fixed_text(&cfg), &o, opts)
+                    .unwrap();
+                let last = out.tokens.len() - 1;
+                let loss = log_softmax(&out.logits.fused, D::Minus1)
+                    .unwrap()
+                    .get(last)
+                    .unwrap()
+                    .neg()
+                    .unwrap();
+                drop(guard);
+                tr.step(&loss, "test").unwrap();
+            }
+            assert!(!net.dropout().is_training());
+            // outside a training pass: the outputs of the same weights with dropout 0
+            let mut c0 = cfg.clone();
+            c0.dropout = 0.0;
+            let net0 = StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &c0)
+                .unwrap();
+            let eval = fused(&net, &cfg);
+            assert_eq!(
+                eval,
+                fused(&net0, &c0),
+                "dropout {p} acted outside training"
+            );
+            let guard = net.dropout().train(1);
+            let in_training = fused(&net, &cfg);
+            drop(guard);
+            assert_eq!(
+                in_training == eval,
+                p == 0.0,
+                "dropout {p} in a training pass"
+            );
+            let data = vm.data().lock().unwrap();
+            let mut names: Vec<&String> = data.keys().collect();
+            names.sort();
+            let weights: Vec<f32> = names
+                .iter()
+                .flat_map(|n| {
+                    data[*n]
+                        .as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+                .collect();
+            weights
+        };
+        let a = train(0.1);
+        assert!(a == train(0.1), "two identical trainings differ");
+        assert!(a != train(0.0), "dropout 0.1 trained as dropout 0 did");
     }
 
     /// Every trainable variable of the network receives a non-zero gradient from the training

@@ -4,9 +4,9 @@
 //! instruction and self-attend over the cells.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{embedding, Embedding, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 
-use super::nn::{CrossModalLayer, LinearLn};
+use super::nn::{bert_embedding, CrossModalLayer, Dropout, LinearLn};
 use super::ModelConfig;
 
 /// CE: cell embedding.
@@ -20,7 +20,7 @@ impl CellEmbedding {
     pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         Ok(CellEmbedding {
             pos: LinearLn::new(vb.pp("position"), 3, cfg.hidden, cfg.layer_norm_eps)?,
-            nav: embedding(2, cfg.hidden, vb.pp("nav_type"))?,
+            nav: bert_embedding(2, cfg.hidden, vb.pp("nav_type"))?,
         })
     }
 
@@ -40,7 +40,7 @@ pub struct Gcmt {
 }
 
 impl Gcmt {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, dropout: &Dropout) -> Result<Self> {
         Ok(Gcmt {
             layers: (0..cfg.gcmt_layers)
                 .map(|i| {
@@ -50,6 +50,7 @@ impl Gcmt {
                         cfg.heads,
                         cfg.ffn,
                         cfg.layer_norm_eps,
+                        dropout,
                     )
                 })
                 .collect::<Result<_>>()?,

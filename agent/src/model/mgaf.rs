@@ -18,7 +18,7 @@ use candle_nn::VarBuilder;
 
 use super::cell2node::{Cell2Node, CellSource};
 use super::gcmt::{CellEmbedding, Gcmt};
-use super::nn::LinearLn;
+use super::nn::{Dropout, LinearLn};
 use super::tcmt::{NodeEmbedding, Tcmt};
 use super::ModelConfig;
 
@@ -75,15 +75,16 @@ pub struct Mgaf {
 }
 
 impl Mgaf {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    /// `dropout`: the network's transformer dropout ([`crate::model::nn::Dropout`]).
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, dropout: &Dropout) -> Result<Self> {
         let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
         Ok(Mgaf {
             cell2node: Cell2Node::new(vb.pp("cell2node"), h)?,
             gf: LinearLn::new(vb.pp("gf"), 2 * h, h, eps)?,
             ne: NodeEmbedding::new(vb.pp("node_embedding"), cfg)?,
-            tcmt: Tcmt::new(vb.pp("tcmt"), cfg)?,
+            tcmt: Tcmt::new(vb.pp("tcmt"), cfg, dropout)?,
             ce: CellEmbedding::new(vb.pp("cell_embedding"), cfg)?,
-            gcmt: Gcmt::new(vb.pp("gcmt"), cfg)?,
+            gcmt: Gcmt::new(vb.pp("gcmt"), cfg, dropout)?,
             mf: LinearLn::new(vb.pp("mf"), 2 * h, h, eps)?,
             passes: cfg.mgaf_passes.max(1),
             fuse: cfg.ablation.mgaf,

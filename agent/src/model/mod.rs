@@ -70,6 +70,15 @@ pub struct ModelConfig {
     /// of a checkpoint's config at `false`, so checkpoints from before it read the same.
     #[serde(default, skip_serializing_if = "is_false")]
     pub goal_room: bool,
+    /// Dropout in the from-scratch transformer layers (attention probabilities, attention and
+    /// FFN outputs before the residual), in training passes only (SPEC §3: 0.1, the default).
+    /// Changes no weight, so it is left out of a checkpoint's config at its default and not
+    /// compared when a checkpoint loads.
+    #[serde(
+        default = "default_dropout",
+        skip_serializing_if = "is_default_dropout"
+    )]
+    pub dropout: f64,
     /// The landmark head of pretraining's landmark grounding (`train.pretrain.landmark`;
     /// `landmark.*`, a linear layer on `G̃^f`'s tokens; navigation never reads it). Left out
     /// of a checkpoint's config at `false`, as `goal_room`.
@@ -79,6 +88,17 @@ pub struct ModelConfig {
 
 fn is_false(b: &bool) -> bool {
     !*b
+}
+
+/// SPEC §3's transformer dropout.
+pub const DEFAULT_DROPOUT: f64 = 0.1;
+
+fn default_dropout() -> f64 {
+    DEFAULT_DROPOUT
+}
+
+fn is_default_dropout(p: &f64) -> bool {
+    *p == DEFAULT_DROPOUT
 }
 
 /// `model.mlm_context`.
@@ -155,6 +175,7 @@ impl ModelConfig {
             ablation: Ablation::default(),
             mlm_context: MlmContext::Text,
             goal_room: false,
+            dropout: DEFAULT_DROPOUT,
             landmark: false,
         }
     }

@@ -7,9 +7,137 @@
 //!
 //! Weight names follow Hugging Face's BERT layout (`attention.self.query`, `LayerNorm`, …) so that
 //! pretrained text encoders load into the same modules.
+//!
+//! The transformer layers start as BERT's do (`BertPreTrainedModel._init_weights`): every linear
+//! map of attention (Q/K/V, output) and of the FFN normal with σ = [`BERT_INIT_STD`], biases 0,
+//! LayerNorm gain 1 and bias 0 ([`bert_linear`], [`bert_embedding`] for the from-scratch
+//! embedding tables). A pretrained encoder built from these modules (the text encoder) has every
+//! one of these weights overwritten when it loads. [`Dropout`] is BERT's `hidden_dropout_prob` /
+//! `attention_probs_dropout_prob`, active only inside a training pass.
+
+use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::{Embedding, Init, Linear, VarBuilder};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// BERT's `initializer_range`: the σ of every from-scratch transformer weight and embedding.
+pub const BERT_INIT_STD: f64 = 0.02;
+
+/// A linear map `din → dout` with BERT's init (weight `N(0, 0.02²)`, bias 0), HF names.
+pub fn bert_linear(din: usize, dout: usize, vb: VarBuilder) -> Result<Linear> {
+    let w = vb.get_with_hints(
+        (dout, din),
+        "weight",
+        Init::Randn {
+            mean: 0.0,
+            stdev: BERT_INIT_STD,
+        },
+    )?;
+    let b = vb.get_with_hints(dout, "bias", Init::Const(0.0))?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+/// An embedding table `[n, dim]` with BERT's init (`N(0, 0.02²)`; candle's `embedding` draws
+/// `N(0, 1)`).
+pub fn bert_embedding(n: usize, dim: usize, vb: VarBuilder) -> Result<Embedding> {
+    let w = vb.get_with_hints(
+        (n, dim),
+        "weight",
+        Init::Randn {
+            mean: 0.0,
+            stdev: BERT_INIT_STD,
+        },
+    )?;
+    Ok(Embedding::new(w, dim))
+}
+
+/// Dropout with probability `p` (SPEC §3: 0.1; `model.dropout`), shared by every transformer
+/// layer of a network: a clone is the same switch. It acts only while a [`DropoutGuard`] from
+/// [`Dropout::train`] is alive, drawing its masks from a ChaCha8 stream seeded by the caller
+/// (candle's own dropout draws from an RNG that cannot be seeded), so that a training run is
+/// bit-identical on CPU and a resumed one continues exactly; otherwise (evaluation, inference)
+/// it is the identity. Kept values are scaled by `1/(1−p)` (inverted dropout), so the expected
+/// activation is the same in training and at inference.
+#[derive(Debug, Clone)]
+pub struct Dropout {
+    p: f64,
+    rng: Arc<Mutex<Option<ChaCha8Rng>>>,
+}
+
+/// Keeps a [`Dropout`] in training mode; dropping it switches the dropout off again.
+#[derive(Debug)]
+#[must_use = "dropout is active only while the guard lives"]
+pub struct DropoutGuard {
+    rng: Arc<Mutex<Option<ChaCha8Rng>>>,
+}
+
+impl Drop for DropoutGuard {
+    fn drop(&mut self) {
+        *self.rng.lock().unwrap_or_else(|e| e.into_inner()) = None;
+    }
+}
+
+impl Dropout {
+    /// Dropout `p` (clamped to `[0, 1)`), off until [`Dropout::train`].
+    pub fn new(p: f64) -> Self {
+        let p = if p.is_finite() {
+            p.clamp(0.0, 0.999)
+        } else {
+            0.0
+        };
+        Dropout {
+            p,
+            rng: Arc::new(Mutex::new(None)),
+        }
+    }
+
+    /// No dropout ever (a frozen pretrained encoder's layers).
+    pub fn off() -> Self {
+        Dropout::new(0.0)
+    }
+
+    pub fn p(&self) -> f64 {
+        self.p
+    }
+
+    /// Switches dropout on for a training pass, its masks drawn from a stream seeded by `seed`,
+    /// until the guard is dropped.
+    pub fn train(&self, seed: u64) -> DropoutGuard {
+        *self.rng.lock().unwrap_or_else(|e| e.into_inner()) = Some(ChaCha8Rng::seed_from_u64(seed));
+        DropoutGuard {
+            rng: self.rng.clone(),
+        }
+    }
+
+    /// Whether a training pass holds the switch.
+    pub fn is_training(&self) -> bool {
+        self.rng
+            .lock()
+            .map(|r| r.is_some())
+            .unwrap_or_else(|e| e.into_inner().is_some())
+    }
+
+    /// `x` with dropout applied in a training pass; `x` itself otherwise.
+    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        if self.p <= 0.0 {
+            return Ok(x.clone());
+        }
+        let mut guard = self.rng.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(rng) = guard.as_mut() else {
+            return Ok(x.clone());
+        };
+        let scale = (1.0 / (1.0 - self.p)) as f32;
+        let p = self.p;
+        let mask: Vec<f32> = (0..x.elem_count())
+            .map(|_| if rng.gen_bool(p) { 0.0 } else { scale })
+            .collect();
+        drop(guard);
+        let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+        x.mul(&mask)
+    }
+}
 
 /// Layer normalisation over the last dimension, from primitive ops.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
@@ -66,7 +194,7 @@ pub struct LinearLn {
 impl LinearLn {
     pub fn new(vb: VarBuilder, din: usize, dout: usize, eps: f64) -> Result<Self> {
         Ok(LinearLn {
-            lin: linear(din, dout, vb.pp("linear"))?,
+            lin: candle_nn::linear(din, dout, vb.pp("linear"))?,
             ln: LayerNorm::new(vb.pp("layer_norm"), dout, eps)?,
         })
     }
@@ -78,7 +206,8 @@ impl Module for LinearLn {
     }
 }
 
-/// Multi-head attention, HF names (`query`, `key`, `value`; output projection separate).
+/// Multi-head attention, HF names (`query`, `key`, `value`; output projection separate); dropout
+/// on the attention probabilities (BERT's `attention_probs_dropout_prob`).
 #[derive(Debug, Clone)]
 pub struct Attention {
     query: Linear,
@@ -86,20 +215,27 @@ pub struct Attention {
     value: Linear,
     heads: usize,
     head_dim: usize,
+    dropout: Dropout,
 }
 
 impl Attention {
-    pub fn new(vb: VarBuilder, hidden: usize, heads: usize, kv_dim: usize) -> Result<Self> {
-        assert!(
-            hidden.is_multiple_of(heads),
-            "hidden {hidden} is not divisible by {heads} heads"
-        );
+    pub fn new(
+        vb: VarBuilder,
+        hidden: usize,
+        heads: usize,
+        kv_dim: usize,
+        dropout: &Dropout,
+    ) -> Result<Self> {
+        if heads == 0 || !hidden.is_multiple_of(heads) {
+            candle_core::bail!("hidden {hidden} is not divisible by {heads} heads");
+        }
         Ok(Attention {
-            query: linear(hidden, hidden, vb.pp("query"))?,
-            key: linear(kv_dim, hidden, vb.pp("key"))?,
-            value: linear(kv_dim, hidden, vb.pp("value"))?,
+            query: bert_linear(hidden, hidden, vb.pp("query"))?,
+            key: bert_linear(kv_dim, hidden, vb.pp("key"))?,
+            value: bert_linear(kv_dim, hidden, vb.pp("value"))?,
             heads,
             head_dim: hidden / heads,
+            dropout: dropout.clone(),
         })
     }
 
@@ -123,19 +259,21 @@ impl Attention {
         if let Some(bias) = bias {
             logits = logits.broadcast_add(bias)?;
         }
-        let att = softmax(&logits, D::Minus1)?;
+        let att = self.dropout.apply(&softmax(&logits, D::Minus1)?)?;
         att.matmul(&vh)?
             .transpose(1, 2)?
             .reshape((b, nq, self.heads * self.head_dim))
     }
 }
 
-/// Attention + output dense + residual LayerNorm (`attention.self` / `attention.output`).
+/// Attention + output dense + dropout + residual LayerNorm (`attention.self` /
+/// `attention.output`, BERT's `BertSelfOutput`).
 #[derive(Debug, Clone)]
 pub struct AttentionBlock {
     attn: Attention,
     dense: Linear,
     ln: LayerNorm,
+    dropout: Dropout,
 }
 
 impl AttentionBlock {
@@ -145,34 +283,45 @@ impl AttentionBlock {
         heads: usize,
         kv_dim: usize,
         eps: f64,
+        dropout: &Dropout,
     ) -> Result<Self> {
         Ok(AttentionBlock {
-            attn: Attention::new(vb.pp("self"), hidden, heads, kv_dim)?,
-            dense: linear(hidden, hidden, vb.pp("output").pp("dense"))?,
+            attn: Attention::new(vb.pp("self"), hidden, heads, kv_dim, dropout)?,
+            dense: bert_linear(hidden, hidden, vb.pp("output").pp("dense"))?,
             ln: LayerNorm::new(vb.pp("output").pp("LayerNorm"), hidden, eps)?,
+            dropout: dropout.clone(),
         })
     }
 
     pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
         let a = self.dense.forward(&self.attn.forward(x, kv, bias)?)?;
-        self.ln.forward(&(a + x)?)
+        self.ln.forward(&(self.dropout.apply(&a)? + x)?)
     }
 }
 
-/// The feed-forward block (`intermediate.dense`, GELU, `output.dense`, residual LayerNorm).
+/// The feed-forward block (`intermediate.dense`, GELU, `output.dense`, dropout, residual
+/// LayerNorm; BERT's `BertIntermediate` + `BertOutput`).
 #[derive(Debug, Clone)]
 pub struct FeedForward {
     up: Linear,
     down: Linear,
     ln: LayerNorm,
+    dropout: Dropout,
 }
 
 impl FeedForward {
-    pub fn new(vb: VarBuilder, hidden: usize, ffn: usize, eps: f64) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        hidden: usize,
+        ffn: usize,
+        eps: f64,
+        dropout: &Dropout,
+    ) -> Result<Self> {
         Ok(FeedForward {
-            up: linear(hidden, ffn, vb.pp("intermediate").pp("dense"))?,
-            down: linear(ffn, hidden, vb.pp("output").pp("dense"))?,
+            up: bert_linear(hidden, ffn, vb.pp("intermediate").pp("dense"))?,
+            down: bert_linear(ffn, hidden, vb.pp("output").pp("dense"))?,
             ln: LayerNorm::new(vb.pp("output").pp("LayerNorm"), hidden, eps)?,
+            dropout: dropout.clone(),
         })
     }
 }
@@ -180,7 +329,7 @@ impl FeedForward {
 impl Module for FeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let h = self.down.forward(&self.up.forward(x)?.gelu_erf()?)?;
-        self.ln.forward(&(h + x)?)
+        self.ln.forward(&(self.dropout.apply(&h)? + x)?)
     }
 }
 
@@ -192,10 +341,24 @@ pub struct BertLayer {
 }
 
 impl BertLayer {
-    pub fn new(vb: VarBuilder, hidden: usize, heads: usize, ffn: usize, eps: f64) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        hidden: usize,
+        heads: usize,
+        ffn: usize,
+        eps: f64,
+        dropout: &Dropout,
+    ) -> Result<Self> {
         Ok(BertLayer {
-            attention: AttentionBlock::new(vb.pp("attention"), hidden, heads, hidden, eps)?,
-            ffn: FeedForward::new(vb.clone(), hidden, ffn, eps)?,
+            attention: AttentionBlock::new(
+                vb.pp("attention"),
+                hidden,
+                heads,
+                hidden,
+                eps,
+                dropout,
+            )?,
+            ffn: FeedForward::new(vb.clone(), hidden, ffn, eps, dropout)?,
         })
     }
 
@@ -215,11 +378,32 @@ pub struct CrossModalLayer {
 }
 
 impl CrossModalLayer {
-    pub fn new(vb: VarBuilder, hidden: usize, heads: usize, ffn: usize, eps: f64) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        hidden: usize,
+        heads: usize,
+        ffn: usize,
+        eps: f64,
+        dropout: &Dropout,
+    ) -> Result<Self> {
         Ok(CrossModalLayer {
-            cross: AttentionBlock::new(vb.pp("cross_attention"), hidden, heads, hidden, eps)?,
-            self_attn: AttentionBlock::new(vb.pp("attention"), hidden, heads, hidden, eps)?,
-            ffn: FeedForward::new(vb, hidden, ffn, eps)?,
+            cross: AttentionBlock::new(
+                vb.pp("cross_attention"),
+                hidden,
+                heads,
+                hidden,
+                eps,
+                dropout,
+            )?,
+            self_attn: AttentionBlock::new(
+                vb.pp("attention"),
+                hidden,
+                heads,
+                hidden,
+                eps,
+                dropout,
+            )?,
+            ffn: FeedForward::new(vb, hidden, ffn, eps, dropout)?,
         })
     }
 
@@ -260,9 +444,9 @@ pub struct Head {
 impl Head {
     pub fn new(vb: VarBuilder, din: usize, dhid: usize, dout: usize, eps: f64) -> Result<Self> {
         Ok(Head {
-            l1: linear(din, dhid, vb.pp("0"))?,
+            l1: candle_nn::linear(din, dhid, vb.pp("0"))?,
             ln: LayerNorm::new(vb.pp("2"), dhid, eps)?,
-            l2: linear(dhid, dout, vb.pp("3"))?,
+            l2: candle_nn::linear(dhid, dout, vb.pp("3"))?,
         })
     }
 }
@@ -374,8 +558,8 @@ mod tests {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let layer = CrossModalLayer::new(vb.pp("x"), 16, 4, 32, 1e-12).unwrap();
-        let bert = BertLayer::new(vb.pp("t"), 16, 4, 32, 1e-12).unwrap();
+        let layer = CrossModalLayer::new(vb.pp("x"), 16, 4, 32, 1e-12, &Dropout::off()).unwrap();
+        let bert = BertLayer::new(vb.pp("t"), 16, 4, 32, 1e-12, &Dropout::off()).unwrap();
         let head = Head::new(vb.pp("h"), 16, 16, 1, 1e-12).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 5, 16), &dev).unwrap();
         let text = bert

@@ -6,7 +6,7 @@
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::nn::{BertLayer, LinearLn};
+use super::nn::{BertLayer, Dropout, LinearLn};
 use super::ModelConfig;
 
 /// Per-view angle feature `[sin θ, cos θ, sin φ, cos φ]` (heading θ = 30°·i counter-clockwise,
@@ -29,7 +29,7 @@ pub struct PanoEncoder {
 }
 
 impl PanoEncoder {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, dropout: &Dropout) -> Result<Self> {
         let h = cfg.hidden;
         let eps = cfg.layer_norm_eps;
         Ok(PanoEncoder {
@@ -37,7 +37,7 @@ impl PanoEncoder {
             depth: LinearLn::new(vb.pp("depth"), cfg.depth_dim, h, eps)?,
             angle: LinearLn::new(vb.pp("angle"), 4, h, eps)?,
             layers: (0..cfg.pano_layers)
-                .map(|i| BertLayer::new(vb.pp("layer").pp(i), h, cfg.heads, cfg.ffn, eps))
+                .map(|i| BertLayer::new(vb.pp("layer").pp(i), h, cfg.heads, cfg.ffn, eps, dropout))
                 .collect::<Result<_>>()?,
         })
     }

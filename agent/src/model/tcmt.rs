@@ -4,9 +4,9 @@
 //! distances on the graph; w, b learnable scalars shared by every layer and head), FFN.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{embedding, Embedding, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 
-use super::nn::{CrossModalLayer, LinearLn};
+use super::nn::{bert_embedding, CrossModalLayer, Dropout, LinearLn};
 use super::ModelConfig;
 
 /// NE: node embedding = features + step embedding + LN(Linear(7-d position feature)).
@@ -20,7 +20,7 @@ pub struct NodeEmbedding {
 impl NodeEmbedding {
     pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         Ok(NodeEmbedding {
-            step: embedding(cfg.max_step_embeddings, cfg.hidden, vb.pp("step"))?,
+            step: bert_embedding(cfg.max_step_embeddings, cfg.hidden, vb.pp("step"))?,
             pos: LinearLn::new(vb.pp("position"), 7, cfg.hidden, cfg.layer_norm_eps)?,
             max_step: cfg.max_step_embeddings,
         })
@@ -49,7 +49,7 @@ pub struct Tcmt {
 }
 
 impl Tcmt {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, dropout: &Dropout) -> Result<Self> {
         let layers = (0..cfg.tcmt_layers)
             .map(|i| {
                 CrossModalLayer::new(
@@ -58,6 +58,7 @@ impl Tcmt {
                     cfg.heads,
                     cfg.ffn,
                     cfg.layer_norm_eps,
+                    dropout,
                 )
             })
             .collect::<Result<_>>()?;

@@ -20,7 +20,7 @@ use candle_nn::{linear, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 use stbooster_simbridge::VIEWS;
 
-use super::nn::{self, BertLayer, Head};
+use super::nn::{self, BertLayer, Dropout, Head};
 
 const LN_EPS: f64 = 1e-12;
 
@@ -147,13 +147,22 @@ pub struct WaypointPredictor {
 impl WaypointPredictor {
     /// Weights: `input` (Linear input_dim → hidden, then ReLU), `layer.{i}` (BERT layers),
     /// `head` (`Linear → ReLU → LN → Linear`, hidden → hidden/2 → bins_per_view · distance_bins).
-    pub fn new(vb: VarBuilder, cfg: &WaypointConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &WaypointConfig, dropout: &Dropout) -> Result<Self> {
         if let Err(e) = cfg.validate() {
             bail!("{e}");
         }
         let input = linear(cfg.input_dim, cfg.hidden, vb.pp("input"))?;
         let layers = (0..cfg.layers)
-            .map(|i| BertLayer::new(vb.pp("layer").pp(i), cfg.hidden, cfg.heads, cfg.ffn, LN_EPS))
+            .map(|i| {
+                BertLayer::new(
+                    vb.pp("layer").pp(i),
+                    cfg.hidden,
+                    cfg.heads,
+                    cfg.ffn,
+                    LN_EPS,
+                    dropout,
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
         let out = cfg.bins_per_view() * cfg.distance_bins;
         let head = Head::new(
@@ -453,7 +462,7 @@ mod tests {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let cfg = small_cfg();
-        let wp = WaypointPredictor::new(vb, &cfg).unwrap();
+        let wp = WaypointPredictor::new(vb, &cfg, &Dropout::off()).unwrap();
         let x = Tensor::randn(0f32, 1.0, (3, 12, 8), &dev).unwrap();
         let logits = wp.forward(&x).unwrap();
         assert_eq!(logits.dims(), &[3, 120, 12]);
@@ -484,7 +493,7 @@ mod tests {
             ffn: 64,
             ..small_cfg()
         };
-        let wp = WaypointPredictor::new(vb, &cfg).unwrap();
+        let wp = WaypointPredictor::new(vb, &cfg, &Dropout::off()).unwrap();
         let x = Tensor::randn(0f32, 1.0, (1, 12, 8), &dev).unwrap();
         let mut v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for e in &mut v[6 * 8..7 * 8] {
@@ -526,7 +535,7 @@ mod tests {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let wp = WaypointPredictor::new(vb, &small_cfg()).unwrap();
+        let wp = WaypointPredictor::new(vb, &small_cfg(), &Dropout::off()).unwrap();
         let x = Tensor::randn(0f32, 1.0, (1, 12, 8), &dev).unwrap();
         // view i's features moved to view i + 1
         let rolled = Tensor::cat(
@@ -562,7 +571,7 @@ mod tests {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let cfg = small_cfg();
-        let wp = WaypointPredictor::new(vb, &cfg).unwrap();
+        let wp = WaypointPredictor::new(vb, &cfg, &Dropout::off()).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 12, 8), &dev).unwrap();
         let t = waypoint_targets(&[(0.3, 1.2), (2.0, 2.6)], &cfg);
         let t = Tensor::from_vec([t.clone(), t].concat(), (2, 120, 12), &dev).unwrap();

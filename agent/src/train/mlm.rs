@@ -63,7 +63,11 @@ struct LanguageLayer {
 }
 
 impl LanguageLayer {
-    fn new(vb: candle_nn::VarBuilder, cfg: &ModelConfig) -> candle_core::Result<Self> {
+    fn new(
+        vb: candle_nn::VarBuilder,
+        cfg: &ModelConfig,
+        dropout: &crate::model::nn::Dropout,
+    ) -> candle_core::Result<Self> {
         let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
         Ok(LanguageLayer {
             self_attn: crate::model::nn::AttentionBlock::new(
@@ -72,8 +76,9 @@ impl LanguageLayer {
                 cfg.heads,
                 h,
                 eps,
+                dropout,
             )?,
-            ffn: crate::model::nn::FeedForward::new(vb, h, cfg.ffn, eps)?,
+            ffn: crate::model::nn::FeedForward::new(vb, h, cfg.ffn, eps, dropout)?,
         })
     }
 
@@ -111,6 +116,7 @@ impl MlmHead {
         vb: candle_nn::VarBuilder,
         bert: &crate::model::encoders::text::BertConfig,
         model: &ModelConfig,
+        dropout: &crate::model::nn::Dropout,
     ) -> candle_core::Result<Self> {
         let h = bert.hidden_size;
         let maps = model.mlm_context == MlmContext::Maps;
@@ -119,7 +125,7 @@ impl MlmHead {
                 return Ok(vec![]);
             }
             (0..n)
-                .map(|i| LanguageLayer::new(vb.pp(name).pp(i), model))
+                .map(|i| LanguageLayer::new(vb.pp(name).pp(i), model, dropout))
                 .collect()
         };
         Ok(MlmHead {

@@ -2,6 +2,10 @@
 //! plain tensors that a checkpoint can save and restore exactly, gradient-norm clipping, and the
 //! warm-up + linear-decay learning-rate schedule. candle-nn's AdamW keeps its moments private and
 //! has neither clipping nor schedules, hence these.
+//!
+//! Weight decay, as BERT's and DUET's optimisers apply it, is for weight matrices only: biases,
+//! LayerNorm gains and biases (every variable of rank ≤ 1: also the graph-bias scalars) and the
+//! embedding tables ([`EMBEDDING_TABLES`]) are not decayed ([`decays`]).
 
 use std::collections::BTreeMap;
 
@@ -31,11 +35,27 @@ impl Default for AdamWConfig {
     }
 }
 
+/// Names that end an embedding table's variable: the step and navigability embeddings of the
+/// node and cell embeddings, and Hugging Face's `*_embeddings` of a BERT encoder.
+pub const EMBEDDING_TABLES: [&str; 3] = [
+    "node_embedding.step.weight",
+    "cell_embedding.nav_type.weight",
+    "_embeddings.weight",
+];
+
+/// Whether AdamW decays the variable `name` of shape `dims`: weight matrices do; biases,
+/// LayerNorm parameters (rank ≤ 1) and embedding tables do not.
+pub fn decays(name: &str, dims: &[usize]) -> bool {
+    dims.len() >= 2 && !EMBEDDING_TABLES.iter().any(|t| name.ends_with(t))
+}
+
 /// AdamW over named variables; the moments are kept by name so that they can be checkpointed.
 #[derive(Debug)]
 pub struct AdamW {
     cfg: AdamWConfig,
     vars: Vec<(String, Var)>,
+    /// The weight decay of each of `vars` (the config's, or 0 where [`decays`] says no).
+    decay: Vec<f64>,
     /// First and second moments by variable name.
     pub m: BTreeMap<String, Tensor>,
     pub v: BTreeMap<String, Tensor>,
@@ -53,9 +73,20 @@ impl AdamW {
             m.insert(name.clone(), var.zeros_like()?);
             v.insert(name.clone(), var.zeros_like()?);
         }
+        let decay = vars
+            .iter()
+            .map(|(n, v)| {
+                if decays(n, v.dims()) {
+                    cfg.weight_decay
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         Ok(AdamW {
             cfg,
             vars,
+            decay,
             m,
             v,
             step: 0,
@@ -69,7 +100,7 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let c1 = 1.0 - b1.powi(t);
         let c2 = 1.0 - b2.powi(t);
-        for (name, var) in &self.vars {
+        for ((name, var), wd) in self.vars.iter().zip(&self.decay) {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
@@ -87,7 +118,7 @@ impl AdamW {
             let m = ((m * b1)? + (&g * (1.0 - b1))?)?.detach();
             let v = ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * self.cfg.weight_decay))?;
+            let decayed = (var.as_tensor() * (1.0 - lr * wd))?;
             var.set(&(decayed - (update * lr)?)?)?;
             self.m.insert(name.clone(), m);
             self.v.insert(name.clone(), v);
@@ -97,6 +128,14 @@ impl AdamW {
 }
 
 impl AdamW {
+    /// The weight decay applied to variable `name` (`None`: not one of the optimiser's).
+    pub fn decay_of(&self, name: &str) -> Option<f64> {
+        self.vars
+            .iter()
+            .position(|(n, _)| n == name)
+            .map(|i| self.decay[i])
+    }
+
     /// The optimiser state as named tensors (`m.NAME`, `v.NAME`) plus the step count, for a
     /// checkpoint (`step` goes into the metadata).
     pub fn state_tensors(&self) -> BTreeMap<String, Tensor> {
@@ -213,12 +252,13 @@ mod tests {
     #[test]
     fn adamw_matches_a_hand_computed_first_step_and_minimises_a_quadratic() {
         let dev = Device::Cpu;
-        let x = Var::from_vec(vec![1.0f32, -2.0], 2, &dev).unwrap();
+        // a weight matrix [1, 2], so that it is decayed
+        let x = Var::from_vec(vec![1.0f32, -2.0], (1, 2), &dev).unwrap();
         let mut opt = AdamW::new(vec![("x".into(), x.clone())], AdamWConfig::default()).unwrap();
         // loss = Σ x², gradient 2x; the first Adam step moves each coordinate by lr·sign(g)
         let g = sum_sq_grad(&x);
         opt.step(&g, 0.1).unwrap();
-        let v: Vec<f32> = x.as_tensor().to_vec1().unwrap();
+        let v: Vec<f32> = x.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
         let want = [
             1.0 * (1.0 - 0.1 * 0.01) - 0.1,
             -2.0 * (1.0 - 0.1 * 0.01) + 0.1,
@@ -241,6 +281,59 @@ mod tests {
         assert!(n < 1e-3, "{n}");
         assert_eq!(opt.step, 301);
         assert_eq!(opt.m["x"].dtype(), DType::F32);
+    }
+
+    /// Weight decay reaches weight matrices only: on a first step with gradient 1 everywhere (an
+    /// Adam update of `lr`), a matrix goes to `x·(1 − lr·wd) − lr`, and biases, LayerNorm
+    /// parameters and embedding tables to `x − lr`.
+    #[test]
+    fn adamw_decays_weight_matrices_and_not_biases_layer_norms_or_embeddings() {
+        let dev = Device::Cpu;
+        let var = |dims: &[usize]| {
+            let n: usize = dims.iter().product();
+            Var::from_vec(vec![0.5f32; n], dims, &dev).unwrap()
+        };
+        let named = [
+            (
+                "booster.pano.layer.0.attention.self.query.weight",
+                vec![4, 4],
+            ),
+            ("booster.pano.layer.0.attention.self.query.bias", vec![4]),
+            ("booster.pano.layer.0.output.LayerNorm.weight", vec![4]),
+            ("booster.pano.layer.0.output.LayerNorm.bias", vec![4]),
+            ("booster.policy.gate.2.weight", vec![4]),
+            ("booster.mgaf.tcmt.distance_weight", vec![1]),
+            ("booster.mgaf.node_embedding.step.weight", vec![50, 4]),
+            ("booster.mgaf.cell_embedding.nav_type.weight", vec![2, 4]),
+            ("text.embeddings.word_embeddings.weight", vec![10, 4]),
+            (
+                "booster.mgaf.node_embedding.position.linear.weight",
+                vec![4, 7],
+            ),
+        ];
+        let vars: Vec<(String, Var)> = named.iter().map(|(n, d)| (n.to_string(), var(d))).collect();
+        let mut opt = AdamW::new(vars.clone(), AdamWConfig::default()).unwrap();
+        let loss = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().sum_all().unwrap())
+            .reduce(|a, b| (a + b).unwrap())
+            .unwrap();
+        let lr = 0.1;
+        opt.step(&loss.backward().unwrap(), lr).unwrap();
+        for (name, v) in &vars {
+            let matrix = name.ends_with("query.weight") || name.ends_with("linear.weight");
+            let want = if matrix { 0.5 * (1.0 - lr * 0.01) } else { 0.5 } - lr;
+            assert_eq!(
+                opt.decay_of(name),
+                Some(if matrix { 0.01 } else { 0.0 }),
+                "{name}"
+            );
+            let got: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            assert!(
+                got.iter().all(|x| (*x as f64 - want).abs() < 1e-6),
+                "{name}: {got:?} vs {want}"
+            );
+        }
     }
 
     #[test]

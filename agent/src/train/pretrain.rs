@@ -476,6 +476,8 @@ pub fn pretrain(
     };
     while tr.iteration < pc.iterations {
         let t0 = Instant::now();
+        // the transformer layers' dropout, for this iteration's forward pass only
+        let dropout = agent.net.dropout().train(tr.dropout_seed());
         let k = tr.rng.gen_range(0..rollouts.len());
         let task = draw_task(weights, &mut tr.rng);
         let r = &rollouts[k];
@@ -516,6 +518,7 @@ pub fn pretrain(
                 (rl.loss, acc)
             }
         };
+        drop(dropout);
         let forward_s = t0.elapsed().as_secs_f64();
         let Some(loss) = loss else {
             // nothing to learn from (no masked token): the draw still advanced the RNG

@@ -152,6 +152,8 @@ pub struct Trainer {
     pub iteration: u64,
     pub clip: f64,
     pub extra: serde_json::Value,
+    /// The run's seed (`RunSpec::seed`), for [`Trainer::dropout_seed`].
+    seed: u64,
     /// The config JSON recorded in checkpoints (the agent's).
     config_json: String,
     log: std::fs::File,
@@ -242,10 +244,27 @@ impl Trainer {
             iteration,
             clip: spec.clip,
             extra,
+            seed: spec.seed,
             config_json: spec.config_json.to_string(),
             log,
             started: Instant::now(),
         })
+    }
+
+    /// The seed of this iteration's dropout masks (`net.dropout().train(tr.dropout_seed())` around
+    /// the iteration's forward pass): a function of the run's seed and the iteration alone, so a
+    /// resumed run draws the masks an uninterrupted one does without storing another RNG, and
+    /// the data order drawn from [`Trainer::rng`] is the same with dropout on or off.
+    pub fn dropout_seed(&self) -> u64 {
+        // SplitMix64 of the pair
+        let mut z = self
+            .seed
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            .wrapping_add(self.iteration)
+            .wrapping_add(0x6a09_e667_f3bc_c908);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
     }
 
     /// Backward, checks, clipping and one AdamW step on `loss`; `batch` names the batch in

@@ -229,7 +229,10 @@ pub fn train_waypoints(
         let depth = Tensor::cat(&depths, 0)?;
         let feats = agent.depth.encode_metres(&depth)?.global;
         let feats = feats.reshape((b, 12, feats.dim(1)?))?;
-        let logits = agent.net.waypoint.forward(&feats)?;
+        let logits = {
+            let _dropout = agent.net.dropout().train(tr.dropout_seed());
+            agent.net.waypoint.forward(&feats)?
+        };
         let loss = waypoint_loss(&logits, &Tensor::stack(&targets, 0)?)?;
         let loss = poison_for_test(loss, tr.iteration)?;
         let forward_s = t0.elapsed().as_secs_f64() - sim_s;

@@ -268,6 +268,8 @@ impl TextEncoder {
                     cfg.num_attention_heads,
                     cfg.intermediate_size,
                     cfg.layer_norm_eps,
+                    // pretrained and frozen (its tokens are encoded once per instruction)
+                    &crate::model::nn::Dropout::off(),
                 )
             })
             .collect::<Result<Vec<_>>>()?;
