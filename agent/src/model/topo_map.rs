@@ -441,12 +441,13 @@ impl TopoMap {
             .collect()
     }
 
-    /// Step-embedding ids in token order: a visited node's creation step, 0 for ghosts and stop.
+    /// Step-embedding ids in token order: a visited node's creation step counted from 1 (DUET's
+    /// and ETPNav's `t + 1`), 0 for ghosts and stop, so that no visited node shares their id.
     pub fn step_ids(&self) -> Vec<usize> {
         self.token_order()
             .into_iter()
             .map(|id| match self.node(id) {
-                Some(n) if n.kind == NodeKind::Visited => n.step,
+                Some(n) if n.kind == NodeKind::Visited => n.step + 1,
                 _ => 0,
             })
             .collect()
@@ -593,6 +594,22 @@ mod tests {
         assert_eq!(pd[6], 0.0);
     }
 
+    /// Step id 0 is the ghosts' and the stop node's; the first decision's visited node must not
+    /// share it, or the step embedding cannot tell it from a ghost (DUET counts steps from 1).
+    #[test]
+    fn no_visited_node_shares_the_ghost_and_stop_step_id() {
+        let mut m = TopoMap::new(1);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]);
+        m.add_candidate(a, p(2.0, 0.0), &[0.0]);
+        let b = m.add_visited(p(0.0, 3.0), 1, vec![0.0]);
+        let order = m.token_order();
+        let ids = m.step_ids();
+        let id_of = |n: NodeId| ids[order.iter().position(|&o| o == n).unwrap()];
+        let ghost_id = ids[order.len() - 1];
+        assert_eq!((id_of(STOP), ghost_id), (0, 0));
+        assert_eq!((id_of(a), id_of(b)), (1, 2));
+    }
+
     #[test]
     fn position_features_by_hand() {
         let (m, [a, b, _c, _d, g, h]) = hand_graph();
@@ -619,7 +636,7 @@ mod tests {
         close(at(g), [0.0, -1.0, 0.0, 1.0, 0.2, 0.2, 0.3]);
         // h at +z 8 m: forward is −x, left is +z → ego angle +π/2; path [a, d, h] = 4 + 4
         close(at(h), [1.0, 0.0, 0.0, 1.0, 8.0 / 30.0, 8.0 / 30.0, 0.3]);
-        assert_eq!(m.step_ids(), vec![0, 0, 1, 2, 3, 0, 0]);
+        assert_eq!(m.step_ids(), vec![0, 1, 2, 3, 4, 0, 0]);
         assert_eq!(m.token_features(), vec![0.0, 1.0, 2.0, 3.0, 4.0, 7.0, 8.0]);
         // elevation: a node 1 m up and 1 m ahead is at 45°
         let mut m2 = TopoMap::new(1);
