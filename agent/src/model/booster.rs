@@ -17,7 +17,7 @@ use super::cell2node::CellSource;
 use super::gah::{fuse, polar_resample, GahGrid, Hffn};
 use super::grid_map::{ego_to_world, world_to_ego, GridMap};
 use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
-use super::nn::{additive_mask, softmax, LinearLn};
+use super::nn::{additive_mask, softmax, Dropout, LinearLn};
 use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
 use super::pano::PanoEncoder;
 use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
@@ -128,6 +128,38 @@ pub struct Decision {
     pub gah: Option<Vec<f32>>,
 }
 
+/// The ghosts one decision's candidates made or merged into (`current`, in the order they were
+/// first reached, no repeats) and, for each, the candidates that reached it (indices into the
+/// decision's candidate list). A candidate that lands on a visited node reaches no ghost, and
+/// several candidates of one step may merge into one ghost, so a ghost's position in `nodes` is
+/// not its candidate's index.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct CurrentGhosts {
+    pub nodes: Vec<NodeId>,
+    pub candidates: Vec<Vec<usize>>,
+}
+
+impl CurrentGhosts {
+    /// Records that candidate `k` reached ghost `id`.
+    fn push(&mut self, id: NodeId, k: usize) {
+        match self.nodes.iter().position(|&n| n == id) {
+            Some(i) => self.candidates[i].push(k),
+            None => {
+                self.nodes.push(id);
+                self.candidates.push(vec![k]);
+            }
+        }
+    }
+
+    /// The candidates that reached ghost `id` this step (empty for any other node).
+    pub fn candidates_of(&self, id: NodeId) -> &[usize] {
+        self.nodes
+            .iter()
+            .position(|&n| n == id)
+            .map_or(&[], |i| self.candidates[i].as_slice())
+    }
+}
+
 /// The tensors of one ST-Booster pass, kept for losses.
 #[derive(Debug, Clone)]
 pub struct PassOutput {
@@ -151,6 +183,7 @@ pub struct StBooster {
     pub hffn: Hffn,
     pub policy: Policy,
     gah_grid: GahGrid,
+    dropout: Dropout,
     cfg: ModelConfig,
 }
 
@@ -164,25 +197,36 @@ impl StBooster {
             );
         }
         let h = cfg.hidden;
+        if !(0.0..1.0).contains(&cfg.dropout) {
+            candle_core::bail!("model.dropout = {} must be in [0, 1)", cfg.dropout);
+        }
+        let dropout = Dropout::new(cfg.dropout);
         Ok(StBooster {
-            pano: PanoEncoder::new(vb.pp("pano"), cfg)?,
-            waypoint: WaypointPredictor::new(vb.pp("waypoint"), &cfg.waypoint)?,
+            pano: PanoEncoder::new(vb.pp("pano"), cfg, &dropout)?,
+            waypoint: WaypointPredictor::new(vb.pp("waypoint"), &cfg.waypoint, &dropout)?,
             grid_in: LinearLn::new(vb.pp("grid_in"), cfg.rgb_patch_dim, h, cfg.layer_norm_eps)?,
             text_proj: if cfg.text_dim != h {
                 Some(linear(cfg.text_dim, h, vb.pp("text_proj"))?)
             } else {
                 None
             },
-            mgaf: Mgaf::new(vb.pp("mgaf"), cfg)?,
+            mgaf: Mgaf::new(vb.pp("mgaf"), cfg, &dropout)?,
             hffn: Hffn::new(vb.pp("hffn"), h, &cfg.grid, &cfg.gah)?,
             policy: Policy::new(vb.pp("policy"), cfg)?,
             gah_grid: GahGrid::new(&cfg.grid, &cfg.gah),
+            dropout,
             cfg: cfg.clone(),
         })
     }
 
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
+    }
+
+    /// The dropout switch of every transformer layer of the network (`model.dropout`): off
+    /// unless a training pass holds [`Dropout::train`]'s guard.
+    pub fn dropout(&self) -> &Dropout {
+        &self.dropout
     }
 
     /// A fresh episode memory.
@@ -207,7 +251,8 @@ impl StBooster {
     }
 
     /// `Update(G, M, w)`: a visited node at the agent, candidates as ghosts, the panorama into the
-    /// grid. Returns the current node and the ghosts the candidates made or merged into.
+    /// grid. Returns the current node and the ghosts the candidates made or merged into, each
+    /// with the candidates that reached it.
     pub fn update(
         &self,
         topo: &mut TopoMap,
@@ -216,7 +261,7 @@ impl StBooster {
         views: &[f32],
         candidates: &[Candidate],
         step: usize,
-    ) -> (NodeId, Vec<NodeId>) {
+    ) -> (NodeId, CurrentGhosts) {
         let h = self.cfg.hidden;
         let mut mean = vec![0f32; h];
         for v in 0..12 {
@@ -225,14 +270,14 @@ impl StBooster {
             }
         }
         let cur = topo.add_visited(obs.pose.position, step, mean);
-        let mut current = vec![];
-        for c in candidates {
+        let mut current = CurrentGhosts::default();
+        for (k, c) in candidates.iter().enumerate() {
             let (fwd, left) = c.ego();
             let pos = ego_to_world(obs.pose.position, obs.pose.heading, fwd, left);
             let view = view_of_angle(c.angle_rad);
             let id = topo.add_candidate(cur, pos, &views[view * h..(view + 1) * h]);
-            if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) && !current.contains(&id) {
-                current.push(id);
+            if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) {
+                current.push(id, k);
             }
         }
         grid.update(
@@ -256,7 +301,9 @@ impl StBooster {
     }
 
     /// One ST-Booster call on maps `(topo, grid)` seen from `pose`; `live` are this step's view
-    /// embeddings (`[12, h]`, with their graph) so that gradients reach the panorama encoder.
+    /// embeddings (`[12, h]`, with their graph) so that gradients reach the panorama encoder:
+    /// each current ghost's through the views of the `candidates` that reached it (`current`,
+    /// from [`StBooster::update`] on the same `candidates`).
     #[allow(clippy::too_many_arguments)] // the maps, the step's ids and the live features
     pub fn pass(
         &self,
@@ -264,12 +311,13 @@ impl StBooster {
         grid: &GridMap,
         memory_cells: &HashMap<NodeId, Vec<f32>>,
         cur: NodeId,
-        current: &[NodeId],
+        current_ghosts: &CurrentGhosts,
         candidates: &[Candidate],
         pose: &Pose,
         live: &Tensor,
         text: &EncodedText,
     ) -> Result<PassOutput> {
+        let current = current_ghosts.nodes.as_slice();
         let dev = live.device();
         let h = self.cfg.hidden;
         let g = &self.cfg.grid;
@@ -285,11 +333,19 @@ impl StBooster {
             let node = topo.node(id);
             let row = if id == cur {
                 (&row + (&live_mean - live_mean.detach())?)?
-            } else if let Some(k) = current.iter().position(|&c| c == id) {
-                let view = view_of_angle(candidates.get(k).map_or(0.0, |c| c.angle_rad));
+            } else if current.contains(&id) {
+                // the stored value is the running mean over the ghost's k observations; each of
+                // this step's candidates that reached it carries its view's gradient, share 1/k
                 let merged = node.map_or(1, |n| n.positions.len().max(1)) as f64;
-                let l = live.get(view)?;
-                (&row + ((&l - l.detach())? / merged)?)?
+                let mut row = row;
+                for &k in current_ghosts.candidates_of(id) {
+                    let Some(c) = candidates.get(k) else {
+                        continue;
+                    };
+                    let l = live.get(view_of_angle(c.angle_rad))?;
+                    row = (&row + ((&l - l.detach())? / merged)?)?;
+                }
+                row
             } else {
                 row
             };
@@ -316,7 +372,11 @@ impl StBooster {
                 }
             })
             .collect();
-        let steps: Vec<u32> = topo.step_ids().into_iter().map(|s| s as u32).collect();
+        let steps: Vec<u32> = topo
+            .step_ids(self.cfg.step_ids.first())
+            .into_iter()
+            .map(|s| s as u32)
+            .collect();
         let pos: Vec<f32> = topo
             .position_features(cur, pose)
             .into_iter()
@@ -478,7 +538,7 @@ impl StBooster {
         views: &Tensor,
         views_v: &[f32],
         candidates: &[Candidate],
-    ) -> Result<(NodeId, Vec<NodeId>, Vec<PassOutput>)> {
+    ) -> Result<(NodeId, CurrentGhosts, Vec<PassOutput>)> {
         let (cur, cands) = self.update(
             &mut mem.topo,
             &mut mem.grid,
@@ -603,6 +663,7 @@ impl StBooster {
         let out = outs.remove(0);
         let chosen = if gah_only {
             cands
+                .nodes
                 .first()
                 .map(|&id| out.tokens.iter().position(|&t| t == id).unwrap_or(0))
                 .unwrap_or(0)
@@ -814,6 +875,266 @@ mod tests {
             )
         };
         assert_eq!(run(), run());
+    }
+
+    /// A candidate that adds no ghost (it lands on the visited node the agent stands on) does not
+    /// shift the next candidates' view embeddings: each current ghost's gradient reaches the view
+    /// of the candidate that made it, and a view no current ghost faces gets only the current
+    /// node's share (the mean over the 12 views), as every other unused view does.
+    #[test]
+    fn a_skipped_candidate_leaves_each_ghost_its_own_view_gradient() {
+        let cfg = ModelConfig::tiny();
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 4, DType::F32, &Device::Cpu);
+        let net = StBooster::new(vb, &cfg).unwrap();
+        let o = obs(0.0, 0.0, 0.0, 1, &cfg);
+        let (views, _) = net.perceive(&o).unwrap();
+        let views_v: Vec<f32> = views.flatten_all().unwrap().to_vec1().unwrap();
+        let live = candle_core::Var::from_tensor(&views.detach()).unwrap();
+        let cand = |angle_bin: usize, distance_bin: usize| Candidate {
+            angle_bin,
+            distance_bin,
+            angle_rad: cfg.waypoint.bin_angle_rad(angle_bin),
+            distance_m: cfg.waypoint.bin_distance_m(distance_bin),
+            score: 1.0,
+        };
+        // 90°, 0.25 m: on the current node (skipped); 180°, 2 m: a ghost
+        let w = vec![cand(30, 0), cand(60, 7)];
+        let (skipped, made) = (view_of_angle(w[0].angle_rad), view_of_angle(w[1].angle_rad));
+        let unused = (0..12).find(|v| *v != skipped && *v != made).unwrap();
+        let mut mem = net.memory();
+        let (cur, cands) = net.update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0);
+        assert_eq!(
+            cands.nodes.len(),
+            1,
+            "one ghost: the first candidate lands on the visited node"
+        );
+        assert_eq!(cands.candidates, vec![vec![1]]);
+        let t = text(&cfg);
+        let out = net
+            .pass(
+                &mem.topo,
+                &mem.grid,
+                &mem.cell_features,
+                cur,
+                &cands,
+                &w,
+                &o.pose,
+                live.as_tensor(),
+                &t,
+            )
+            .unwrap();
+        let g = out.logits.fused.sum_all().unwrap().backward().unwrap();
+        let g = g.get(live.as_tensor()).unwrap();
+        let row = |v: usize| g.get(v).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(
+            row(skipped),
+            row(unused),
+            "the skipped candidate's view got a ghost's gradient"
+        );
+        assert_ne!(
+            row(made),
+            row(unused),
+            "the ghost's own view got no gradient"
+        );
+        // two candidates of one step merging into one ghost (0° and 3°, 2 m: 0.1 m apart), then a
+        // third one at 180°: the third ghost is reached by candidate 2, not 1
+        let w = vec![cand(0, 7), cand(1, 7), cand(60, 7)];
+        let mut mem = net.memory();
+        let (cur, cands) = net.update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0);
+        assert_eq!(cands.candidates, vec![vec![0, 1], vec![2]]);
+        let out = net
+            .pass(
+                &mem.topo,
+                &mem.grid,
+                &mem.cell_features,
+                cur,
+                &cands,
+                &w,
+                &o.pose,
+                live.as_tensor(),
+                &t,
+            )
+            .unwrap();
+        let g = out.logits.fused.sum_all().unwrap().backward().unwrap();
+        let g = g.get(live.as_tensor()).unwrap();
+        let row = |v: usize| g.get(v).unwrap().to_vec1::<f32>().unwrap();
+        let third = view_of_angle(w[2].angle_rad);
+        let faced: Vec<usize> = w.iter().map(|c| view_of_angle(c.angle_rad)).collect();
+        let unused = (0..12).find(|v| !faced.contains(v)).unwrap();
+        assert_ne!(
+            row(third),
+            row(unused),
+            "the third ghost's view got no gradient"
+        );
+    }
+
+    /// BERT's init for every from-scratch transformer layer and embedding table: the linear maps
+    /// of attention (Q/K/V, output) and of the FFN normal with σ 0.02 and zero biases, LayerNorm
+    /// gain 1 and bias 0, the step and navigability embeddings σ 0.02 (candle's default is N(0, 1)).
+    #[test]
+    fn from_scratch_transformer_layers_and_embeddings_start_as_berts() {
+        let mut cfg = ModelConfig::tiny();
+        // big enough layers for a σ estimate to within a few per cent
+        (cfg.hidden, cfg.ffn, cfg.text_dim) = (64, 128, 64);
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 11, DType::F32, &Device::Cpu);
+        StBooster::new(vb, &cfg).unwrap();
+        let data = vm.data().lock().unwrap();
+        let transformer = |n: &str| {
+            n.contains(".attention.")
+                || n.contains(".cross_attention.")
+                || n.contains(".output.")
+                || n.contains(".intermediate.")
+        };
+        let mut checked = 0;
+        for (name, var) in data.iter() {
+            let v: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let std = (v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            let embedding = name.ends_with("step.weight") || name.ends_with("nav_type.weight");
+            if name.contains("LayerNorm") && transformer(name) {
+                let want = if name.ends_with("weight") { 1.0 } else { 0.0 };
+                assert!(v.iter().all(|x| *x == want), "{name}");
+            } else if transformer(name) && name.ends_with(".bias") {
+                assert!(v.iter().all(|x| *x == 0.0), "{name}: a bias starts at 0");
+            } else if (transformer(name) && name.ends_with(".weight")) || embedding {
+                assert!((std - 0.02).abs() < 0.003, "{name}: σ = {std}");
+            } else {
+                continue;
+            }
+            checked += 1;
+        }
+        // per layer: Q, K, V, output and FFN up / down (weight and bias), 2 LayerNorms
+        assert!(checked >= 16 * 6, "{checked} variables checked");
+    }
+
+    /// Dropout acts in training passes only: two identical short trainings (dropout 0.1, its
+    /// masks seeded by the run's seed and iteration) end with bit-identical weights, which differ
+    /// from those of the same training without dropout; outside a training pass the network's
+    /// outputs are those of the same weights with dropout 0.
+    #[test]
+    fn dropout_acts_in_training_passes_only_and_two_trainings_are_bit_identical() {
+        use crate::train::optim::LrSchedule;
+        use crate::train::state::{select_vars, RunSpec, Trainer};
+        let fixed_text = |cfg: &ModelConfig| {
+            let v: Vec<f32> = (0..5 * cfg.text_dim)
+                .map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0)
+                .collect();
+            EncodedText {
+                tokens: Tensor::from_vec(v, (1, 5, cfg.text_dim), &Device::Cpu).unwrap(),
+                mask: Tensor::ones((1, 5), DType::F32, &Device::Cpu).unwrap(),
+            }
+        };
+        let far = |cfg: &ModelConfig| -> Vec<Candidate> {
+            [(0usize, 7usize), (40, 9), (80, 5)]
+                .iter()
+                .map(|&(a, d)| Candidate {
+                    angle_bin: a,
+                    distance_bin: d,
+                    angle_rad: cfg.waypoint.bin_angle_rad(a),
+                    distance_m: cfg.waypoint.bin_distance_m(d),
+                    score: 1.0,
+                })
+                .collect()
+        };
+        let fused = |net: &StBooster, cfg: &ModelConfig| -> Vec<f32> {
+            let mut mem = net.memory();
+            let w = far(cfg);
+            let opts = DecideOptions {
+                given: Some(&w),
+                ..Default::default()
+            };
+            let o = obs(0.0, 0.0, 0.0, 1, cfg);
+            let (_, out) = net
+                .decide_with(&mut mem, &fixed_text(cfg), &o, opts)
+                .unwrap();
+            out.logits.fused.to_vec1().unwrap()
+        };
+        let train = |p: f64| {
+            let mut cfg = ModelConfig::tiny();
+            cfg.dropout = p;
+            let vm = VarMap::new();
+            let vb = crate::model::init::seeded_builder(&vm, 2, DType::F32, &Device::Cpu);
+            let net = StBooster::new(vb, &cfg).unwrap();
+            let dir = tempfile::tempdir().unwrap();
+            let spec = RunSpec {
+                stage: "test",
+                dir: dir.path(),
+                resume: false,
+                schedule: LrSchedule {
+                    peak: 1e-2,
+                    warmup: 0,
+                    total: 3,
+                    floor: 1.0,
+                },
+                clip: 5.0,
+                weight_decay: 0.01,
+                seed: 7,
+                config_json: "{}",
+            };
+            let mut tr = Trainer::open(spec, &vm, select_vars(&vm, &[""], &[])).unwrap();
+            while tr.iteration < 3 {
+                let guard = net.dropout().train(tr.dropout_seed());
+                assert!(net.dropout().is_training());
+                let mut mem = net.memory();
+                let w = far(&cfg);
+                let opts = DecideOptions {
+                    given: Some(&w),
+                    ..Default::default()
+                };
+                let o = obs(0.0, 0.0, 0.0, 1, &cfg);
+                let (_, out) = net
+                    .decide_with(&mut mem, &fixed_text(&cfg), &o, opts)
+                    .unwrap();
+                let last = out.tokens.len() - 1;
+                let loss = log_softmax(&out.logits.fused, D::Minus1)
+                    .unwrap()
+                    .get(last)
+                    .unwrap()
+                    .neg()
+                    .unwrap();
+                drop(guard);
+                tr.step(&loss, "test").unwrap();
+            }
+            assert!(!net.dropout().is_training());
+            // outside a training pass: the outputs of the same weights with dropout 0
+            let mut c0 = cfg.clone();
+            c0.dropout = 0.0;
+            let net0 = StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &c0)
+                .unwrap();
+            let eval = fused(&net, &cfg);
+            assert_eq!(
+                eval,
+                fused(&net0, &c0),
+                "dropout {p} acted outside training"
+            );
+            let guard = net.dropout().train(1);
+            let in_training = fused(&net, &cfg);
+            drop(guard);
+            assert_eq!(
+                in_training == eval,
+                p == 0.0,
+                "dropout {p} in a training pass"
+            );
+            let data = vm.data().lock().unwrap();
+            let mut names: Vec<&String> = data.keys().collect();
+            names.sort();
+            let weights: Vec<f32> = names
+                .iter()
+                .flat_map(|n| {
+                    data[*n]
+                        .as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+                .collect();
+            weights
+        };
+        let a = train(0.1);
+        assert!(a == train(0.1), "two identical trainings differ");
+        assert!(a != train(0.0), "dropout 0.1 trained as dropout 0 did");
     }
 
     /// Every trainable variable of the network receives a non-zero gradient from the training

@@ -70,15 +70,67 @@ pub struct ModelConfig {
     /// of a checkpoint's config at `false`, so checkpoints from before it read the same.
     #[serde(default, skip_serializing_if = "is_false")]
     pub goal_room: bool,
+    /// Dropout in the from-scratch transformer layers (attention probabilities, attention and
+    /// FFN outputs before the residual), in training passes only (SPEC §3: 0.1, the default).
+    /// Changes no weight, so it is left out of a checkpoint's config at its default and not
+    /// compared when a checkpoint loads.
+    #[serde(
+        default = "default_dropout",
+        skip_serializing_if = "is_default_dropout"
+    )]
+    pub dropout: f64,
     /// The landmark head of pretraining's landmark grounding (`train.pretrain.landmark`;
     /// `landmark.*`, a linear layer on `G̃^f`'s tokens; navigation never reads it). Left out
     /// of a checkpoint's config at `false`, as `goal_room`.
     #[serde(default, skip_serializing_if = "is_false")]
     pub landmark: bool,
+    /// The visited nodes' step-embedding ids. `from_one` (DUET's and ETPNav's `t + 1`) keeps
+    /// them apart from the ghosts' and the stop node's 0; `legacy` (the first decision's node at
+    /// 0 too) is what checkpoints before the fix were trained with, and is left out of a
+    /// checkpoint's config so theirs compare equal: a legacy checkpoint is refused under
+    /// `from_one`, since its step embeddings learnt the other ids.
+    #[serde(default, skip_serializing_if = "StepIds::is_legacy")]
+    pub step_ids: StepIds,
+}
+
+/// `model.step_ids`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepIds {
+    /// A visited node's id is its creation step (0 at the first decision, as ghosts and stop).
+    #[default]
+    Legacy,
+    /// A visited node's id is its creation step + 1.
+    FromOne,
+}
+
+impl StepIds {
+    fn is_legacy(&self) -> bool {
+        *self == StepIds::Legacy
+    }
+
+    /// The id of the first decision's visited node.
+    pub fn first(self) -> usize {
+        match self {
+            StepIds::Legacy => 0,
+            StepIds::FromOne => 1,
+        }
+    }
 }
 
 fn is_false(b: &bool) -> bool {
     !*b
+}
+
+/// SPEC §3's transformer dropout.
+pub const DEFAULT_DROPOUT: f64 = 0.1;
+
+fn default_dropout() -> f64 {
+    DEFAULT_DROPOUT
+}
+
+fn is_default_dropout(p: &f64) -> bool {
+    *p == DEFAULT_DROPOUT
 }
 
 /// `model.mlm_context`.
@@ -155,7 +207,9 @@ impl ModelConfig {
             ablation: Ablation::default(),
             mlm_context: MlmContext::Text,
             goal_room: false,
+            dropout: DEFAULT_DROPOUT,
             landmark: false,
+            step_ids: StepIds::FromOne,
         }
     }
 }

@@ -312,6 +312,8 @@ pub fn finetune(
     while tr.iteration < fc.iterations {
         let t0 = Instant::now();
         let ratio = teacher_ratio(tr.iteration, fc.teacher_interval);
+        // the transformer layers' dropout, for this step's episodes only (not its validation)
+        let dropout = agent.net.dropout().train(tr.dropout_seed());
         let mut gb = GradBatch::default();
         let mut outs = Vec::with_capacity(fc.batch);
         let mut names = Vec::with_capacity(fc.batch);
@@ -344,6 +346,7 @@ pub fn finetune(
             names.push((ep.episode_id.to_string(), batch));
             outs.push(out);
         }
+        drop(dropout);
         if gb.len == 0 {
             continue;
         }

@@ -500,6 +500,9 @@ pub fn pretrain(
     };
     while tr.iteration < pc.iterations {
         let t0 = Instant::now();
+        // the transformer layers' dropout, for this step's passes only (one seeded stream
+        // over its B rollouts)
+        let dropout = agent.net.dropout().train(tr.dropout_seed());
         let mut gb = GradBatch::default();
         let mut items: Vec<Item> = Vec::with_capacity(pc.batch);
         let mut forward_s = 0.0;
@@ -566,6 +569,7 @@ pub fn pretrain(
             }
             items.push(item);
         }
+        drop(dropout);
         if gb.len == 0 {
             continue;
         }
