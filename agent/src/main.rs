@@ -125,6 +125,17 @@ struct GenerateArgs {
     aug_paths_per_house: usize,
     #[arg(long, default_value_t = GenerateOptions::default().instructions_per_path)]
     instructions_per_path: usize,
+    /// Train / train_aug start poses shared by 2-4 goals (`false`: one path per start).
+    #[arg(long, default_value_t = GenerateOptions::default().shared_starts, action = clap::ArgAction::Set)]
+    shared_starts: bool,
+    /// Per-house floor and wall looks in the train houses (`false`: every kind's canonical look).
+    #[arg(long, default_value_t = GenerateOptions::default().train_appearance, action = clap::ArgAction::Set)]
+    train_appearance: bool,
+    /// Houses of the `val_select` split (checkpoint selection, never reported).
+    #[arg(long, default_value_t = GenerateOptions::default().val_select_houses)]
+    val_select_houses: usize,
+    #[arg(long, default_value_t = GenerateOptions::default().val_select_paths_per_house)]
+    val_select_paths_per_house: usize,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Skip generation when DIR already holds a set made with the same options and generator.
@@ -391,6 +402,10 @@ fn scenes_generate(a: GenerateArgs) -> Result<ExitCode> {
         eval_paths_per_house: a.eval_paths_per_house,
         aug_paths_per_house: a.aug_paths_per_house,
         instructions_per_path: a.instructions_per_path,
+        shared_starts: a.shared_starts,
+        train_appearance: a.train_appearance,
+        val_select_houses: a.val_select_houses,
+        val_select_paths_per_house: a.val_select_paths_per_house,
         threads: a.threads.max(1),
         ..GenerateOptions::default()
     };
@@ -404,7 +419,7 @@ fn scenes_generate(a: GenerateArgs) -> Result<ExitCode> {
         }
     }
     let start = Instant::now();
-    let total = (opts.train_houses + opts.val_unseen_houses + opts.test_houses) as u64;
+    let total = opts.total_houses() as u64;
     let pb = progress_bar(total, "houses");
     let plain = pb.is_hidden();
     let manifest = generate::generate(&a.out, &opts, &|done, total| {

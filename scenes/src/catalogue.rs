@@ -82,6 +82,123 @@ impl RoomKind {
         }
     }
 
+    /// The kind's canonical look: its floor and wall as the val_unseen / test houses (and every
+    /// house generated without per-house appearance) show them.
+    pub fn default_look(self) -> KindLook {
+        KindLook {
+            kind: self,
+            floor_texture: self.floor_texture().to_string(),
+            floor_rgb: self.floor_colours(),
+            wall_rgb: self.wall_colour(),
+        }
+    }
+
+    /// The kind's plausible floor materials: `(MuJoCo builtin, two linear RGB colours)`. The
+    /// canonical one ([`RoomKind::default_look`]) is first; a house with its own appearance draws
+    /// one of them per kind and jitters its colours.
+    pub fn floor_materials(self) -> &'static [(&'static str, [[f32; 3]; 2])] {
+        match self {
+            // wood of several shades, a beige carpet, a grey carpet
+            RoomKind::LivingRoom => &[
+                ("gradient", [[0.55, 0.38, 0.22], [0.48, 0.32, 0.18]]),
+                ("gradient", [[0.68, 0.52, 0.34], [0.62, 0.46, 0.29]]),
+                ("gradient", [[0.40, 0.26, 0.15], [0.35, 0.22, 0.12]]),
+                ("flat", [[0.72, 0.66, 0.55], [0.66, 0.60, 0.50]]),
+                ("flat", [[0.50, 0.50, 0.50], [0.45, 0.45, 0.46]]),
+            ],
+            // light and dark tiles, a terracotta tile, stone
+            RoomKind::Kitchen => &[
+                ("checker", [[0.85, 0.85, 0.82], [0.25, 0.25, 0.28]]),
+                ("checker", [[0.90, 0.88, 0.80], [0.70, 0.66, 0.58]]),
+                ("checker", [[0.70, 0.40, 0.28], [0.62, 0.34, 0.24]]),
+                ("flat", [[0.60, 0.60, 0.58], [0.52, 0.52, 0.50]]),
+            ],
+            // light wood, carpets
+            RoomKind::Bedroom => &[
+                ("gradient", [[0.62, 0.50, 0.40], [0.58, 0.46, 0.36]]),
+                ("gradient", [[0.75, 0.62, 0.45], [0.70, 0.57, 0.40]]),
+                ("flat", [[0.55, 0.58, 0.66], [0.50, 0.53, 0.60]]),
+                ("flat", [[0.78, 0.72, 0.64], [0.72, 0.66, 0.58]]),
+            ],
+            // tiles: white and blue, white and grey, mint
+            RoomKind::Bathroom => &[
+                ("checker", [[0.80, 0.90, 0.95], [0.60, 0.75, 0.85]]),
+                ("checker", [[0.92, 0.92, 0.92], [0.62, 0.62, 0.64]]),
+                ("checker", [[0.78, 0.92, 0.84], [0.60, 0.80, 0.70]]),
+                ("checker", [[0.95, 0.95, 0.95], [0.20, 0.22, 0.25]]),
+            ],
+            // dark and medium wood, stone
+            RoomKind::DiningRoom => &[
+                ("gradient", [[0.45, 0.28, 0.16], [0.40, 0.24, 0.13]]),
+                ("gradient", [[0.58, 0.40, 0.24], [0.52, 0.35, 0.20]]),
+                ("gradient", [[0.32, 0.20, 0.12], [0.28, 0.17, 0.10]]),
+                ("checker", [[0.66, 0.60, 0.52], [0.58, 0.52, 0.45]]),
+            ],
+            // office carpets, wood
+            RoomKind::Office => &[
+                ("gradient", [[0.35, 0.37, 0.42], [0.30, 0.32, 0.37]]),
+                ("flat", [[0.30, 0.34, 0.45], [0.26, 0.30, 0.40]]),
+                ("flat", [[0.42, 0.42, 0.40], [0.38, 0.38, 0.36]]),
+                ("gradient", [[0.55, 0.40, 0.26], [0.50, 0.35, 0.22]]),
+            ],
+            // stone, tiles, wood
+            RoomKind::Hallway => &[
+                ("gradient", [[0.70, 0.66, 0.58], [0.62, 0.58, 0.50]]),
+                ("checker", [[0.75, 0.72, 0.66], [0.55, 0.52, 0.48]]),
+                ("gradient", [[0.58, 0.44, 0.30], [0.52, 0.39, 0.26]]),
+                ("flat", [[0.62, 0.62, 0.60], [0.56, 0.56, 0.54]]),
+            ],
+        }
+    }
+
+    /// The kind's plausible wall paints (linear RGB), the canonical one first.
+    pub fn wall_paints(self) -> &'static [[f32; 3]] {
+        match self {
+            RoomKind::LivingRoom => &[
+                [0.93, 0.88, 0.78],
+                [0.95, 0.93, 0.88],
+                [0.86, 0.80, 0.68],
+                [0.84, 0.86, 0.78],
+            ],
+            RoomKind::Kitchen => &[
+                [0.95, 0.95, 0.90],
+                [0.96, 0.92, 0.76],
+                [0.90, 0.94, 0.92],
+                [0.98, 0.98, 0.98],
+            ],
+            RoomKind::Bedroom => &[
+                [0.78, 0.84, 0.92],
+                [0.86, 0.80, 0.90],
+                [0.94, 0.90, 0.84],
+                [0.80, 0.88, 0.84],
+            ],
+            RoomKind::Bathroom => &[
+                [0.88, 0.96, 0.96],
+                [0.96, 0.96, 0.96],
+                [0.84, 0.90, 0.96],
+                [0.90, 0.96, 0.88],
+            ],
+            RoomKind::DiningRoom => &[
+                [0.92, 0.80, 0.70],
+                [0.86, 0.72, 0.62],
+                [0.94, 0.90, 0.80],
+                [0.82, 0.84, 0.74],
+            ],
+            RoomKind::Office => &[
+                [0.85, 0.90, 0.80],
+                [0.88, 0.88, 0.86],
+                [0.80, 0.84, 0.90],
+                [0.92, 0.88, 0.80],
+            ],
+            RoomKind::Hallway => &[
+                [0.90, 0.90, 0.88],
+                [0.94, 0.91, 0.84],
+                [0.84, 0.84, 0.84],
+                [0.90, 0.86, 0.80],
+            ],
+        }
+    }
+
     /// Furniture that must be in a room of this kind, then optional furniture.
     pub fn furniture(self) -> (&'static [FurnitureKind], &'static [FurnitureKind]) {
         use FurnitureKind::*;
@@ -98,6 +215,19 @@ impl RoomKind {
             RoomKind::Hallway => (&[], &[Plant, Console, Lamp, Bench]),
         }
     }
+}
+
+/// How the rooms of one kind look in one house: the floor's texture builtin and two colours, the
+/// wall paint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KindLook {
+    pub kind: RoomKind,
+    /// MuJoCo `builtin` of the floor texture (`gradient`, `checker`, `flat`).
+    pub floor_texture: String,
+    /// Linear RGB.
+    pub floor_rgb: [[f32; 3]; 2],
+    /// Linear RGB.
+    pub wall_rgb: [f32; 3],
 }
 
 /// The colour palette: names instructions use, with linear RGB.

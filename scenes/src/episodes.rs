@@ -104,6 +104,34 @@ impl Vocab {
         }
     }
 
+    /// This vocabulary with the words of `words` that it lacks appended (sorted, deduplicated):
+    /// every word it has keeps its id.
+    pub fn extended<'a>(&self, words: impl IntoIterator<Item = &'a str>) -> Vocab {
+        let mut new: Vec<String> = words
+            .into_iter()
+            .filter(|w| !self.stoi.contains_key(*w))
+            .map(str::to_string)
+            .collect();
+        new.sort();
+        new.dedup();
+        let mut itos = self.itos.clone();
+        itos.extend(new);
+        let stoi: BTreeMap<String, i64> = itos
+            .iter()
+            .enumerate()
+            .map(|(i, w)| (w.clone(), i as i64))
+            .collect();
+        Vocab {
+            word_list: itos.clone(),
+            word2idx_dict: stoi.clone(),
+            num_vocab: itos.len(),
+            itos,
+            stoi,
+            unk_index: self.unk_index,
+            pad_index: self.pad_index,
+        }
+    }
+
     /// Token ids of `text`, padded with `<PAD>` to `len` (R2R-CE: 200).
     pub fn encode(&self, text: &str, len: usize) -> Vec<i64> {
         let mut ids: Vec<i64> = tokenize(text)
@@ -272,6 +300,21 @@ fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_extended_vocabulary_keeps_every_id() {
+        let v = Vocab::build(["walk", "the", "kitchen"]);
+        let e = v.extended(["zebra", "apple", "the", "apple"]);
+        for (w, i) in &v.stoi {
+            assert_eq!(e.stoi[w], *i, "{w}");
+        }
+        assert_eq!(e.itos[v.itos.len()..], ["apple", "zebra"]);
+        assert_eq!(e.num_vocab, v.num_vocab + 2);
+        assert_eq!(
+            e.encode("the apple", 3),
+            vec![v.stoi["the"], e.stoi["apple"], 0]
+        );
+    }
 
     /// An excerpt written by hand in exactly the R2R-CE v1-3 schema (integer ids, vocabulary
     /// block, tokens padded to 200 in the real files).

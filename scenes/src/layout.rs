@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::catalogue::{FurnitureKind, Part, Placement, RoomKind, Tint, PALETTE};
+use crate::catalogue::{FurnitureKind, KindLook, Part, Placement, RoomKind, Tint, PALETTE};
 use crate::geometry::{r4, Footprint, Rect, P2};
 
 /// Thickness of one room's wall skin; two adjacent rooms give a 0.1 m wall.
@@ -139,9 +139,55 @@ pub struct House {
     pub doors: Vec<Door>,
     pub walls: Vec<WallPiece>,
     pub furniture: Vec<Furniture>,
+    /// The house's own floor and wall look per room kind, when it has one (train houses, drawn
+    /// by [`House::draw_appearance`]); absent: every kind's canonical look
+    /// ([`RoomKind::default_look`]), as in the val_unseen and test houses.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub appearance: Option<Vec<KindLook>>,
 }
 
 impl House {
+    /// How rooms of `kind` look in this house.
+    pub fn look(&self, kind: RoomKind) -> KindLook {
+        self.appearance
+            .as_ref()
+            .and_then(|a| a.iter().find(|l| l.kind == kind))
+            .cloned()
+            .unwrap_or_else(|| kind.default_look())
+    }
+
+    /// Draws the house's own look for every room kind it has, from `rng` alone: one of the kind's
+    /// floor materials and wall paints ([`RoomKind::floor_materials`], [`RoomKind::wall_paints`]),
+    /// the floor's brightness scaled by 0.88–1.12 and every colour channel moved by up to ±0.03,
+    /// so a kind looks different from house to house and stays recognisable. Geometry, furniture
+    /// and their colours (which instructions name) are untouched.
+    pub fn draw_appearance<R: Rng>(&mut self, rng: &mut R) {
+        let mut kinds: Vec<RoomKind> = self.rooms.iter().map(|r| r.kind).collect();
+        kinds.sort();
+        kinds.dedup();
+        let c3 = |v: f32| (v.clamp(0.0, 1.0) * 1000.0).round() / 1000.0;
+        let looks = kinds
+            .into_iter()
+            .map(|kind| {
+                let floors = kind.floor_materials();
+                let (texture, rgb) = floors[rng.gen_range(0..floors.len())];
+                let bright: f32 = rng.gen_range(0.88..1.12);
+                let tint: [f32; 3] = std::array::from_fn(|_| rng.gen_range(-0.03..0.03));
+                let floor_rgb = rgb.map(|c| std::array::from_fn(|i| c3(c[i] * bright + tint[i])));
+                let paints = kind.wall_paints();
+                let paint = paints[rng.gen_range(0..paints.len())];
+                let wall_rgb = std::array::from_fn(|i| c3(paint[i] + rng.gen_range(-0.03..0.03)));
+                KindLook {
+                    kind,
+                    floor_texture: texture.to_string(),
+                    floor_rgb,
+                    wall_rgb,
+                }
+            })
+            .collect();
+        self.appearance = Some(looks);
+    }
+
     /// All obstacle footprints (walls and blocking furniture parts).
     pub fn obstacles(&self) -> Vec<Footprint> {
         let mut v: Vec<Footprint> = self
@@ -329,6 +375,7 @@ fn try_generate(scene_id: &str, seed: u64, rng: &mut ChaCha8Rng) -> Option<House
         doors,
         walls,
         furniture: vec![],
+        appearance: None,
     };
     place_furniture(&mut house, rng);
     Some(house)
@@ -706,6 +753,50 @@ fn room_connected(inner: &Rect, furniture: &[Furniture], door_pts: &[P2]) -> boo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_drawn_look_varies_by_house_within_the_kind_and_is_reproducible() {
+        use crate::mjcf::house_mjcf;
+        let plain = House::generate("h", 3);
+        assert!(plain.appearance.is_none());
+        for r in &plain.rooms {
+            assert_eq!(plain.look(r.kind), r.kind.default_look());
+        }
+        let draw = |salt: u64| {
+            let mut h = plain.clone();
+            h.draw_appearance(&mut ChaCha8Rng::seed_from_u64(salt));
+            h
+        };
+        let (a, b, c) = (draw(1), draw(1), draw(2));
+        assert_eq!(a.appearance, b.appearance);
+        assert_eq!(house_mjcf(&a), house_mjcf(&b));
+        assert_ne!(a.appearance, c.appearance);
+        assert_ne!(house_mjcf(&a), house_mjcf(&plain));
+        for r in &a.rooms {
+            let look = a.look(r.kind);
+            // one of the kind's materials, its colours moved by at most ±12% and ±0.03
+            let floors = r.kind.floor_materials();
+            assert!(floors.iter().any(|(tex, rgb)| {
+                *tex == look.floor_texture
+                    && (0..2).all(|k| {
+                        (0..3).all(|i| {
+                            let (v, c) = (look.floor_rgb[k][i], rgb[k][i]);
+                            v >= (c * 0.88 - 0.031).max(0.0) && v <= (c * 1.12 + 0.031).min(1.0)
+                        })
+                    })
+            }));
+            assert!(r
+                .kind
+                .wall_paints()
+                .iter()
+                .any(|p| { (0..3).all(|i| (look.wall_rgb[i] - p[i]).abs() <= 0.031) }));
+        }
+        // serialised only when present: a house without its own look keeps version 1's JSON
+        let json = serde_json::to_string(&plain).unwrap();
+        assert!(!json.contains("appearance"));
+        let back: House = serde_json::from_str(&serde_json::to_string(&a).unwrap()).unwrap();
+        assert_eq!(back.appearance, a.appearance);
+    }
 
     #[test]
     fn houses_are_deterministic_and_valid() {

@@ -35,11 +35,12 @@ pub fn house_mjcf(house: &House) -> String {
     kinds.dedup();
     for k in &kinds {
         let name = format!("{k:?}").to_lowercase();
-        let [c1, c2] = k.floor_colours();
+        let look = house.look(*k);
+        let [c1, c2] = look.floor_rgb;
         let _ = writeln!(
             s,
             "    <texture name=\"floor_{name}\" type=\"2d\" builtin=\"{}\" rgb1=\"{}\" rgb2=\"{}\" mark=\"random\" random=\"0.03\" markrgb=\"{}\" width=\"128\" height=\"128\"/>",
-            k.floor_texture(),
+            look.floor_texture,
             rgb(c1),
             rgb(c2),
             rgb(c2)
@@ -48,7 +49,7 @@ pub fn house_mjcf(house: &House) -> String {
             s,
             "    <material name=\"floor_{name}\" texture=\"floor_{name}\" texrepeat=\"2 2\" texuniform=\"true\"/>"
         );
-        let w = k.wall_colour();
+        let w = look.wall_rgb;
         let _ = writeln!(
             s,
             "    <texture name=\"wall_{name}\" type=\"2d\" builtin=\"flat\" rgb1=\"{}\" mark=\"random\" random=\"0.02\" markrgb=\"{}\" width=\"64\" height=\"64\"/>",

@@ -32,6 +32,8 @@ pub fn small_options(seed: u64) -> GenerateOptions {
         eval_paths_per_house: 2,
         aug_paths_per_house: 1,
         instructions_per_path: 2,
+        val_select_houses: 1,
+        val_select_paths_per_house: 2,
         ..GenerateOptions::default()
     }
 }

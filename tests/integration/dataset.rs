@@ -4,7 +4,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use stbooster_scenes::episodes::{load_ground_truth, load_split};
-use stbooster_scenes::generate::{episodes_dir, generate, scene_dir, SPLITS, TRAIN_AUG};
+use stbooster_scenes::generate::{
+    episodes_dir, generate, scene_dir, GenerateOptions, SPLITS, TRAIN_AUG, VAL_SELECT,
+};
 use stbooster_scenes::NavGrid;
 use stbooster_scenes::P2;
 
@@ -144,13 +146,22 @@ fn episodes_follow_the_spec() {
             "{split}: {by_traj:?}"
         );
     }
-    // unseen houses are not train houses
-    let train = load_split(&episodes_dir(data), "train").unwrap();
-    let unseen = load_split(&episodes_dir(data), "val_unseen").unwrap();
-    assert!(unseen
-        .episodes
-        .iter()
-        .all(|u| train.episodes.iter().all(|t| t.scene_id != u.scene_id)));
+    // unseen houses are not train houses, and the val_select houses are none of the others
+    let houses = |split: &str| -> std::collections::BTreeSet<String> {
+        let f = load_split(&episodes_dir(data), split).unwrap();
+        f.episodes.iter().map(|e| e.scene_id.clone()).collect()
+    };
+    let (train, unseen, test, select) = (
+        houses("train"),
+        houses("val_unseen"),
+        houses("test"),
+        houses(VAL_SELECT),
+    );
+    assert!(train.is_disjoint(&unseen));
+    assert!(!select.is_empty());
+    for other in [&train, &unseen, &test] {
+        assert!(select.is_disjoint(other), "{select:?} / {other:?}");
+    }
 }
 
 #[test]
@@ -170,4 +181,196 @@ fn the_default_set_is_big_enough_to_train_on() {
         uh >= 8 && ue >= 100,
         "val_unseen: {uh} houses, {ue} episodes"
     );
+}
+
+/// Start poses of a split: (scene, start position and rotation in mm / 1e-6) → its trajectories'
+/// goals (mm) and instructions.
+type Starts = BTreeMap<(String, [i64; 7]), BTreeMap<String, ([i64; 2], Vec<String>)>>;
+
+fn start_poses(data: &Path, split: &str) -> Starts {
+    let file = load_split(&episodes_dir(data), split).unwrap();
+    let mut out: Starts = BTreeMap::new();
+    for e in &file.episodes {
+        let p = e.start_position;
+        let r = e.start_rotation;
+        let key = [
+            (p[0] * 1e3).round() as i64,
+            (p[1] * 1e3).round() as i64,
+            (p[2] * 1e3).round() as i64,
+            (r[0] * 1e6).round() as i64,
+            (r[1] * 1e6).round() as i64,
+            (r[2] * 1e6).round() as i64,
+            (r[3] * 1e6).round() as i64,
+        ];
+        let g = e.goals[0].position;
+        let goal = [(g[0] * 1e3).round() as i64, (g[2] * 1e3).round() as i64];
+        out.entry((e.scene_id.clone(), key))
+            .or_default()
+            .entry(e.trajectory_id.to_string())
+            .or_insert((goal, vec![]))
+            .1
+            .push(e.instruction.instruction_text.clone());
+    }
+    out
+}
+
+#[test]
+fn most_train_start_poses_lead_to_two_to_four_goals_told_apart_by_words_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = GenerateOptions {
+        seed: 7,
+        train_houses: 8,
+        val_unseen_houses: 1,
+        test_houses: 1,
+        aug_paths_per_house: 8,
+        val_select_houses: 1,
+        ..GenerateOptions::default()
+    };
+    let manifest = generate(dir.path(), &opts, &|_, _| {}).unwrap();
+    for split in ["train", TRAIN_AUG] {
+        let starts = start_poses(dir.path(), split);
+        let paths: usize = starts.values().map(BTreeMap::len).sum();
+        let shared = starts.values().filter(|t| t.len() >= 2).count();
+        assert!(
+            shared * 2 >= starts.len(),
+            "{split}: {shared} of {} start poses shared",
+            starts.len()
+        );
+        // the split keeps its size: about the 8 paths per house it was asked for
+        assert!(
+            paths * 10 >= opts.train_houses * 8 * 9,
+            "{split}: {paths} paths"
+        );
+        for ((scene, _), trajs) in &starts {
+            assert!(
+                trajs.len() <= 4,
+                "{scene}: {} goals from one start",
+                trajs.len()
+            );
+            let goals: Vec<[i64; 2]> = trajs.values().map(|t| t.0).collect();
+            for (i, a) in goals.iter().enumerate() {
+                for b in &goals[i + 1..] {
+                    let d = (((a[0] - b[0]).pow(2) + (a[1] - b[1]).pow(2)) as f64).sqrt();
+                    assert!(
+                        d > 3000.0,
+                        "{scene}: goals {a:?} and {b:?} are {d} mm apart"
+                    );
+                }
+            }
+            // each path its own three phrasings, none shared with another goal of the start
+            let mut all: Vec<&String> = trajs.values().flat_map(|t| &t.1).collect();
+            assert!(trajs.values().all(|t| t.1.len() == 3));
+            let n = all.len();
+            all.sort();
+            all.dedup();
+            assert_eq!(all.len(), n, "{scene}: an instruction repeats across goals");
+        }
+        let count = manifest.splits.iter().find(|s| s.split == split).unwrap();
+        assert_eq!(count.start_poses, starts.len(), "{count:?}");
+        assert_eq!(count.shared_start_poses, shared, "{count:?}");
+        assert_eq!(count.trajectories, paths);
+    }
+    // without the option, one path per start as before
+    let off = tempfile::tempdir().unwrap();
+    generate(
+        off.path(),
+        &GenerateOptions {
+            shared_starts: false,
+            ..opts.clone()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    let starts = start_poses(off.path(), "train");
+    assert!(starts.values().all(|t| t.len() == 1));
+    // val_seen / val_unseen / test / val_select do not depend on the option
+    for split in ["val_seen", "val_unseen", "test", VAL_SELECT] {
+        for name in [format!("{split}.json.gz"), format!("{split}_gt.json.gz")] {
+            let rel = Path::new(split).join(&name);
+            let a = std::fs::read(episodes_dir(dir.path()).join(&rel)).unwrap();
+            let b = std::fs::read(episodes_dir(off.path()).join(&rel)).unwrap();
+            assert!(a == b, "{} depends on shared_starts", rel.display());
+        }
+    }
+}
+
+/// SHA-256 (hex) of `bytes`.
+fn sha256(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// The default set's val_seen, val_unseen and test files as generator version 1 (commit 12360a7,
+/// `stbooster scenes generate --out data --seed 7`) wrote them: every result stays comparable.
+const VERSION_1_DIGESTS: &[(&str, &str)] = &[
+    (
+        "episodes/val_seen/val_seen.json.gz",
+        "0792e9b9a3de678ccc003ab4f934daa7ccd10bea75ff2267861c92ecc8062cf7",
+    ),
+    (
+        "episodes/val_seen/val_seen_gt.json.gz",
+        "146a0b73acb504291b6f97cc03465a229a0f60b2fbe27867441baa9e9ab33083",
+    ),
+    (
+        "episodes/val_unseen/val_unseen.json.gz",
+        "4c290039f406ae5b5cac24f44c2fbb1fbd6e861b30c4581365fb9a0e788c8899",
+    ),
+    (
+        "episodes/val_unseen/val_unseen_gt.json.gz",
+        "c00482a0d75a4bc573220850713b0877475f28b1d3f3b1e87fef979ed3857739",
+    ),
+    (
+        "episodes/test/test.json.gz",
+        "cdb49148892ca09dea5b96ce89f94b396f6d6088ebd9618da7f59219a3eb6939",
+    ),
+    (
+        "episodes/test/test_gt.json.gz",
+        "c0205296540e04c6483021336a774c6546bbfeeea19ce70899e2f3ec21eb9c42",
+    ),
+    (
+        "scenes of val_unseen and test",
+        "9f00271c7da67e148269b468bc5fca33aa43fbcb6df3a8aa0c5ff14cd67daa92",
+    ),
+];
+
+#[test]
+fn val_seen_val_unseen_and_test_keep_the_bytes_of_generator_version_1() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = GenerateOptions::default();
+    let manifest = generate(dir.path(), &opts, &|_, _| {}).unwrap();
+    let data = dir.path();
+    let mut digests: Vec<(String, String)> = vec![];
+    for split in ["val_seen", "val_unseen", "test"] {
+        for name in [format!("{split}.json.gz"), format!("{split}_gt.json.gz")] {
+            let rel = format!("episodes/{split}/{name}");
+            digests.push((
+                rel.clone(),
+                sha256(&std::fs::read(data.join(&rel)).unwrap()),
+            ));
+        }
+    }
+    // the val_unseen and test houses' scene files, in scene order, as one digest
+    let mut scenes: Vec<String> = vec![];
+    for split in ["val_unseen", "test"] {
+        let f = load_split(&episodes_dir(data), split).unwrap();
+        scenes.extend(f.episodes.iter().map(|e| e.scene_id.clone()));
+    }
+    scenes.sort();
+    scenes.dedup();
+    let mut all = vec![];
+    for s in &scenes {
+        for (name, bytes) in files(&scene_dir(data, s)) {
+            all.extend(format!("{s}/{name}\n").into_bytes());
+            all.extend(bytes);
+        }
+    }
+    digests.push(("scenes of val_unseen and test".into(), sha256(&all)));
+    let want: Vec<(String, String)> = VERSION_1_DIGESTS
+        .iter()
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .collect();
+    assert_eq!(digests, want, "{:#?}", manifest.splits);
 }
