@@ -32,6 +32,10 @@ pub fn small_options(seed: u64) -> GenerateOptions {
         eval_paths_per_house: 2,
         aug_paths_per_house: 1,
         instructions_per_path: 2,
+        // one path per start, as generator version 1: tests written against this set's train
+        // instructions (the probe's direction words) keep their episodes; shared starts have
+        // their own test (dataset.rs)
+        shared_starts: false,
         val_select_houses: 1,
         val_select_paths_per_house: 2,
         ..GenerateOptions::default()
