@@ -120,12 +120,13 @@ impl RoomKind {
                 ("flat", [[0.55, 0.58, 0.66], [0.50, 0.53, 0.60]]),
                 ("flat", [[0.78, 0.72, 0.64], [0.72, 0.66, 0.58]]),
             ],
-            // tiles: white and blue, white and grey, mint
+            // light tiles: white and blue, white and grey, mint, pale grey-blue (no dark and
+            // light checker: that is the kitchen's canonical floor)
             RoomKind::Bathroom => &[
                 ("checker", [[0.80, 0.90, 0.95], [0.60, 0.75, 0.85]]),
                 ("checker", [[0.92, 0.92, 0.92], [0.62, 0.62, 0.64]]),
                 ("checker", [[0.78, 0.92, 0.84], [0.60, 0.80, 0.70]]),
-                ("checker", [[0.95, 0.95, 0.95], [0.20, 0.22, 0.25]]),
+                ("checker", [[0.85, 0.88, 0.92], [0.70, 0.76, 0.84]]),
             ],
             // dark and medium wood, stone
             RoomKind::DiningRoom => &[
