@@ -427,6 +427,7 @@ mod tests {
                 eval_paths_per_house: 3,
                 aug_paths_per_house: 0,
                 instructions_per_path: 1,
+                val_select_houses: 1,
                 ..GenerateOptions::default()
             };
             generate(&dir, &opts, &|_, _| {}).unwrap();
