@@ -211,13 +211,18 @@ pub fn split_paths(episodes_dir: &Path, split: &str) -> (PathBuf, PathBuf) {
 }
 
 /// Loads a split's episodes and checks what serde cannot: finite numbers, non-empty goals and
-/// reference paths.
+/// reference paths, unique episode ids, a non-negative `info.geodesic_distance`, positive goal
+/// radii and start heights within [`MAX_ABS_HEIGHT_M`].
 pub fn load_split(episodes_dir: &Path, split: &str) -> Result<EpisodeFile> {
     let (path, _) = split_paths(episodes_dir, split);
     let file: EpisodeFile = read_json(&path)?;
     validate(&path, &file)?;
     Ok(file)
 }
+
+/// The largest height (habitat `y`, metres) a start position may have: Matterport3D's
+/// buildings span a few storeys, the generated houses one floor at 0.
+pub const MAX_ABS_HEIGHT_M: f64 = 100.0;
 
 /// Loads a split's dense ground truth.
 pub fn load_ground_truth(
@@ -229,6 +234,8 @@ pub fn load_ground_truth(
 }
 
 fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
+    // by the id's text, which is how runs and ground truth key episodes (1 and "1" are one id)
+    let mut seen: std::collections::HashMap<String, usize> = Default::default();
     for (i, ep) in file.episodes.iter().enumerate() {
         let bad = |field: &str, value: String, message: &str| SceneError::Invalid {
             path: path.to_path_buf(),
@@ -249,6 +256,55 @@ fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
                 "start_rotation",
                 format!("{:?}", ep.start_rotation),
                 "must be a unit quaternion [x, y, z, w]",
+            ));
+        }
+        if let Some(j) = seen.insert(ep.episode_id.to_string(), i) {
+            return Err(bad(
+                "episode_id",
+                ep.episode_id.to_string(),
+                &format!("repeats the id of episodes[{j}]: episode ids must be unique"),
+            ));
+        }
+        if ep.start_position[1].abs() > MAX_ABS_HEIGHT_M {
+            return Err(bad(
+                "start_position",
+                format!("{:?}", ep.start_position),
+                &format!("the height y is more than {MAX_ABS_HEIGHT_M} m from 0: not a floor of any scene"),
+            ));
+        }
+        let d = ep.info.geodesic_distance;
+        if !(d.is_finite() && d >= 0.0) {
+            return Err(bad(
+                "info.geodesic_distance",
+                d.to_string(),
+                "must be a finite distance ≥ 0 (metres)",
+            ));
+        }
+        for (k, g) in ep.goals.iter().enumerate() {
+            if g.position.iter().any(|v| !v.is_finite()) {
+                return Err(bad(
+                    &format!("goals[{k}].position"),
+                    format!("{:?}", g.position),
+                    "must be finite",
+                ));
+            }
+            if let Some(r) = g.radius.filter(|r| !(r.is_finite() && *r > 0.0)) {
+                return Err(bad(
+                    &format!("goals[{k}].radius"),
+                    r.to_string(),
+                    "must be a finite distance > 0 (metres)",
+                ));
+            }
+        }
+        if let Some(k) = ep
+            .reference_path
+            .iter()
+            .position(|q| q.iter().any(|v| !v.is_finite()))
+        {
+            return Err(bad(
+                &format!("reference_path[{k}]"),
+                format!("{:?}", ep.reference_path[k]),
+                "must be finite",
             ));
         }
         if ep.goals.is_empty() {
@@ -327,6 +383,58 @@ mod tests {
         write(dir.path(), "test", &not_unit);
         let err = load_split(dir.path(), "test").unwrap_err().to_string();
         assert!(err.contains("episodes[0].start_rotation"), "{err}");
+    }
+
+    /// Regression (issue 19): repeated ids (a resume then dropped records), a negative
+    /// geodesic distance (SPL −0.1), a negative goal radius and a start 1 km up all loaded.
+    #[test]
+    fn repeated_ids_negative_distances_and_radii_and_absurd_heights_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        // the excerpt's episode twice: the same id
+        let start = R2R_CE.find("{\"episode_id\"").unwrap();
+        let end = R2R_CE.find("], \"instruction_vocab\"").unwrap();
+        let ep = &R2R_CE[start..end];
+        let two = format!("{{\"episodes\": [{ep}, {ep}]}}");
+        write(dir.path(), "dup", &two);
+        let err = load_split(dir.path(), "dup").unwrap_err().to_string();
+        assert!(
+            err.contains("dup.json.gz")
+                && err.contains("episodes[1].episode_id")
+                && err.contains("= 1")
+                && err.contains("episodes[0]"),
+            "{err}"
+        );
+        let cases = [
+            (
+                "\"geodesic_distance\": 9.892542839050293",
+                "\"geodesic_distance\": -1",
+                "episodes[0].info.geodesic_distance",
+            ),
+            (
+                "\"radius\": 3.0",
+                "\"radius\": -3.0",
+                "episodes[0].goals[0].radius",
+            ),
+            (
+                "\"radius\": 3.0",
+                "\"radius\": 0",
+                "episodes[0].goals[0].radius",
+            ),
+            (
+                "[-16.267200469970703, 0.1518409252166748, 0.7131189703941345], \"start_rotation\"",
+                "[-16.267200469970703, 1000.0, 0.7131189703941345], \"start_rotation\"",
+                "episodes[0].start_position",
+            ),
+        ];
+        for (from, to, field) in cases {
+            assert!(R2R_CE.contains(from), "{from}");
+            write(dir.path(), "bad", &R2R_CE.replacen(from, to, 1));
+            let err = load_split(dir.path(), "bad").unwrap_err().to_string();
+            assert!(
+                err.contains("bad.json.gz") && err.contains(field),
+                "{to}: {err}"
+            );
+        }
     }
 
     #[test]
