@@ -97,22 +97,84 @@ pub fn topdown_image(t: &TopDown) -> RgbImage {
     })
 }
 
-/// Draws a filled disc.
+/// Draws a filled disc. Only the pixels of the image under its bounding box are visited, so a
+/// centre far off the image (or not finite) costs nothing and draws nothing.
 pub fn disc(img: &mut RgbImage, cx: f64, cy: f64, r: f64, c: Rgb<u8>) {
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let ri = r.ceil() as i64;
-    for dy in -ri..=ri {
-        for dx in -ri..=ri {
-            let (x, y) = (cx.round() as i64 + dx, cy.round() as i64 + dy);
-            if (dx * dx + dy * dy) as f64 <= r * r && x >= 0 && y >= 0 && x < w && y < h {
-                img.put_pixel(x as u32, y as u32, c);
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    if !(cx.is_finite() && cy.is_finite() && r >= 0.0) {
+        return;
+    }
+    let (cx, cy, ri) = (cx.round(), cy.round(), r.ceil());
+    let (x0, x1) = ((cx - ri).max(0.0), (cx + ri).min(w - 1.0));
+    let (y0, y1) = ((cy - ri).max(0.0), (cy + ri).min(h - 1.0));
+    if x0 > x1 || y0 > y1 {
+        return;
+    }
+    for y in y0 as u32..=y1 as u32 {
+        for x in x0 as u32..=x1 as u32 {
+            let (dx, dy) = (x as f64 - cx, y as f64 - cy);
+            if dx * dx + dy * dy <= r * r {
+                img.put_pixel(x, y, c);
             }
         }
     }
 }
 
-/// Draws a thick line segment.
+/// The part of segment `a → b` inside the box with corners `(x0, y0)` and `(x1, y1)`
+/// (Liang–Barsky), `None` when it misses the box or an end is not finite. Computed on halved
+/// coordinates so that ends near ±1e308 do not overflow.
+fn clip_segment(
+    a: (f64, f64),
+    b: (f64, f64),
+    (x0, y0, x1, y1): (f64, f64, f64, f64),
+) -> Option<((f64, f64), (f64, f64))> {
+    if ![a.0, a.1, b.0, b.1].iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let (hdx, hdy) = (b.0 * 0.5 - a.0 * 0.5, b.1 * 0.5 - a.1 * 0.5);
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [
+        (-hdx, a.0 * 0.5 - x0 * 0.5),
+        (hdx, x1 * 0.5 - a.0 * 0.5),
+        (-hdy, a.1 * 0.5 - y0 * 0.5),
+        (hdy, y1 * 0.5 - a.1 * 0.5),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let t = q / p;
+            if p < 0.0 {
+                t0 = t0.max(t);
+            } else {
+                t1 = t1.min(t);
+            }
+        }
+    }
+    if t0 > t1 {
+        return None;
+    }
+    if t0 == 0.0 && t1 == 1.0 {
+        return Some((a, b));
+    }
+    let at = |t: f64| (a.0 * (1.0 - t) + b.0 * t, a.1 * (1.0 - t) + b.1 * t);
+    Some((at(t0), at(t1)))
+}
+
+/// Draws a thick line segment. The segment is first clipped to the image (grown by the
+/// thickness), so its cost is bounded by the image's size whatever its ends.
 pub fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), r: f64, c: Rgb<u8>) {
+    let pad = r.max(0.0) + 1.0;
+    let bounds = (
+        -pad,
+        -pad,
+        img.width() as f64 + pad,
+        img.height() as f64 + pad,
+    );
+    let Some((a, b)) = clip_segment(a, b, bounds) else {
+        return;
+    };
     let n = ((b.0 - a.0).hypot(b.1 - a.1)).ceil().max(1.0) as usize;
     for i in 0..=n {
         let t = i as f64 / n as f64;
@@ -140,5 +202,50 @@ mod tests {
             f32::from_le_bytes(b[10 + hl + 20..].try_into().unwrap()),
             5.0
         );
+    }
+
+    /// Regression (issue 19): a reference-path point at 1e308 overflowed `disc`'s pixel
+    /// arithmetic (a panic), and a point 1e6 m away took seconds of drawing. Ends far off the
+    /// image draw only what crosses it, at once.
+    #[test]
+    fn far_and_huge_coordinates_draw_what_crosses_the_image_and_never_panic() {
+        let blank = RgbImage::new(50, 40);
+        let red = Rgb([255, 0, 0]);
+        let t = std::time::Instant::now();
+        for far in [1e308, -1e308, 1e6, -1e6, f64::MAX, f64::INFINITY, f64::NAN] {
+            let mut img = blank.clone();
+            disc(&mut img, far, 10.0, 3.0, red);
+            disc(&mut img, 10.0, far, 3.0, red);
+            disc(&mut img, 10.0, 10.0, far.abs(), red);
+            line(&mut img, (far, -far), (-far, far), 2.0, red);
+            line(&mut img, (far, far), (far, -far), 2.0, red);
+            line(&mut img, (10.0, 10.0), (far, 10.0), 2.0, red);
+        }
+        assert!(t.elapsed().as_secs_f64() < 1.0, "{:?}", t.elapsed());
+        // a horizontal line from inside to x = 1e308 colours its row to the right edge
+        let mut img = blank.clone();
+        line(&mut img, (10.0, 20.0), (1e308, 20.0), 0.0, red);
+        assert!((10..50).all(|x| *img.get_pixel(x, 20) == red));
+        assert!((0..10).all(|x| *img.get_pixel(x, 20) != red));
+        // a line that misses the image draws nothing
+        let mut img = blank.clone();
+        line(&mut img, (-1e308, -5.0), (1e308, -5.0), 1.0, red);
+        assert_eq!(img, blank);
+        // inside the image a line is drawn exactly as before the clipping existed
+        let mut img = blank.clone();
+        line(&mut img, (5.0, 5.0), (30.0, 17.0), 1.0, red);
+        let mut want = blank;
+        let n = (25f64.hypot(12.0)).ceil() as usize;
+        for i in 0..=n {
+            let t = i as f64 / n as f64;
+            let (cx, cy) = (
+                (5.0 + 25.0 * t).round() as i64,
+                (5.0 + 12.0 * t).round() as i64,
+            );
+            for (dx, dy) in [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)] {
+                want.put_pixel((cx + dx) as u32, (cy + dy) as u32, red);
+            }
+        }
+        assert_eq!(img, want);
     }
 }

@@ -13,6 +13,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::episodes::Episode;
 use crate::error::{Result, SceneError};
 use crate::geometry::{heading_of, heading_vector, wrap_angle, Footprint, Rect, P2};
 
@@ -227,7 +228,11 @@ impl NavGrid {
     pub fn cell_of(&self, p: P2) -> Option<(usize, usize)> {
         let c = ((p.x - self.meta.origin[0]) / self.meta.cell_size_m).floor();
         let r = ((p.y - self.meta.origin[2]) / self.meta.cell_size_m).floor();
-        if c < 0.0 || r < 0.0 || c as usize >= self.meta.width || r as usize >= self.meta.height {
+        // `!(≥ 0)` also refuses NaN, which `as usize` would turn into cell 0
+        if !(c >= 0.0 && r >= 0.0)
+            || c as usize >= self.meta.width
+            || r as usize >= self.meta.height
+        {
             return None;
         }
         Some((r as usize, c as usize))
@@ -260,29 +265,78 @@ impl NavGrid {
         self.free.iter().filter(|f| **f).count()
     }
 
-    /// The nearest navigable cell centre to `p` within `max_m`, or `p` itself when navigable.
+    /// The grid's area on the floor, `(x0, z0, x1, z1)` in metres (habitat frame).
+    pub fn extent(&self) -> (f64, f64, f64, f64) {
+        let [x0, _, z0] = self.meta.origin;
+        let cell = self.meta.cell_size_m;
+        (
+            x0,
+            z0,
+            x0 + self.meta.width as f64 * cell,
+            z0 + self.meta.height as f64 * cell,
+        )
+    }
+
+    /// Whether the floor point `p` lies on the grid's area grown by `margin_m` on every side
+    /// (`false` for a point that is not finite).
+    pub fn covers(&self, p: P2, margin_m: f64) -> bool {
+        let (x0, z0, x1, z1) = self.extent();
+        p.x.is_finite()
+            && p.y.is_finite()
+            && p.x >= x0 - margin_m
+            && p.x <= x1 + margin_m
+            && p.y >= z0 - margin_m
+            && p.y <= z1 + margin_m
+    }
+
+    /// The first of an episode's positions (start, goals, reference path) that lies off this
+    /// grid's area grown by `margin_m`: its field (`goals[0].position`) and value. An episode
+    /// whose positions are outside its scene cannot run; the simulator refuses it at reset.
+    pub fn outside_episode(&self, ep: &Episode, margin_m: f64) -> Option<(String, [f64; 3])> {
+        let on = |q: &[f64; 3]| self.covers(P2::new(q[0], q[2]), margin_m);
+        if !on(&ep.start_position) {
+            return Some(("start_position".into(), ep.start_position));
+        }
+        if let Some((i, g)) = ep.goals.iter().enumerate().find(|(_, g)| !on(&g.position)) {
+            return Some((format!("goals[{i}].position"), g.position));
+        }
+        ep.reference_path
+            .iter()
+            .enumerate()
+            .find(|(_, q)| !on(q))
+            .map(|(i, q)| (format!("reference_path[{i}]"), *q))
+    }
+
+    /// The nearest navigable cell centre to `p` within `max_m`, or `p` itself when navigable;
+    /// `None` for a point farther than `max_m` from the grid (or not finite).
     pub fn snap(&self, p: P2, max_m: f64) -> Option<P2> {
         if self.is_navigable(p) {
             return Some(p);
         }
+        if max_m.is_nan() || max_m < 0.0 || !self.covers(p, max_m) {
+            return None;
+        }
         let cell = self.meta.cell_size_m;
-        let k = (max_m / cell).ceil() as isize;
-        let (r0, c0) = (
-            ((p.y - self.meta.origin[2]) / cell).floor() as isize,
-            ((p.x - self.meta.origin[0]) / cell).floor() as isize,
+        // `p` is within `max_m` of the grid, so these are bounded; the window is clipped to it
+        let k = (max_m / cell).ceil();
+        let (rf, cf) = (
+            ((p.y - self.meta.origin[2]) / cell).floor(),
+            ((p.x - self.meta.origin[0]) / cell).floor(),
         );
+        let rows =
+            ((rf - k).max(0.0) as usize)..=((rf + k).min(self.meta.height as f64 - 1.0) as usize);
+        let cols =
+            ((cf - k).max(0.0) as usize)..=((cf + k).min(self.meta.width as f64 - 1.0) as usize);
         let mut best: Option<(f64, P2)> = None;
-        for dr in -k..=k {
-            for dc in -k..=k {
-                let (r, c) = (r0 + dr, c0 + dc);
-                if r < 0 || c < 0 || r as usize >= self.meta.height || c as usize >= self.meta.width
+        for r in rows {
+            for c in cols.clone() {
+                if r >= self.meta.height
+                    || c >= self.meta.width
+                    || !self.free[r * self.meta.width + c]
                 {
                     continue;
                 }
-                if !self.free[r as usize * self.meta.width + c as usize] {
-                    continue;
-                }
-                let q = self.cell_centre(r as usize, c as usize);
+                let q = self.cell_centre(r, c);
                 let d = (q - p).norm();
                 if d <= max_m && best.is_none_or(|(bd, _)| d < bd) {
                     best = Some((d, q));
@@ -644,5 +698,60 @@ mod tests {
         let s = g.snap(P2::new(2.0, 1.05), 0.3).unwrap();
         assert!(g.is_navigable(s) && (s.y - 0.875).abs() < 0.06, "{s:?}");
         assert!(g.clearance(P2::new(2.0, 0.5)) > 0.3);
+    }
+
+    /// Regression (issue 19): a goal at x = 1e308 overflowed `snap`'s cell arithmetic and
+    /// panicked the whole evaluation. Points far off the grid, or not finite, snap to nothing,
+    /// are unreachable, and give the follower a STOP.
+    #[test]
+    fn points_far_off_the_grid_snap_to_nothing_instead_of_overflowing() {
+        let mut g = l_corridor();
+        let a = P2::new(0.5, 0.5);
+        for far in [
+            P2::new(1e308, 0.5),
+            P2::new(-1e308, 0.5),
+            P2::new(0.5, 1e308),
+            P2::new(0.5, -1e308),
+            P2::new(f64::NAN, 0.5),
+            P2::new(f64::INFINITY, f64::NEG_INFINITY),
+            P2::new(1e6, 1e6),
+        ] {
+            assert_eq!(g.snap(far, 0.3), None, "{far:?}");
+            assert!(!g.is_navigable(far), "{far:?}");
+            assert!(g.geodesic_distance(a, far).is_infinite(), "{far:?}");
+            assert!(g.geodesic_distance(far, a).is_infinite(), "{far:?}");
+            assert_eq!(g.next_action(a, 0.0, far, 0.26, 0.25), Action::Stop);
+        }
+        // a huge snap radius is clipped to the grid, not iterated over
+        assert!(g.snap(P2::new(2.0, 1.05), 1e300).is_some());
+        // just off the edge, within the radius, still snaps onto the grid
+        let s = g.snap(P2::new(-0.1, 0.5), 0.3).unwrap();
+        assert!(g.is_navigable(s), "{s:?}");
+    }
+
+    #[test]
+    fn an_episodes_positions_off_the_grid_are_named() {
+        let g = l_corridor();
+        let text = r#"{"episode_id": 1, "trajectory_id": 1, "scene_id": "s", "start_position": [0.5, 0.0, 0.5], "start_rotation": [0, 0, 0, 1], "info": {"geodesic_distance": 4.0}, "goals": [{"position": [4.5, 0.0, 0.5], "radius": 3.0}], "instruction": {"instruction_text": "go"}, "reference_path": [[0.5, 0.0, 0.5], [4.5, 0.0, 0.5]]}"#;
+        let ep: Episode = serde_json::from_str(text).unwrap();
+        assert_eq!(g.outside_episode(&ep, 1.0), None);
+        let mut far = ep.clone();
+        far.goals[0].position[0] = 1e308;
+        assert_eq!(
+            g.outside_episode(&far, 1.0),
+            Some(("goals[0].position".to_string(), [1e308, 0.0, 0.5]))
+        );
+        let mut far = ep.clone();
+        far.reference_path[1][2] = -1e308;
+        assert_eq!(
+            g.outside_episode(&far, 1.0).map(|f| f.0),
+            Some("reference_path[1]".to_string())
+        );
+        let mut far = ep;
+        far.start_position[0] = 7.0; // 2 m past the grid's edge
+        assert_eq!(
+            g.outside_episode(&far, 1.0).map(|f| f.0),
+            Some("start_position".to_string())
+        );
     }
 }

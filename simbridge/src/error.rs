@@ -24,6 +24,14 @@ pub enum SimError {
         position: [f64; 3],
         reason: String,
     },
+    #[error("episode {episode} (scene {scene_id}): field `{field}` = {detail}")]
+    OutsideScene {
+        episode: String,
+        scene_id: String,
+        field: String,
+        /// The value and the scene's extent.
+        detail: String,
+    },
     #[error("episode {episode}: field `start_rotation` = {rotation:?}: not a rotation about the vertical axis")]
     InvalidRotation { episode: String, rotation: [f64; 4] },
     #[error("no project virtualenv found (looked for .venv/pyvenv.cfg in: {}); run ./scripts/setup, or set STBOOSTER_VENV", searched.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))]

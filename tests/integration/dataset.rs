@@ -171,3 +171,194 @@ fn the_default_set_is_big_enough_to_train_on() {
         "val_unseen: {uh} houses, {ue} episodes"
     );
 }
+
+/// The fuzz loop of issue 19 as a test: a deterministic set of byte-level mutations of a real
+/// generated episode file (bytes replaced, deleted, inserted, the file cut short) and of its
+/// values (extreme positions, negative distances and radii, repeated ids). Each one either
+/// loads or fails with an error naming the file; each episode that loads goes through what an
+/// evaluation does with it before the agent (reset, geodesic distance, the follower, the
+/// picture), where a position outside its scene is that episode's error. Nothing panics.
+#[test]
+fn mutated_episode_files_load_or_fail_clearly_and_never_panic() {
+    use std::collections::HashMap;
+    use std::io::Write;
+
+    use stbooster::eval::pictures::draw_episode;
+    use stbooster::eval::record::EpisodeRecord;
+    use stbooster_scenes::episodes::{read_json, split_paths};
+    use stbooster_simbridge::{BridgeSimulator, Simulator, TopDown};
+
+    let data = small_data();
+    let (src, _) = split_paths(&episodes_dir(data), "val_unseen");
+    let mut base: serde_json::Value = read_json(&src).unwrap();
+    base["episodes"].as_array_mut().unwrap().truncate(2);
+    let text = serde_json::to_vec(&base).unwrap();
+
+    // xorshift: the same mutations on every run
+    let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let bytes: &[u8] = b"\"{}[],:-.e+0123456789 \x00\xff";
+    let inserts: [&[u8]; 10] = [
+        b"1e308",
+        b"-1e308",
+        b"-1",
+        b"0",
+        b"\"x\"",
+        b"null",
+        b"[",
+        b"}",
+        b",",
+        b"99999999999",
+    ];
+    let mut mutants: Vec<(String, Vec<u8>)> = vec![];
+    for k in 0..240 {
+        let mut m = text.clone();
+        let at = (next() % m.len() as u64) as usize;
+        let what = match k % 4 {
+            0 => {
+                m[at] = bytes[(next() % bytes.len() as u64) as usize];
+                "replaced"
+            }
+            1 => {
+                m.remove(at);
+                "deleted"
+            }
+            2 => {
+                let ins = inserts[(next() % inserts.len() as u64) as usize];
+                m.splice(at..at, ins.iter().copied());
+                "inserted at"
+            }
+            _ => {
+                m.truncate(at);
+                "cut at"
+            }
+        };
+        mutants.push((format!("byte {at} {what}"), m));
+    }
+    // values: (JSON pointer, value, the field the refusal must name: at load or at reset)
+    let values: [(&str, serde_json::Value, &str); 10] = [
+        (
+            "/episodes/0/goals/0/position/0",
+            1e308.into(),
+            "goals[0].position",
+        ),
+        (
+            "/episodes/0/goals/0/position/2",
+            (-1e308).into(),
+            "goals[0].position",
+        ),
+        (
+            "/episodes/1/reference_path/1/2",
+            1e308.into(),
+            "reference_path[1]",
+        ),
+        (
+            "/episodes/1/reference_path/0/0",
+            (-1e6).into(),
+            "reference_path[0]",
+        ),
+        (
+            "/episodes/0/start_position/0",
+            1e308.into(),
+            "start_position",
+        ),
+        (
+            "/episodes/0/start_position/1",
+            1e308.into(),
+            "start_position",
+        ),
+        (
+            "/episodes/1/info/geodesic_distance",
+            (-1.0).into(),
+            "info.geodesic_distance",
+        ),
+        (
+            "/episodes/0/goals/0/radius",
+            (-3.0).into(),
+            "goals[0].radius",
+        ),
+        (
+            "/episodes/1/episode_id",
+            base["episodes"][0]["episode_id"].clone(),
+            "episode_id",
+        ),
+        (
+            "/episodes/0/start_position/1",
+            500.0.into(),
+            "start_position",
+        ),
+    ];
+    let mut named: Vec<(usize, &str)> = vec![];
+    for (ptr, v, field) in &values {
+        let mut f = base.clone();
+        *f.pointer_mut(ptr).unwrap() = v.clone();
+        named.push((mutants.len(), field));
+        mutants.push((format!("{ptr} = {v}"), serde_json::to_vec(&f).unwrap()));
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = split_paths(dir.path(), "fuzz");
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let mut sim = BridgeSimulator::new(&crate::common::tiny(), data).unwrap();
+    let mut tops: HashMap<String, TopDown> = HashMap::new();
+    let (mut loaded, mut refused, mut episode_errors) = (0, 0, 0);
+    for (i, (what, m)) in mutants.iter().enumerate() {
+        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        enc.write_all(m).unwrap();
+        std::fs::write(&path, enc.finish().unwrap()).unwrap();
+        let want = named.iter().find(|(j, _)| *j == i).map(|(_, f)| *f);
+        let file = match load_split(dir.path(), "fuzz") {
+            Ok(f) => f,
+            Err(e) => {
+                let e = e.to_string();
+                assert!(e.contains("fuzz.json.gz"), "{what}: {e}");
+                if let Some(field) = want {
+                    assert!(e.contains(field), "{what}: {e}");
+                }
+                refused += 1;
+                continue;
+            }
+        };
+        loaded += 1;
+        let mut errors = vec![];
+        for ep in &file.episodes {
+            let goal = ep.goals[0].position;
+            match sim.reset(ep) {
+                Ok(_) => {
+                    let d = sim.geodesic_distance(ep.start_position, goal).unwrap();
+                    assert!(d >= 0.0, "{what}: {d}");
+                    sim.next_action(goal).unwrap();
+                }
+                Err(e) => errors.push(e.to_string()),
+            }
+            if !tops.contains_key(&ep.scene_id) && sim.load_scene(&ep.scene_id).is_ok() {
+                tops.insert(ep.scene_id.clone(), sim.topdown(200).unwrap());
+            }
+            if let Some(td) = tops.get(&ep.scene_id) {
+                let rec = EpisodeRecord::empty(ep, None);
+                let radius = ep.goals[0].radius.unwrap_or(3.0);
+                draw_episode(td, &ep.reference_path, goal, radius, &rec);
+            }
+        }
+        if let Some(field) = want {
+            assert!(
+                errors
+                    .iter()
+                    .any(|e| e.contains(field) && e.contains("outside the scene")),
+                "{what}: {errors:?}"
+            );
+        }
+        episode_errors += errors.len();
+    }
+    // the set exercises both outcomes
+    assert!(
+        loaded >= 20 && refused >= 100,
+        "{loaded} loaded, {refused} refused"
+    );
+    assert!(episode_errors >= 4, "{episode_errors}");
+}

@@ -177,28 +177,72 @@ fn a_killed_run_resumes_to_the_same_files() {
     );
 }
 
+/// Copies a directory tree.
+fn copy_dir(from: &Path, to: &Path) {
+    let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
+    while let Some((f, t)) = stack.pop() {
+        std::fs::create_dir_all(&t).unwrap();
+        for e in std::fs::read_dir(&f).unwrap() {
+            let p = e.unwrap().path();
+            let q = t.join(p.file_name().unwrap());
+            if p.is_dir() {
+                stack.push((p, q));
+            } else {
+                std::fs::copy(&p, &q).unwrap();
+            }
+        }
+    }
+}
+
+/// Regression (issue 19): a goal at x = 1e308 panicked in `NavGrid::snap` and killed the
+/// evaluation, a reference-path point at −1e308 panicked while drawing its picture. Both are
+/// now their episode's error, found at reset; the other episodes run and are drawn.
+#[test]
+fn positions_outside_the_scene_are_that_episodes_error_not_a_crash() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    let mut file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    file["episodes"][1]["goals"][0]["position"][0] = serde_json::json!(1e308);
+    file["episodes"][2]["reference_path"][1][2] = serde_json::json!(-1e308);
+    stbooster_scenes::episodes::write_json(&p, &file).unwrap();
+    let out = dir.path().join("out");
+    let t = std::time::Instant::now();
+    eval(
+        &["--agent", "shortest-path", "--episodes", "4"],
+        &data,
+        &out,
+    );
+    assert!(t.elapsed().as_secs_f64() < 120.0, "{:?}", t.elapsed());
+    let recs = records(&out);
+    assert_eq!(recs.len(), 4);
+    let err = recs[1].error.as_deref().unwrap();
+    assert!(
+        err.contains("goals[0].position") && err.contains("outside the scene"),
+        "{err}"
+    );
+    let err = recs[2].error.as_deref().unwrap();
+    assert!(
+        err.contains("reference_path[1]") && err.contains("outside the scene"),
+        "{err}"
+    );
+    assert!(recs[0].error.is_none() && recs[3].error.is_none());
+    for r in &recs {
+        assert!(out.join(format!("pictures/{}.png", r.episode_id)).is_file());
+    }
+}
+
 #[test]
 fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     let src = small_data();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     // a copy of the small set whose second val_unseen episode names a scene that is not there
-    let copy = |from: &Path, to: &Path| {
-        let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
-        while let Some((f, t)) = stack.pop() {
-            std::fs::create_dir_all(&t).unwrap();
-            for e in std::fs::read_dir(&f).unwrap() {
-                let p = e.unwrap().path();
-                let q = t.join(p.file_name().unwrap());
-                if p.is_dir() {
-                    stack.push((p, q));
-                } else {
-                    std::fs::copy(&p, &q).unwrap();
-                }
-            }
-        }
-    };
-    copy(src, &data);
+    copy_dir(src, &data);
     let (p, _) = stbooster_scenes::episodes::split_paths(
         &stbooster_scenes::generate::episodes_dir(&data),
         "val_unseen",

@@ -239,19 +239,27 @@ fn polyline(img: &mut RgbImage, points: impl Iterator<Item = (f64, f64)>, r: f64
     }
 }
 
-/// A circle of radius `r` drawn `thickness` wide on either side.
+/// A circle of radius `r` drawn `thickness` wide on either side. Only the image's pixels under
+/// its bounding box are visited (a centre or radius far off the image costs nothing).
 fn ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, c: Rgb<u8>) {
-    let (w, h) = (img.width() as i64, img.height() as i64);
+    let (w, h) = (img.width() as f64, img.height() as f64);
     let outer = r + thickness;
+    if !(cx.is_finite() && cy.is_finite() && outer.is_finite() && outer >= 0.0) {
+        return;
+    }
     let inner = (r - thickness).max(0.0);
-    let ri = outer.ceil() as i64;
-    let (icx, icy) = (cx.round() as i64, cy.round() as i64);
-    for dy in -ri..=ri {
-        for dx in -ri..=ri {
-            let d2 = (dx * dx + dy * dy) as f64;
-            let (x, y) = (icx + dx, icy + dy);
-            if d2 <= outer * outer && d2 >= inner * inner && x >= 0 && y >= 0 && x < w && y < h {
-                img.put_pixel(x as u32, y as u32, c);
+    let (icx, icy, ri) = (cx.round(), cy.round(), outer.ceil());
+    let (x0, x1) = ((icx - ri).max(0.0), (icx + ri).min(w - 1.0));
+    let (y0, y1) = ((icy - ri).max(0.0), (icy + ri).min(h - 1.0));
+    if x0 > x1 || y0 > y1 {
+        return;
+    }
+    for y in y0 as u32..=y1 as u32 {
+        for x in x0 as u32..=x1 as u32 {
+            let (dx, dy) = (x as f64 - icx, y as f64 - icy);
+            let d2 = dx * dx + dy * dy;
+            if d2 <= outer * outer && d2 >= inner * inner {
+                img.put_pixel(x, y, c);
             }
         }
     }
@@ -577,6 +585,32 @@ mod tests {
         assert_eq!(at(&img, &td, 8.0, 3.0), BG, "a ghost is hollow");
         assert_eq!(at(&img, &td, 8.0 + 2.5 * 0.05, 3.0), GHOST);
         assert_eq!(at(&img, &td, 5.0, 2.0), WAYPOINT);
+    }
+
+    /// Regression (issue 19): a goal at x = 1e308 panicked in `ring` (integer overflow) and a
+    /// goal or reference point 1e6 m away took seconds to draw. Far points draw nothing,
+    /// at once.
+    #[test]
+    fn far_goals_and_reference_points_draw_quickly_without_panicking() {
+        let td = topdown();
+        let traj = vec![[2.0, 0.0, 5.0], [2.25, 0.0, 5.0]];
+        let rec = record(traj, vec![decision([2.0, 0.0, 5.0], 0.0, None)]);
+        let t = std::time::Instant::now();
+        for far in [1e308, -1e308, 1e6, f64::MAX] {
+            let reference = [[2.0, 0.0, 7.0], [far, 0.0, -far], [8.0, 0.0, 7.0]];
+            for goal in [[far, 0.0, 5.0], [5.0, 0.0, far], [5.0, 0.0, 5.0]] {
+                for radius in [3.0, far.abs()] {
+                    let img = draw_episode(&td, &reference, goal, radius, &rec);
+                    assert_eq!(img.width(), 200);
+                }
+            }
+        }
+        assert!(t.elapsed().as_secs_f64() < 5.0, "{:?}", t.elapsed());
+        // the trajectory is still drawn when the goal is off the map
+        let reference = [[2.0, 0.0, 7.0], [8.0, 0.0, 7.0]];
+        let img = draw_episode(&td, &reference, [1e308, 0.0, 5.0], 3.0, &rec);
+        assert_eq!(at(&img, &td, 2.0, 7.0), REFERENCE);
+        assert_eq!(at(&img, &td, 2.0, 5.0), START);
     }
 
     #[test]
