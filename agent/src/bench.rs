@@ -101,7 +101,7 @@ pub fn bench_model(
         let (mut t, mut g) = (mem.topo.clone(), mem.grid.clone());
         let (cur, _) = agent
             .net
-            .update(&mut t, &mut g, &obs, &views_v0, &cands0, mem.step);
+            .update(&mut t, &mut g, &obs, &views_v0, &cands0, mem.step)?;
         let _ = (t.shortest_paths(), g.cells(&obs.pose), cur);
         Ok(())
     })?;
@@ -131,7 +131,7 @@ pub fn bench_model(
         let (mut topo, mut grid) = (mem.topo.clone(), mem.grid.clone());
         let (cur, current) = agent
             .net
-            .update(&mut topo, &mut grid, &obs, &views_v, &cands, mem.step);
+            .update(&mut topo, &mut grid, &obs, &views_v, &cands, mem.step)?;
         let out = agent.net.pass(
             &topo,
             &grid,

@@ -83,22 +83,13 @@ impl Config {
             path: path.to_path_buf(),
             source: Box::new(e),
         })?;
-        cfg.model
-            .waypoint
-            .validate()
-            .map_err(|message| ConfigError::Parse {
-                path: path.to_path_buf(),
-                message: format!("field `model.waypoint`: {message}"),
-            })?;
-        if cfg.model.waypoint.input_dim != cfg.model.depth_dim {
-            return Err(ConfigError::Parse {
-                path: path.to_path_buf(),
-                message: format!(
-                    "field `model.waypoint.input_dim` = {} must equal `model.depth_dim` = {}",
-                    cfg.model.waypoint.input_dim, cfg.model.depth_dim
-                ),
-            });
-        }
+        let invalid = |message: String| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message,
+        };
+        cfg.model.validate().map_err(invalid)?;
+        cfg.encoders.validate().map_err(invalid)?;
+        cfg.train.check().map_err(invalid)?;
         Ok(cfg)
     }
 }
@@ -274,5 +265,65 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("sim.rgb_height"), "{err}");
+    }
+
+    /// Regression (issue 19): `heads = 7` with `hidden = 32` (or 384) passed `validate` and
+    /// panicked in the attention; `model.grid.cell_m = -1` was accepted everywhere. Every
+    /// constraint between values is checked when a config is read, naming the field.
+    #[test]
+    fn constraints_between_values_are_checked_with_the_field_named() {
+        let cases = [
+            (
+                "heads = 2\nffn = 64\nlayer_norm_eps",
+                "heads = 7\nffn = 64\nlayer_norm_eps",
+                "`model.hidden` = 32 must be divisible by `model.heads` = 7",
+            ),
+            ("cell_m = 1.0", "cell_m = -1.0", "`model.grid.cell_m` = -1"),
+            ("cell_m = 1.0", "cell_m = 0.0", "`model.grid.cell_m` = 0"),
+            (
+                "layer_norm_eps = 1e-12",
+                "layer_norm_eps = 0.0",
+                "`model.layer_norm_eps` = 0",
+            ),
+            (
+                "max_step_embeddings = 50",
+                "max_step_embeddings = 0",
+                "`model.max_step_embeddings` = 0",
+            ),
+            ("delta = 1e-5", "delta = -1.0", "`model.gah.delta` = -1"),
+            ("rows = 11", "rows = 0", "`model.grid.rows` = 0"),
+            ("out_dim = 128", "out_dim = 0", "`encoders.depth`"),
+            ("max_tokens = 80", "max_tokens = 0", "`encoders.text`"),
+            (
+                "layers = 2\n",
+                "layers = 2\n\n[train.pretrain]\nlr = -0.5\n",
+                "`train.pretrain.lr` = -0.5",
+            ),
+        ];
+        for (from, to, want) in cases {
+            assert!(GOOD.contains(from), "{from}");
+            let bad = GOOD.replacen(from, to, 1);
+            let err = Config::parse(&bad, Path::new("configs/bad.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("configs/bad.toml") && err.contains(want),
+                "{to}: {err}"
+            );
+        }
+        // the same through --set, as the training commands apply it
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("c.toml");
+        std::fs::write(&p, GOOD).unwrap();
+        let err = Config::load_with(Some(&p), &["model.grid.cell_m=-1".to_string()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`model.grid.cell_m` = -1"), "{err}");
+        for preset in ["cpu", "paper", "tiny", "habitat"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("..")
+                .join(format!("configs/{preset}.toml"));
+            Config::load(&path).unwrap();
+        }
     }
 }

@@ -49,6 +49,27 @@ pub struct EncodersConfig {
     pub text: TextEncoderConfig,
 }
 
+impl EncodersConfig {
+    /// The encoders' sizes that building them relies on, naming the field (the sizes that
+    /// depend on the weights' files are checked against them when the agent is built).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let d = &self.depth;
+        if d.stem_patch == 0 || d.out_dim == 0 || d.channels.is_empty() || d.channels.contains(&0) {
+            return Err(format!(
+                "`encoders.depth`: stem_patch = {}, channels = {:?}, out_dim = {}: each must be at least 1, channels non-empty",
+                d.stem_patch, d.channels, d.out_dim
+            ));
+        }
+        if self.text.max_tokens == 0 || self.text.layers == Some(0) {
+            return Err(format!(
+                "`encoders.text`: max_tokens = {}, layers = {:?}: each must be at least 1",
+                self.text.max_tokens, self.text.layers
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// An error building or running the agent.
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
@@ -352,7 +373,7 @@ impl Agent {
             rgb_patches: feats.patches.flatten_all()?.to_vec1()?,
             patch_grid: p,
             depth: d.global,
-            pooled_depth: avg_pool_depth(&depth_v, dh, dw, p),
+            pooled_depth: avg_pool_depth(&depth_v, dh, dw, p)?,
         })
     }
 

@@ -216,7 +216,7 @@ impl StBooster {
         views: &[f32],
         candidates: &[Candidate],
         step: usize,
-    ) -> (NodeId, Vec<NodeId>) {
+    ) -> Result<(NodeId, Vec<NodeId>)> {
         let h = self.cfg.hidden;
         let mut mean = vec![0f32; h];
         for v in 0..12 {
@@ -241,8 +241,8 @@ impl StBooster {
             &obs.pooled_depth,
             obs.patch_grid,
             step,
-        );
-        (cur, current)
+        )?;
+        Ok((cur, current))
     }
 
     /// The instruction's tokens at `hidden` (projected when the text encoder's size differs) and
@@ -432,7 +432,7 @@ impl StBooster {
             &views_v,
             candidates,
             mem.step,
-        );
+        )?;
         // Cell2Node's n' of the node the agent stands on, as the pass computes it
         let (cells, counts) = mem.grid.cells(&obs.pose);
         let n_cells = self.cfg.grid.num_cells();
@@ -486,7 +486,7 @@ impl StBooster {
             views_v,
             candidates,
             mem.step,
-        );
+        )?;
         let mut outs = Vec::with_capacity(texts.len());
         for text in texts {
             outs.push(self.pass(
@@ -569,7 +569,7 @@ impl StBooster {
         let step = mem.step;
         let (fused, gah) = if use_gah || gah_only {
             let (mut t1, mut g1) = (mem.topo.clone(), mem.grid.clone());
-            let (cur1, cands1) = self.update(&mut t1, &mut g1, obs, &views_v, &w, step);
+            let (cur1, cands1) = self.update(&mut t1, &mut g1, obs, &views_v, &w, step)?;
             let s1 = self.pass(
                 &t1,
                 &g1,
@@ -587,8 +587,8 @@ impl StBooster {
                 use rand::SeedableRng;
                 h.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
             }
-            let polar = polar_resample(&h, &self.gah_grid, &self.cfg.waypoint);
-            let hat = fuse(&polar, &p_v, gah_delta.unwrap_or(self.cfg.gah.delta));
+            let polar = polar_resample(&h, &self.gah_grid, &self.cfg.waypoint)?;
+            let hat = fuse(&polar, &p_v, gah_delta.unwrap_or(self.cfg.gah.delta))?;
             (nms(&hat, &self.cfg.waypoint), Some(h))
         } else {
             (w.clone(), None)
@@ -665,7 +665,7 @@ mod tests {
         let depth: Vec<f32> = (0..12 * h * w)
             .map(|i| 2.5 + ((i as u64 * 7 + seed) % 5) as f32 * 0.01)
             .collect();
-        let pooled = avg_pool_depth(&depth, h, w, p);
+        let pooled = avg_pool_depth(&depth, h, w, p).unwrap();
         let r = |n: usize, salt: u64| -> Vec<f32> {
             (0..n)
                 .map(|i| (((i as u64 * 2654435761 + salt * 97 + seed) % 1000) as f32 / 500.0) - 1.0)
@@ -841,7 +841,9 @@ mod tests {
                 score: 1.0,
             })
             .collect();
-        let (c1, _) = net.update(&mut mem.topo, &mut mem.grid, &o1, &v1, &far, 0);
+        let (c1, _) = net
+            .update(&mut mem.topo, &mut mem.grid, &o1, &v1, &far, 0)
+            .unwrap();
         mem.cell_features.insert(c1, vec![0.5; cfg.hidden]);
         mem.step = 1;
         assert_eq!(mem.topo.ghosts().len(), 2);
@@ -860,7 +862,9 @@ mod tests {
             .unwrap();
         let w = nms(&p, &cfg.waypoint);
         let (mut topo, mut grid) = (mem.topo.clone(), mem.grid.clone());
-        let (cur, cands) = net.update(&mut topo, &mut grid, &o, &views_v, &w, 1);
+        let (cur, cands) = net
+            .update(&mut topo, &mut grid, &o, &views_v, &w, 1)
+            .unwrap();
         let out = net
             .pass(
                 &topo,

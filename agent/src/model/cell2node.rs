@@ -48,7 +48,12 @@ impl Cell2Node {
         sources: &[CellSource],
     ) -> Result<(Tensor, Option<Tensor>)> {
         let (n_cells, h) = cells.dims2()?;
-        assert_eq!(n_cells, nonempty.len(), "cells and nonempty disagree");
+        if n_cells != nonempty.len() {
+            candle_core::bail!(
+                "cell2node: {n_cells} cells but {} nonempty flags",
+                nonempty.len()
+            );
+        }
         let dev = cells.device();
         let idx: Vec<u32> = (0..n_cells as u32)
             .filter(|&i| nonempty[i as usize])
@@ -122,5 +127,19 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         assert_eq!(mm, vec![3.0, 5.0]);
+    }
+
+    /// Regression (issue 19): a `nonempty` of the wrong length was an `assert!`.
+    #[test]
+    fn cells_and_flags_of_different_lengths_are_an_error() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let c2n = Cell2Node::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), 2).unwrap();
+        let cells = Tensor::zeros((4, 2), DType::F32, &dev).unwrap();
+        let e = c2n
+            .forward(&cells, &[true; 3], &[CellSource::Stop])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("4 cells but 3 nonempty flags"), "{e}");
     }
 }

@@ -201,15 +201,15 @@ fn bilinear(h: &[f32], g: &GahGrid, r: f64, c: f64) -> f64 {
 
 /// `H^polar`: `gah: [rows · cols]` sampled bilinearly at every polar bin centre
 /// `(θ_a, r_d)` of the waypoint predictor (ego point `(r cos θ, r sin θ)`), `[angle][distance]`.
-pub fn polar_resample(gah: &[f32], g: &GahGrid, wp: &WaypointConfig) -> Vec<f32> {
-    assert_eq!(
-        gah.len(),
-        g.len(),
-        "polar_resample: a GAH of {} values, expected {} × {}",
-        gah.len(),
-        g.rows,
-        g.cols
-    );
+pub fn polar_resample(gah: &[f32], g: &GahGrid, wp: &WaypointConfig) -> Result<Vec<f32>> {
+    if gah.len() != g.len() {
+        bail!(
+            "polar_resample: a GAH of {} values, expected {} × {}",
+            gah.len(),
+            g.rows,
+            g.cols
+        );
+    }
     let mut out = Vec::with_capacity(wp.num_bins());
     for a in 0..wp.angle_bins {
         let (s, c) = wp.bin_angle_rad(a).sin_cos();
@@ -219,21 +219,23 @@ pub fn polar_resample(gah: &[f32], g: &GahGrid, wp: &WaypointConfig) -> Vec<f32>
             out.push(bilinear(gah, g, row, col) as f32);
         }
     }
-    out
+    Ok(out)
 }
 
 /// `Ĥ_t = δ·H^polar + P_t`, element-wise over the polar bins.
-pub fn fuse(gah_polar: &[f32], p: &[f32], delta: f64) -> Vec<f32> {
-    assert_eq!(
-        gah_polar.len(),
-        p.len(),
-        "fuse: H^polar and P_t differ in length"
-    );
-    gah_polar
+pub fn fuse(gah_polar: &[f32], p: &[f32], delta: f64) -> Result<Vec<f32>> {
+    if gah_polar.len() != p.len() {
+        bail!(
+            "fuse: H^polar has {} values, P_t {}",
+            gah_polar.len(),
+            p.len()
+        );
+    }
+    Ok(gah_polar
         .iter()
         .zip(p)
         .map(|(&h, &p)| (delta * h as f64 + p as f64) as f32)
-        .collect()
+        .collect())
 }
 
 #[cfg(test)]
@@ -347,7 +349,7 @@ mod tests {
         for (a, d) in [(0usize, 3usize), (30, 7), (60, 11), (90, 3), (45, 7)] {
             let (th, r) = (wp.bin_angle_rad(a), wp.bin_distance_m(d));
             let t = gah_target((r * th.cos(), r * th.sin()), &g, &cfg);
-            let polar = polar_resample(&t, &g, &wp);
+            let polar = polar_resample(&t, &g, &wp).unwrap();
             assert_eq!(polar.len(), 1440);
             let best = argmax(&polar);
             assert_eq!((best / 12, best % 12), (a, d), "bump at bin ({a}, {d})");
@@ -357,7 +359,8 @@ mod tests {
         }
         // a bump between bin centres still peaks at the nearest bin
         let (th, r) = (40.0f64.to_radians(), 2.05);
-        let polar = polar_resample(&gah_target((r * th.cos(), r * th.sin()), &g, &cfg), &g, &wp);
+        let polar =
+            polar_resample(&gah_target((r * th.cos(), r * th.sin()), &g, &cfg), &g, &wp).unwrap();
         let best = argmax(&polar);
         assert!(
             (best / 12).abs_diff(13) <= 1 && best % 12 == 7,
@@ -388,16 +391,29 @@ mod tests {
             .unwrap();
         // the GAH bump at bin (60, 7): 2 m straight behind
         let (th, r) = (wp.bin_angle_rad(60), wp.bin_distance_m(7));
-        let polar = polar_resample(&gah_target((r * th.cos(), r * th.sin()), &g, &cfg), &g, &wp);
+        let polar =
+            polar_resample(&gah_target((r * th.cos(), r * th.sin()), &g, &cfg), &g, &wp).unwrap();
         let base = nms(&p, &wp);
-        assert_eq!(nms(&fuse(&polar, &p, 0.0), &wp), base);
-        assert_eq!(fuse(&polar, &p, 0.0), p);
-        let moved = nms(&fuse(&polar, &p, 1.0), &wp);
+        assert_eq!(nms(&fuse(&polar, &p, 0.0).unwrap(), &wp), base);
+        assert_eq!(fuse(&polar, &p, 0.0).unwrap(), p);
+        let moved = nms(&fuse(&polar, &p, 1.0).unwrap(), &wp);
         assert_eq!((base[0].angle_bin, base[0].distance_bin), (10, 2));
         assert_eq!((moved[0].angle_bin, moved[0].distance_bin), (60, 7));
         // the paper's δ = 1e-5 nudges: the fused score at the bump bin rises by δ·10
-        let fused = fuse(&polar, &p, cfg.delta);
+        let fused = fuse(&polar, &p, cfg.delta).unwrap();
         let i = 60 * 12 + 7;
         assert!((fused[i] - p[i] - 1e-4).abs() < 1e-7);
+    }
+
+    /// Regression (issue 19): a GAH or heatmap of the wrong length was an `assert!`.
+    #[test]
+    fn a_gah_or_heatmap_of_the_wrong_length_is_an_error() {
+        let cfg = GahConfig::default();
+        let g = GahGrid::new(&GridConfig::default(), &cfg);
+        let wp = WaypointConfig::default();
+        let e = polar_resample(&[0.0; 3], &g, &wp).unwrap_err().to_string();
+        assert!(e.contains("a GAH of 3 values"), "{e}");
+        let e = fuse(&[0.0; 3], &[0.0; 4], 1.0).unwrap_err().to_string();
+        assert!(e.contains("3 values") && e.contains("4"), "{e}");
     }
 }

@@ -14,6 +14,7 @@
 
 use std::sync::Arc;
 
+use candle_core::{bail, Result};
 use serde::{Deserialize, Serialize};
 use stbooster_simbridge::{Pose, VIEWS};
 
@@ -131,13 +132,13 @@ pub struct BackProjected {
 /// `(P/2 − row − ½)·z/f` up; view `i` is then turned by 30°·i counter-clockwise. Patches with zero
 /// (or invalid) depth and points more than `max_height_above_camera_m` above the camera are
 /// dropped. Returned view-major, then row, then column.
-pub fn back_project(patch_depth: &[f32], p: usize, cfg: &GridConfig) -> Vec<BackProjected> {
-    assert_eq!(
-        patch_depth.len(),
-        VIEWS * p * p,
-        "back_project: {} depth values, expected {VIEWS} × {p} × {p}",
-        patch_depth.len()
-    );
+pub fn back_project(patch_depth: &[f32], p: usize, cfg: &GridConfig) -> Result<Vec<BackProjected>> {
+    if patch_depth.len() != VIEWS * p * p {
+        bail!(
+            "back_project: {} depth values, expected {VIEWS} × {p} × {p}",
+            patch_depth.len()
+        );
+    }
     let focal = p as f64 / (2.0 * (cfg.hfov_deg.to_radians() / 2.0).tan());
     let half = p as f64 / 2.0;
     let mut out = Vec::with_capacity(patch_depth.len());
@@ -165,20 +166,20 @@ pub fn back_project(patch_depth: &[f32], p: usize, cfg: &GridConfig) -> Vec<Back
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// Average-pools a depth panorama `depth: [12, H, W]` to `[12, P, P]` with PyTorch's adaptive
 /// bins (rows `⌊i·H/P⌋ … ⌈(i+1)·H/P⌉`). Zero pixels (no reading) are left out of the mean, so
 /// that a patch half on a missing reading does not land at half its distance; a patch with no
 /// reading at all pools to 0 and is dropped by [`back_project`].
-pub fn avg_pool_depth(depth: &[f32], h: usize, w: usize, p: usize) -> Vec<f32> {
-    assert_eq!(
-        depth.len(),
-        VIEWS * h * w,
-        "avg_pool_depth: {} depth values, expected {VIEWS} × {h} × {w}",
-        depth.len()
-    );
+pub fn avg_pool_depth(depth: &[f32], h: usize, w: usize, p: usize) -> Result<Vec<f32>> {
+    if depth.len() != VIEWS * h * w || p == 0 {
+        bail!(
+            "avg_pool_depth: {} depth values pooled to {p} × {p}, expected {VIEWS} × {h} × {w} values and a grid of at least 1",
+            depth.len()
+        );
+    }
     let bin = |i: usize, n: usize| (i * n / p, ((i + 1) * n).div_ceil(p));
     let mut out = vec![0f32; VIEWS * p * p];
     for v in 0..VIEWS {
@@ -201,7 +202,7 @@ pub fn avg_pool_depth(depth: &[f32], h: usize, w: usize, p: usize) -> Vec<f32> {
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// The points of one decision, in the world frame.
@@ -260,15 +261,15 @@ impl GridMap {
         pooled_depth: &[f32],
         p: usize,
         step: usize,
-    ) {
-        assert_eq!(
-            patch_feats.len(),
-            VIEWS * p * p * self.dim,
-            "grid map: {} patch feature values, expected {VIEWS} × {p} × {p} × {}",
-            patch_feats.len(),
-            self.dim
-        );
-        let pts = back_project(pooled_depth, p, &self.cfg);
+    ) -> Result<()> {
+        if patch_feats.len() != VIEWS * p * p * self.dim {
+            bail!(
+                "grid map: {} patch feature values, expected {VIEWS} × {p} × {p} × {}",
+                patch_feats.len(),
+                self.dim
+            );
+        }
+        let pts = back_project(pooled_depth, p, &self.cfg)?;
         let mut xz = Vec::with_capacity(pts.len());
         let mut feats = Vec::with_capacity(pts.len() * self.dim);
         for q in &pts {
@@ -278,6 +279,7 @@ impl GridMap {
             feats.extend_from_slice(&patch_feats[at..at + self.dim]);
         }
         self.chunks.push(Arc::new(Chunk { step, xz, feats }));
+        Ok(())
     }
 
     /// The grid seen from `pose`: the mean feature of each cell, `[U·V, dim]` row-major (empty
@@ -390,7 +392,7 @@ mod tests {
     #[test]
     fn back_projection_of_a_wall_at_two_point_four_metres() {
         let g = GridConfig::default();
-        let pts = back_project(&wall_depth(&(0..12).collect::<Vec<_>>()), 4, &g);
+        let pts = back_project(&wall_depth(&(0..12).collect::<Vec<_>>()), 4, &g).unwrap();
         // (2.4 as f32 is 2.4 to 1e-7)
         // rows 0 and 1 (1.8 m and 0.6 m above the camera) are dropped
         assert_eq!(pts.len(), 12 * 8);
@@ -427,7 +429,8 @@ mod tests {
         // feature of a patch = its view index
         let feats: Vec<f32> = (0..12 * 16).map(|i| (i / 16) as f32).collect();
         let at = pose(0.0, 0.0, 0.0);
-        m.update(&at, &feats, &wall_depth(&[0, 3, 6, 9]), 4, 0);
+        m.update(&at, &feats, &wall_depth(&[0, 3, 6, 9]), 4, 0)
+            .unwrap();
         let (mean, counts) = m.cells(&at);
         let mut want_counts = [0u32; 121];
         let mut want_mean = [0f32; 121];
@@ -494,7 +497,8 @@ mod tests {
         let g = GridConfig::default();
         let (mut a, mut b) = (GridMap::new(g.clone(), d), GridMap::new(g, d));
         let theta = 0.7;
-        a.update(&pose(0.3, 0.1, theta), &feats, &depth, p, 0);
+        a.update(&pose(0.3, 0.1, theta), &feats, &depth, p, 0)
+            .unwrap();
         let turned = pose(0.3, 0.1, theta - 30f64.to_radians());
         b.update(
             &turned,
@@ -502,7 +506,8 @@ mod tests {
             &roll(&depth, p * p),
             p,
             0,
-        );
+        )
+        .unwrap();
         for q in [pose(0.3, 0.1, theta), pose(-0.6, 1.2, 2.5)] {
             let (ma, ca) = a.cells(&q);
             let (mb, cb) = b.cells(&q);
@@ -519,7 +524,8 @@ mod tests {
         let g = GridConfig::default();
         let mut m = GridMap::new(g, 1);
         let feats = vec![1f32; 12 * 16];
-        m.update(&pose(0.0, 0.0, 0.0), &feats, &wall_depth(&[0]), 4, 0);
+        m.update(&pose(0.0, 0.0, 0.0), &feats, &wall_depth(&[0]), 4, 0)
+            .unwrap();
         let before = m.clone();
         m.update(
             &pose(0.0, 0.0, 0.0),
@@ -527,7 +533,8 @@ mod tests {
             &wall_depth(&[0]),
             4,
             1,
-        );
+        )
+        .unwrap();
         assert_eq!((before.num_points(), m.num_points()), (8, 16));
         assert_eq!(m.steps(), vec![0, 1]);
         let (mean, counts) = m.cells(&pose(0.0, 0.0, 0.0));
@@ -537,7 +544,8 @@ mod tests {
         let mut far = GridMap::new(GridConfig::default(), 1);
         let mut depth = vec![0f32; 12 * 16];
         depth[..16].fill(8.0);
-        far.update(&pose(0.0, 0.0, 0.0), &feats, &depth, 4, 0);
+        far.update(&pose(0.0, 0.0, 0.0), &feats, &depth, 4, 0)
+            .unwrap();
         assert_eq!(far.cells(&pose(0.0, 0.0, 0.0)).1.iter().sum::<u32>(), 0);
         // from 5 m ahead the wall is 3 m away; its columns at ±2 m are in, those at ±6 m are not
         assert_eq!(far.cells(&pose(0.0, -5.0, 0.0)).1.iter().sum::<u32>(), 4);
@@ -551,11 +559,33 @@ mod tests {
         depth[0] = 1.0;
         depth[1] = 3.0;
         depth[8..16].fill(2.0);
-        let pooled = avg_pool_depth(&depth, h, w, 2);
+        let pooled = avg_pool_depth(&depth, h, w, 2).unwrap();
         assert_eq!(&pooled[..4], &[2.0, 0.0, 2.0, 2.0]);
         // adaptive bins overlap when P does not divide H: 3 → 2 uses rows [0, 2) and [1, 3)
         let depth: Vec<f32> = (0..12 * 9).map(|i| 1.0 + (i % 9) as f32).collect();
-        let pooled = avg_pool_depth(&depth, 3, 3, 2);
+        let pooled = avg_pool_depth(&depth, 3, 3, 2).unwrap();
         assert_eq!(&pooled[..4], &[3.0, 4.0, 6.0, 7.0]);
+    }
+
+    /// Regression (issue 19): wrong buffer sizes were `assert!`s (a panic of the whole run);
+    /// they are errors naming the sizes.
+    #[test]
+    fn buffers_of_the_wrong_size_are_errors_not_panics() {
+        let g = GridConfig::default();
+        let e = back_project(&[1.0; 5], 4, &g).unwrap_err().to_string();
+        assert!(
+            e.contains("5 depth values") && e.contains("12 × 4 × 4"),
+            "{e}"
+        );
+        let e = avg_pool_depth(&[1.0; 7], 3, 3, 2).unwrap_err().to_string();
+        assert!(e.contains("7 depth values"), "{e}");
+        assert!(avg_pool_depth(&[1.0; 12 * 9], 3, 3, 0).is_err());
+        let mut m = GridMap::new(g, 2);
+        let e = m
+            .update(&pose(0.0, 0.0, 0.0), &[0.0; 3], &wall_depth(&[0]), 4, 0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("3 patch feature values"), "{e}");
+        assert_eq!(m.num_points(), 0);
     }
 }

@@ -126,6 +126,89 @@ impl Ablation {
 }
 
 impl ModelConfig {
+    /// Every constraint between the sizes that building or running the network relies on
+    /// (`hidden` divisible by `heads`, positive sizes and lengths, the waypoint predictor reading
+    /// the depth features), checked once when a config is read. The message names the field
+    /// (`model.grid.cell_m = -1: …`).
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("model.hidden", self.hidden),
+            ("model.heads", self.heads),
+            ("model.ffn", self.ffn),
+            ("model.max_step_embeddings", self.max_step_embeddings),
+            ("model.rgb_global_dim", self.rgb_global_dim),
+            ("model.rgb_patch_dim", self.rgb_patch_dim),
+            ("model.depth_dim", self.depth_dim),
+            ("model.text_dim", self.text_dim),
+            ("model.waypoint.input_dim", self.waypoint.input_dim),
+            ("model.waypoint.hidden", self.waypoint.hidden),
+            ("model.waypoint.heads", self.waypoint.heads),
+            ("model.waypoint.ffn", self.waypoint.ffn),
+            (
+                "model.waypoint.max_candidates",
+                self.waypoint.max_candidates,
+            ),
+            ("model.grid.rows", self.grid.rows),
+            ("model.grid.cols", self.grid.cols),
+            ("model.gah.sub_cells", self.gah.sub_cells),
+        ];
+        if let Some((field, v)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("`{field}` = {v}: must be at least 1"));
+        }
+        if !self.hidden.is_multiple_of(self.heads) {
+            return Err(format!(
+                "`model.hidden` = {} must be divisible by `model.heads` = {} (each head takes hidden / heads values)",
+                self.hidden, self.heads
+            ));
+        }
+        let lengths = [
+            ("model.layer_norm_eps", self.layer_norm_eps),
+            ("model.grid.cell_m", self.grid.cell_m),
+            ("model.gah.sigma_cells", self.gah.sigma_cells),
+            ("model.gah.rho", self.gah.rho),
+            (
+                "model.waypoint.target_sigma_angle_bins",
+                self.waypoint.target_sigma_angle_bins,
+            ),
+            (
+                "model.waypoint.target_sigma_distance_bins",
+                self.waypoint.target_sigma_distance_bins,
+            ),
+            ("model.waypoint.target_peak", self.waypoint.target_peak),
+        ];
+        if let Some((field, v)) = lengths.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(format!("`{field}` = {v}: must be a finite number > 0"));
+        }
+        if !(self.gah.delta.is_finite() && self.gah.delta >= 0.0) {
+            return Err(format!(
+                "`model.gah.delta` = {}: must be a finite number ≥ 0",
+                self.gah.delta
+            ));
+        }
+        if !(self.grid.hfov_deg > 0.0 && self.grid.hfov_deg < 180.0) {
+            return Err(format!(
+                "`model.grid.hfov_deg` = {}: must be in (0, 180) degrees",
+                self.grid.hfov_deg
+            ));
+        }
+        if !self.grid.max_height_above_camera_m.is_finite() {
+            return Err(format!(
+                "`model.grid.max_height_above_camera_m` = {}: must be finite",
+                self.grid.max_height_above_camera_m
+            ));
+        }
+        self.waypoint
+            .validate()
+            .map_err(|message| format!("`model.waypoint`: {message}"))?;
+        if self.waypoint.input_dim != self.depth_dim {
+            return Err(format!(
+                "`model.waypoint.input_dim` = {} must equal `model.depth_dim` = {}",
+                self.waypoint.input_dim, self.depth_dim
+            ));
+        }
+        Ok(())
+    }
+
     /// The tiny preset the unit tests use.
     pub fn tiny() -> ModelConfig {
         ModelConfig {

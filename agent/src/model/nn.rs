@@ -90,10 +90,9 @@ pub struct Attention {
 
 impl Attention {
     pub fn new(vb: VarBuilder, hidden: usize, heads: usize, kv_dim: usize) -> Result<Self> {
-        assert!(
-            hidden.is_multiple_of(heads),
-            "hidden {hidden} is not divisible by {heads} heads"
-        );
+        if heads == 0 || !hidden.is_multiple_of(heads) {
+            candle_core::bail!("attention: hidden {hidden} is not divisible by {heads} heads");
+        }
         Ok(Attention {
             query: linear(hidden, hidden, vb.pp("query"))?,
             key: linear(kv_dim, hidden, vb.pp("key"))?,
@@ -398,5 +397,18 @@ mod tests {
                 .unwrap();
             assert!(s > 0.0, "{name}: zero gradient");
         }
+    }
+
+    /// Regression (issue 19): `hidden = 384` with `heads = 7` panicked here.
+    #[test]
+    fn heads_that_do_not_divide_hidden_are_an_error() {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let e = Attention::new(vb.clone(), 384, 7, 384)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("hidden 384 is not divisible by 7 heads"), "{e}");
+        assert!(Attention::new(vb.clone(), 384, 0, 384).is_err());
+        assert!(Attention::new(vb, 384, 12, 384).is_ok());
     }
 }

@@ -55,6 +55,34 @@ impl TrainConfig {
                 self.expert_loss
             ));
         }
+        let (w, p, f) = (&self.waypoints, &self.pretrain, &self.finetune);
+        let rates = [
+            ("train.waypoints.lr", w.lr),
+            ("train.pretrain.lr", p.lr),
+            ("train.finetune.lr", f.lr),
+            ("train.clip_norm", self.clip_norm),
+            ("train.waypoints.match_radius_m", w.match_radius_m),
+        ];
+        if let Some((field, v)) = rates.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(format!("`{field}` = {v}: must be a finite number > 0"));
+        }
+        let weights = [
+            ("train.weight_decay", self.weight_decay),
+            ("train.pretrain.mlm", p.mlm),
+            ("train.pretrain.hsap", p.hsap),
+            ("train.pretrain.gahp", p.gahp),
+            ("train.pretrain.contrast", p.contrast),
+            ("train.pretrain.goal_room", p.goal_room),
+            ("train.pretrain.landmark", p.landmark),
+            ("train.finetune.goal_room", f.goal_room),
+            ("train.finetune.landmark", f.landmark),
+        ];
+        if let Some((field, v)) = weights.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+            return Err(format!("`{field}` = {v}: must be a finite number ≥ 0"));
+        }
+        if w.batch == 0 {
+            return Err("`train.waypoints.batch` = 0: must be at least 1".into());
+        }
         let splits = &self.pretrain.splits;
         if splits.is_empty() {
             return Err("train.pretrain.splits is empty: name train and/or train_aug".into());
@@ -260,6 +288,37 @@ mod tests {
             .unwrap_err()
             .contains("train.pretrain.splits is empty"));
         c.pretrain.splits = vec!["train".into(), "train_aug".into()];
+        assert!(c.check().is_ok());
+    }
+
+    /// Regression (issue 19): a zero or negative learning rate, loss weight or batch passed.
+    #[test]
+    fn rates_weights_and_batches_out_of_range_are_refused_by_name() {
+        let mut c = TrainConfig::default();
+        c.pretrain.lr = -0.5;
+        assert!(c
+            .check()
+            .unwrap_err()
+            .contains("`train.pretrain.lr` = -0.5"));
+        c.pretrain.lr = 1e-4;
+        c.finetune.lr = 0.0;
+        assert!(c.check().unwrap_err().contains("`train.finetune.lr` = 0"));
+        c.finetune.lr = 1e-5;
+        c.pretrain.hsap = -1.0;
+        assert!(c
+            .check()
+            .unwrap_err()
+            .contains("`train.pretrain.hsap` = -1"));
+        c.pretrain.hsap = 1.0;
+        c.waypoints.batch = 0;
+        assert!(c
+            .check()
+            .unwrap_err()
+            .contains("`train.waypoints.batch` = 0"));
+        c.waypoints.batch = 2;
+        c.clip_norm = f64::NAN;
+        assert!(c.check().unwrap_err().contains("`train.clip_norm`"));
+        c.clip_norm = 1.0;
         assert!(c.check().is_ok());
     }
 }
