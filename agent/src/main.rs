@@ -167,7 +167,8 @@ struct EvalArgs {
     config: Option<PathBuf>,
     #[arg(long, default_value = "val_unseen")]
     split: String,
-    /// Episodes: a count (the first N) or comma-separated episode ids; all when absent.
+    /// Episodes: a count (the first N; 0 for all, as for pretrain and finetune) or
+    /// comma-separated episode ids; all when absent.
     #[arg(long)]
     episodes: Option<String>,
     /// Trained weights (needed by the model and by predictor candidates).
@@ -748,6 +749,31 @@ impl Prepared {
             .map(|g| g.locations.clone())
             .unwrap_or_default()
     }
+
+    /// What nDTW / SDTW of the episodes `ids` are measured against (`metrics.json`'s
+    /// `ndtw_reference`): the dense ground truth when it holds them all, else (loudly) the
+    /// sparse `reference_path`.
+    fn ndtw_reference(&self, ids: &[String]) -> &'static str {
+        use stbooster::eval::record::{DENSE_REFERENCE, SPARSE_REFERENCE};
+        let have = self
+            .gt
+            .as_ref()
+            .map_or(0, |g| ids.iter().filter(|id| g.contains_key(*id)).count());
+        if have == ids.len() {
+            return DENSE_REFERENCE;
+        }
+        tracing::warn!(
+            "nDTW and SDTW of {} of {} episodes are measured against their sparse `reference_path`, not the benchmark's dense ground truth (`{{split}}_gt.json.gz` {}): they are not comparable with published numbers",
+            ids.len() - have,
+            ids.len(),
+            if self.gt.is_some() { "lacks them" } else { "is missing" }
+        );
+        if have == 0 {
+            SPARSE_REFERENCE
+        } else {
+            "mixed"
+        }
+    }
 }
 
 fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
@@ -802,11 +828,22 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
         .instruction
         .apply(&mut file.episodes)
         .map_err(|e| anyhow::anyhow!("split {} of {}: {e}", a.split, data.display()))?;
-    let gt = stbooster_scenes::episodes::load_ground_truth(&episodes_dir(&data), &a.split).ok();
+    // the dense ground truth nDTW is measured against; a file that is there must load
+    let (_, gt_path) = stbooster_scenes::episodes::split_paths(&episodes_dir(&data), &a.split);
+    let gt = if gt_path.is_file() {
+        Some(stbooster_scenes::episodes::load_ground_truth(
+            &episodes_dir(&data),
+            &a.split,
+        )?)
+    } else {
+        None
+    };
     let mut selected: Vec<usize> = (0..file.episodes.len()).collect();
     if let Some(sel) = &a.episodes {
         if let Ok(n) = sel.parse::<usize>() {
-            selected.truncate(n);
+            if n > 0 {
+                selected.truncate(n);
+            }
         } else {
             let ids: Vec<&str> = sel.split(',').map(str::trim).collect();
             for id in &ids {
@@ -820,6 +857,13 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             }
             selected.retain(|&i| ids.contains(&file.episodes[i].episode_id.to_string().as_str()));
         }
+    }
+    if selected.is_empty() {
+        bail!(
+            "split {} of {} has no episodes: nothing to evaluate",
+            a.split,
+            data.display()
+        );
     }
     let needs_model = a.agent == AgentKind::Stbooster
         || (a.agent != AgentKind::ShortestPath
@@ -906,6 +950,9 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let stop = stop_flag();
     let eps: Vec<&stbooster_scenes::episodes::Episode> =
         p.selected.iter().map(|&i| &p.file.episodes[i]).collect();
+    let order: Vec<String> = eps.iter().map(|e| e.episode_id.to_string()).collect();
+    // said before the run starts (a warning when it is not the benchmark's reference)
+    let ndtw_reference = p.ndtw_reference(&order);
     let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
     runner.set_disturb(p.cfg.disturb.clone());
@@ -1052,9 +1099,8 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
         })?;
     }
     pb.finish_and_clear();
-    let order: Vec<String> = eps.iter().map(|e| e.episode_id.to_string()).collect();
     run.rewrite_in_order(&order)?;
-    let (s, recs) = run.write_metrics(&a.split, a.agent.name(), &order)?;
+    let (s, recs) = run.write_metrics(&a.split, a.agent.name(), &order, ndtw_reference)?;
     stbooster::eval::report::write_report(&a.out, &s, &recs, p.cfg.eval.expert)?;
     // pictures: one top-down render per scene
     let mut tops: std::collections::HashMap<String, stbooster_simbridge::TopDown> =
@@ -1086,6 +1132,9 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
                 rec,
             )?;
         }
+    }
+    if let Some(problem) = s.problem() {
+        bail!("{}: {problem}", a.out.display());
     }
     Ok(s)
 }

@@ -236,6 +236,71 @@ fn positions_outside_the_scene_are_that_episodes_error_not_a_crash() {
     }
 }
 
+/// Regression (issue 19): a run whose every episode failed exited 0 with `-0.0` metrics, an
+/// empty split exited 0, and `--episodes 0` meant none for `eval` but all for `pretrain`.
+#[test]
+fn all_failed_and_empty_runs_exit_non_zero_and_episodes_0_means_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let ep_dir = stbooster_scenes::generate::episodes_dir(&data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(&ep_dir, "val_unseen");
+    let mut file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    let n = file["episodes"].as_array().unwrap().len();
+
+    // --episodes 0: every episode of the split
+    let all = dir.path().join("all");
+    eval(
+        &["--agent", "shortest-path", "--episodes", "0"],
+        &data,
+        &all,
+    );
+    assert_eq!(records(&all).len(), n);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(all.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["episodes_total"], n);
+    assert_eq!(m["episodes_failed"], 0);
+    assert_eq!(m["complete"], true);
+    assert_eq!(m["ndtw_reference"], "gt_locations");
+
+    // every episode fails: non-zero, with metrics.json saying so
+    for ep in file["episodes"].as_array_mut().unwrap() {
+        ep["scene_id"] = serde_json::json!("house_9999");
+    }
+    stbooster_scenes::episodes::write_json(&p, &file).unwrap();
+    let out = dir.path().join("failed");
+    let res = try_eval(
+        &["--agent", "shortest-path", "--episodes", "2"],
+        &data,
+        &out,
+    );
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("every one of the 2 episodes failed"),
+        "{stderr}"
+    );
+    let s = summary(&out);
+    assert_eq!((s.episodes, s.episodes_total, s.episodes_failed), (0, 2, 2));
+    assert_eq!(s.SR.to_string(), "0", "not -0");
+
+    // an empty split: refused before anything runs
+    let (empty, _) = stbooster_scenes::episodes::split_paths(&ep_dir, "empty");
+    stbooster_scenes::episodes::write_json(&empty, &serde_json::json!({"episodes": []})).unwrap();
+    let out = dir.path().join("empty");
+    let res = try_eval(
+        &["--agent", "shortest-path", "--split", "empty"],
+        &data,
+        &out,
+    );
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        !res.status.success() && stderr.contains("has no episodes"),
+        "{stderr}"
+    );
+    assert!(!out.join("metrics.json").exists());
+}
+
 #[test]
 fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     let src = small_data();

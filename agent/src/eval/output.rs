@@ -104,19 +104,98 @@ impl RunDir {
         Ok(())
     }
 
-    /// Writes `metrics.json` from the finished records, ordered as `order` (episode ids).
+    /// Writes `metrics.json` from the finished records of the selected episodes `order` (ids,
+    /// in split order): the means, how many were selected and failed, whether all of them
+    /// finished, and the nDTW reference used.
     pub fn write_metrics(
         &self,
         split: &str,
         agent: &str,
         order: &[String],
+        ndtw_reference: &str,
     ) -> Result<(Summary, Vec<EpisodeRecord>)> {
-        let pos = |id: &str| order.iter().position(|o| o == id).unwrap_or(usize::MAX);
-        let mut recs = self.done.clone();
-        recs.sort_by_key(|r| pos(&r.episode_id));
-        let summary = Summary::of(split, agent, &recs);
+        let pos: std::collections::HashMap<&str, usize> = order
+            .iter()
+            .enumerate()
+            .map(|(i, id)| (id.as_str(), i))
+            .collect();
+        let mut recs: Vec<EpisodeRecord> = self
+            .done
+            .iter()
+            .filter(|r| pos.contains_key(r.episode_id.as_str()))
+            .cloned()
+            .collect();
+        recs.sort_by_key(|r| pos[r.episode_id.as_str()]);
+        let summary = Summary::of_run(split, agent, &recs, order.len(), ndtw_reference);
         let text = serde_json::to_string_pretty(&summary)? + "\n";
         write_atomic(&self.dir.join("metrics.json"), text.as_bytes())?;
         Ok((summary, recs))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rec(id: &str, error: Option<&str>) -> EpisodeRecord {
+        let ep: stbooster_scenes::episodes::Episode = serde_json::from_value(serde_json::json!({
+            "episode_id": id, "trajectory_id": 1, "scene_id": "s",
+            "start_position": [0.0, 0.0, 0.0], "start_rotation": [0.0, 0.0, 0.0, 1.0],
+            "info": {"geodesic_distance": 1.0}, "goals": [{"position": [1.0, 0.0, 0.0]}],
+            "instruction": {"instruction_text": "go"}, "reference_path": [[0.0, 0.0, 0.0]]
+        }))
+        .unwrap();
+        EpisodeRecord::empty(&ep, error.map(String::from))
+    }
+
+    fn metrics(dir: &Path) -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    }
+
+    /// Regression (issue 19): an interrupted run and a run whose every episode failed wrote
+    /// `metrics.json` with nothing saying so (and `-0.0` means).
+    #[test]
+    fn metrics_say_how_many_were_selected_failed_and_whether_the_run_is_complete() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::open(dir.path()).unwrap();
+        run.append(rec("1", None)).unwrap();
+        run.append(rec("2", Some("scene not found"))).unwrap();
+        let order: Vec<String> = ["1", "2", "3"].map(String::from).to_vec();
+        let (s, recs) = run
+            .write_metrics("val", "teacher", &order, "gt_locations")
+            .unwrap();
+        assert_eq!(recs.len(), 2);
+        let m = metrics(dir.path());
+        assert_eq!(m["episodes"], 1);
+        assert_eq!(m["episodes_total"], 3);
+        assert_eq!(m["episodes_failed"], 1);
+        assert_eq!(m["complete"], false);
+        assert_eq!(m["ndtw_reference"], "gt_locations");
+        assert!(s.problem().unwrap().contains("2 of the 3 selected"));
+
+        run.append(rec("3", Some("scene not found"))).unwrap();
+        let (s, _) = run
+            .write_metrics("val", "teacher", &order, "gt_locations")
+            .unwrap();
+        assert!(s.complete && s.problem().is_none(), "{s:?}");
+
+        // every episode failed: complete, but a problem; the means are 0, not -0
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::open(dir.path()).unwrap();
+        run.append(rec("1", Some("x"))).unwrap();
+        let (s, _) = run
+            .write_metrics("val", "teacher", &["1".to_string()], "reference_path")
+            .unwrap();
+        assert!(s
+            .problem()
+            .unwrap()
+            .contains("every one of the 1 episodes failed"));
+        assert_eq!(s.SR.to_string(), "0");
+
+        // records of episodes outside the selection (an earlier, larger run) are left out
+        let (s, recs) = run
+            .write_metrics("val", "teacher", &[], "gt_locations")
+            .unwrap();
+        assert_eq!((s.episodes_total, recs.len(), s.complete), (0, 0, true));
     }
 }

@@ -109,12 +109,17 @@ impl EpisodeRecord {
     }
 }
 
-/// `metrics.json`: means over the episodes that ran (rates in [0, 1], lengths in metres).
+/// `metrics.json`: means over the episodes that ran (rates in [0, 1], lengths in metres), and
+/// what the means stand for: how many episodes were selected (`episodes_total`), how many of
+/// them failed (`episodes_failed`, left out of the means), whether every selected episode has
+/// a record (`complete`: `false` after Ctrl-C), and what nDTW/SDTW measured against
+/// (`ndtw_reference`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[allow(non_snake_case)]
 pub struct Summary {
     pub split: String,
     pub agent: String,
+    /// Episodes that ran without an error (the means are over these).
     pub episodes: usize,
     pub TL: f64,
     pub NE: f64,
@@ -123,14 +128,39 @@ pub struct Summary {
     pub SPL: f64,
     pub nDTW: f64,
     pub SDTW: f64,
+    /// Episodes selected for the run (finished or not).
+    #[serde(default)]
+    pub episodes_total: usize,
+    /// Selected episodes whose record carries an error.
+    #[serde(default)]
+    pub episodes_failed: usize,
+    /// Every selected episode has a record (files written before these fields: `true`).
+    #[serde(default = "yes")]
+    pub complete: bool,
+    /// The reference nDTW and SDTW compare with: [`DENSE_REFERENCE`] (R2R-CE's
+    /// `{split}_gt.json.gz` locations, what the benchmark uses), [`SPARSE_REFERENCE`] (the
+    /// episodes' `reference_path` viewpoints, when the ground-truth file is missing), or
+    /// `mixed` (the ground truth lacks some episodes). Empty when not known.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub ndtw_reference: String,
+}
+
+/// `ndtw_reference` when every episode was measured against the dense ground truth.
+pub const DENSE_REFERENCE: &str = "gt_locations";
+/// `ndtw_reference` when every episode was measured against its sparse `reference_path`.
+pub const SPARSE_REFERENCE: &str = "reference_path";
+
+fn yes() -> bool {
+    true
 }
 
 impl Summary {
-    /// Means over the records without an error.
+    /// Means over the records without an error; every record counts as selected.
     pub fn of(split: &str, agent: &str, records: &[EpisodeRecord]) -> Summary {
         let ok: Vec<&EpisodeRecord> = records.iter().filter(|r| r.error.is_none()).collect();
         let n = ok.len().max(1) as f64;
-        let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| ok.iter().map(|r| f(r)).sum::<f64>() / n;
+        // folded from +0.0: `sum` of nothing is −0.0, which a run without a good episode showed
+        let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| ok.iter().fold(0.0, |a, r| a + f(r)) / n;
         Summary {
             split: split.to_string(),
             agent: agent.to_string(),
@@ -142,6 +172,46 @@ impl Summary {
             SPL: mean(&|r| r.SPL),
             nDTW: mean(&|r| r.nDTW),
             SDTW: mean(&|r| r.SDTW),
+            episodes_total: records.len(),
+            episodes_failed: records.len() - ok.len(),
+            complete: true,
+            ndtw_reference: String::new(),
         }
+    }
+
+    /// [`Summary::of`] for a run of `selected` episodes of which `records` finished, measured
+    /// against `ndtw_reference`.
+    pub fn of_run(
+        split: &str,
+        agent: &str,
+        records: &[EpisodeRecord],
+        selected: usize,
+        ndtw_reference: &str,
+    ) -> Summary {
+        Summary {
+            episodes_total: selected,
+            complete: records.len() >= selected,
+            ndtw_reference: ndtw_reference.to_string(),
+            ..Summary::of(split, agent, records)
+        }
+    }
+
+    /// Why the run's numbers do not stand for the selection, if they do not: it was
+    /// interrupted, or every episode failed. Such a run exits non-zero.
+    pub fn problem(&self) -> Option<String> {
+        if !self.complete {
+            return Some(format!(
+                "incomplete: {} of the {} selected episodes have a record (interrupted); metrics.json covers those and says `\"complete\": false`; rerun the same command to finish",
+                self.episodes + self.episodes_failed,
+                self.episodes_total
+            ));
+        }
+        if self.episodes_total > 0 && self.episodes_failed == self.episodes_total {
+            return Some(format!(
+                "every one of the {} episodes failed (their errors are in episodes.jsonl and report.md)",
+                self.episodes_total
+            ));
+        }
+        None
     }
 }

@@ -168,6 +168,10 @@ mod tests {
                 SPL: sr / 2.0,
                 nDTW: 0.5,
                 SDTW: 0.2,
+                episodes_total: 3,
+                episodes_failed: 0,
+                complete: true,
+                ndtw_reference: String::new(),
             },
         }
     }
