@@ -1,7 +1,9 @@
 //! Checkpoints: safetensors files whose metadata carries the config they were made with
-//! (`stbooster.config`, JSON; the only metadata entry, so that files are byte-stable: safetensors
-//! writes its metadata map in hash order). Loading checks the config against the one
-//! asked for, and every tensor's presence and shape, naming what is wrong. Writing is atomic.
+//! (`stbooster.config`, JSON) and a checksum of the tensors (`stbooster.checksum`); the header's
+//! maps are written sorted, so that files are byte-stable. Loading verifies the checksum (a
+//! file written before checksums existed loads with a warning), checks the config against the
+//! one asked for, and every tensor's presence and shape, naming what is wrong. Writing is
+//! atomic.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -12,6 +14,9 @@ use safetensors::tensor::{Dtype, TensorView};
 
 /// Metadata key holding the config JSON.
 pub const CONFIG_KEY: &str = "stbooster.config";
+
+/// Metadata key holding the checksum of the tensors ([`tensor_checksum`]).
+pub const CHECKSUM_KEY: &str = "stbooster.checksum";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -42,6 +47,67 @@ pub enum CheckpointError {
     ConfigMismatch { path: PathBuf, detail: String },
     #[error("{path}: {message}")]
     Tensor { path: PathBuf, message: String },
+    #[error("{path}: the tensors do not match the checksum stored with them (metadata `{CHECKSUM_KEY}` = {stored}, the data gives {computed}): the file is damaged; use another copy or retrain")]
+    Checksum {
+        path: PathBuf,
+        stored: String,
+        computed: String,
+    },
+}
+
+/// FNV-1a (64 bits) over every tensor in name order: its name, dtype, shape and data bytes.
+/// Any change of one byte changes it (each FNV step is a bijection of the running hash).
+pub fn tensor_checksum<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, Dtype, &'a [usize], &'a [u8])>,
+) -> String {
+    use crate::train::rollout::fnv;
+    let mut sorted: Vec<_> = tensors.into_iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for (name, dtype, shape, data) in sorted {
+        h = fnv(h, name.as_bytes());
+        h = fnv(h, &[0]);
+        h = fnv(h, format!("{dtype:?}").as_bytes());
+        for d in shape {
+            h = fnv(h, &(*d as u64).to_le_bytes());
+        }
+        h = fnv(h, &(data.len() as u64).to_le_bytes());
+        h = fnv(h, data);
+    }
+    format!("fnv1a64:{h:016x}")
+}
+
+/// Checks the stored checksum of a deserialised file against its tensors; a file without
+/// one (written before checksums existed, such as the shipped `checkpoints/cpu.safetensors`)
+/// passes with a warning.
+fn verify_checksum(path: &Path, bytes: &[u8], st: &safetensors::SafeTensors) -> Result<()> {
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| format_error(path, e))?;
+    let Some(stored) = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(CHECKSUM_KEY).cloned())
+    else {
+        tracing::warn!(
+            file = %path.display(),
+            "checkpoint has no `{CHECKSUM_KEY}` (written before checksums existed): its tensors cannot be verified"
+        );
+        return Ok(());
+    };
+    let views = st.tensors();
+    let computed = tensor_checksum(
+        views
+            .iter()
+            .map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())),
+    );
+    if computed != stored {
+        return Err(CheckpointError::Checksum {
+            path: path.to_path_buf(),
+            stored,
+            computed,
+        });
+    }
+    Ok(())
 }
 
 type Result<T> = std::result::Result<T, CheckpointError>;
@@ -155,7 +221,13 @@ fn write_tensors(
                 })
         })
         .collect::<Result<_>>()?;
-    let meta: HashMap<String, String> = meta.into_iter().collect();
+    let mut meta: HashMap<String, String> = meta.into_iter().collect();
+    let checksum = tensor_checksum(
+        owned
+            .iter()
+            .map(|(n, shape, b)| (n.as_str(), dtype, shape.as_slice(), b.as_slice())),
+    );
+    meta.insert(CHECKSUM_KEY.to_string(), checksum);
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| format_error(path, e))?;
     let bytes = canonical_header(bytes);
     stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
@@ -236,6 +308,7 @@ pub fn read_prefixed(
 ) -> Result<std::collections::BTreeMap<String, Tensor>> {
     let bytes = read_bytes(path)?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format_error(path, e))?;
+    verify_checksum(path, &bytes, &st)?;
     let mut out = std::collections::BTreeMap::new();
     for (name, view) in st.tensors() {
         let Some(short) = name.strip_prefix(prefix) else {
@@ -311,6 +384,7 @@ pub fn load_starting(
         }
     }
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format_error(path, e))?;
+    verify_checksum(path, &bytes, &st)?;
     let omitted = omitted_prefixes(path)?;
     let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {
         path: path.to_path_buf(),
@@ -521,5 +595,70 @@ mod tests {
         let bytes = std::fs::read(&p).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         assert!(st.tensor("text.weight").is_err());
+    }
+
+    /// Regression (issue 19): a checkpoint with flipped bits loaded silently.
+    #[test]
+    fn flipped_bits_in_the_tensors_are_refused_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = VarMap::new();
+        model(&a, 3);
+        let p = dir.path().join("a.safetensors");
+        save(&a, r#"{"hidden": 4}"#, &p).unwrap();
+        let stored = read_metadata(&p, CHECKSUM_KEY).unwrap().unwrap();
+        assert!(stored.starts_with("fnv1a64:"), "{stored}");
+        load(&a, &p, None).unwrap();
+        let good = std::fs::read(&p).unwrap();
+        let header = 8 + u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+        // one bit of each tensor byte in turn (a sample), and the last byte
+        for at in (header..good.len()).step_by(7).chain([good.len() - 1]) {
+            let mut bad = good.clone();
+            bad[at] ^= 0x10;
+            std::fs::write(&p, &bad).unwrap();
+            let e = load(&a, &p, None).unwrap_err().to_string();
+            assert!(
+                e.contains("a.safetensors") && e.contains("checksum") && e.contains(&stored),
+                "byte {at}: {e}"
+            );
+            assert!(read_prefixed(&p, "head.").is_err());
+        }
+    }
+
+    /// A checkpoint written before checksums existed (the shipped one) still loads.
+    #[test]
+    fn a_checkpoint_without_a_checksum_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = VarMap::new();
+        model(&a, 3);
+        let p = dir.path().join("old.safetensors");
+        let data: Vec<(String, Vec<usize>, Vec<u8>)> = a
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(n, v)| {
+                let t = v.as_tensor();
+                let vals = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let b = vals.iter().flat_map(|x| x.to_le_bytes()).collect();
+                (n.clone(), t.dims().to_vec(), b)
+            })
+            .collect();
+        let views: Vec<(String, TensorView)> = data
+            .iter()
+            .map(|(n, s, b)| {
+                (
+                    n.clone(),
+                    TensorView::new(Dtype::F32, s.clone(), b).unwrap(),
+                )
+            })
+            .collect();
+        let meta = HashMap::from([(CONFIG_KEY.to_string(), "{}".to_string())]);
+        std::fs::write(&p, safetensors::serialize(views, Some(meta)).unwrap()).unwrap();
+        assert_eq!(read_metadata(&p, CHECKSUM_KEY).unwrap(), None);
+        let b = VarMap::new();
+        model(&b, 3);
+        load(&b, &p, Some("{}")).unwrap();
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/cpu.safetensors");
+        assert_eq!(read_metadata(&shipped, CHECKSUM_KEY).unwrap(), None);
     }
 }
