@@ -2,6 +2,14 @@
 //! TL (path length), NE (geodesic distance from the end to the goal), OSR (some position within
 //! the success distance, geodesically), SR (called STOP within it), SPL, nDTW and SDTW. Lengths
 //! are metres; NE and OSR use the simulator's geodesic distance, never the Euclidean one.
+//!
+//! nDTW and SDTW follow VLN-CE's `NDTW` / `SDTW` measures (`habitat_extensions/measures.py`)
+//! position for position: the measure records the agent's position after every action — not
+//! at reset, so the start is in the sequence only when the first action left the agent there
+//! (a turn) — and skips a position equal to the last one recorded (turns, blocked FORWARDs,
+//! STOP); DTW is the exact one (VLN-CE's `dtw` with `FDTW` off) against the dense ground-truth
+//! `locations`, normalised by their count × the success distance. [`ndtw_positions`] is that
+//! sequence.
 
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +53,23 @@ pub fn dtw(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
     prev[m]
 }
 
+/// The positions VLN-CE's NDTW measure feeds DTW, from `trajectory` (every low-level position,
+/// the start first, then one per FORWARD / TURN): the positions after each action, each one
+/// equal to the previous one skipped. An episode that stopped at once measures its start.
+pub fn ndtw_positions(trajectory: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    let after_actions = match trajectory {
+        [_, rest @ ..] if !rest.is_empty() => rest,
+        all => all,
+    };
+    let mut out: Vec<[f64; 3]> = Vec::with_capacity(after_actions.len());
+    for p in after_actions {
+        if out.last() != Some(p) {
+            out.push(*p);
+        }
+    }
+    out
+}
+
 /// The metrics of one episode.
 ///
 /// `trajectory`: every low-level position, start included; `stopped`: the agent called STOP;
@@ -67,7 +92,8 @@ pub fn episode_metrics(
     } else {
         0.0
     };
-    let ndtw = (-dtw(trajectory, reference) / (reference.len() as f64 * SUCCESS_DISTANCE_M)).exp();
+    let positions = ndtw_positions(trajectory);
+    let ndtw = (-dtw(&positions, reference) / (reference.len() as f64 * SUCCESS_DISTANCE_M)).exp();
     let b = |x: bool| x as u8 as f64;
     EpisodeMetrics {
         TL: tl,
@@ -102,7 +128,14 @@ mod tests {
         assert!((m.TL - 10.0).abs() < 1e-9);
         assert_eq!((m.NE, m.SR, m.OSR), (0.0, 1.0, 1.0));
         assert!((m.SPL - 1.0).abs() < 1e-12);
-        assert!((m.nDTW - 1.0).abs() < 1e-12, "identical paths");
+        // VLN-CE records positions after actions: the first FORWARD's 0.25 stands for the
+        // reference's start too (DTW 0.25 over 41 reference points)
+        let expected = (-0.25f64 / (41.0 * 3.0)).exp();
+        assert!(
+            (m.nDTW - expected).abs() < 1e-12,
+            "{} vs {expected}",
+            m.nDTW
+        );
         assert_eq!(m.SDTW, m.nDTW);
     }
 
@@ -118,8 +151,9 @@ mod tests {
         assert_eq!(m.SR, 1.0);
         assert!((m.SPL - 10.0 / 17.0).abs() < 1e-12);
         // DTW by hand: the 28 points past x = 10 (10.25 … 14, then 13.75 … 11) all align with
-        // the reference's last point: Σ |x − 10| = (0.25 + … + 4) + (3.75 + … + 1) = 34 + 28.5
-        let expected = (-62.5f64 / (41.0 * 3.0)).exp();
+        // the reference's last point: Σ |x − 10| = (0.25 + … + 4) + (3.75 + … + 1) = 34 + 28.5;
+        // the reference's start aligns with the first recorded position, 0.25 away
+        let expected = (-62.75f64 / (41.0 * 3.0)).exp();
         assert!((m.nDTW - expected).abs() < 1e-9, "{} vs {expected}", m.nDTW);
     }
 
@@ -138,8 +172,9 @@ mod tests {
         let m = episode_metrics(&t, true, &[[10.0, 0.0, 0.0]], 10.0, &mut geo);
         assert_eq!((m.SR, m.OSR), (0.0, 0.0));
         assert!((m.NE - 8.0).abs() < 1e-12);
-        // DTW against one point: Σ distances to it = 10 + 9.5 + 9 + 8.5 + 8 = 45, |ref| = 1
-        assert!((m.nDTW - (-45.0f64 / 3.0).exp()).abs() < 1e-15);
+        // DTW against one point: Σ distances of the positions after each action to it
+        // = 9.5 + 9 + 8.5 + 8 = 35, |ref| = 1
+        assert!((m.nDTW - (-35.0f64 / 3.0).exp()).abs() < 1e-15);
     }
 
     #[test]
@@ -148,5 +183,46 @@ mod tests {
         let t = vec![[0.0, 0.0, 0.0]];
         let m = episode_metrics(&t, true, &t, 20.0, &mut |_p| 20.0);
         assert_eq!((m.NE, m.SR, m.OSR), (20.0, 0.0, 0.0));
+    }
+
+    /// Regression (issue 19): every low-level position went into DTW, the repeats of turns and
+    /// blocked FORWARDs included. VLN-CE's NDTW (`habitat_extensions/measures.py`) records the
+    /// position after each action and skips one equal to the last recorded. By hand, on
+    /// x (metres): start 0; TURN 0, TURN 0, FORWARD 0.25, blocked FORWARD 0.25, FORWARD 0.5,
+    /// TURN 0.5, FORWARD 0.75, STOP. VLN-CE records [0, 0.25, 0.5, 0.75]; against the
+    /// reference [0, 0.5, 1] the DTW table
+    ///   L\R     0     0.5   1
+    ///   0       0     0.5   1.5
+    ///   0.25    0.25  0.25  1.0
+    ///   0.5     0.75  0.25  0.75
+    ///   0.75    1.5   0.5   0.5
+    /// gives DTW 0.5 and nDTW = exp(−0.5 / (3 · 3)) = exp(−1/18).
+    #[test]
+    fn ndtw_is_vln_ces_positions_after_actions_without_repeats() {
+        let x = |v: f64| [v, 0.0, 0.0];
+        let t: Vec<[f64; 3]> = [0.0, 0.0, 0.0, 0.25, 0.25, 0.5, 0.5, 0.75]
+            .into_iter()
+            .map(x)
+            .collect();
+        assert_eq!(ndtw_positions(&t), vec![x(0.0), x(0.25), x(0.5), x(0.75)]);
+        let reference = [x(0.0), x(0.5), x(1.0)];
+        assert!((dtw(&ndtw_positions(&t), &reference) - 0.5).abs() < 1e-12);
+        let m = episode_metrics(&t, true, &reference, 1.0, &mut |p| (1.0 - p[0]).abs());
+        let expected = (-1.0f64 / 18.0).exp(); // 0.9460
+        assert!(
+            (m.nDTW - expected).abs() < 1e-12,
+            "{} vs {expected}",
+            m.nDTW
+        );
+        assert!(
+            (m.SDTW - expected).abs() < 1e-12,
+            "stopped 0.25 m from the goal"
+        );
+        // every position, repeats and start included (the old measure), is another number
+        let all = (-dtw(&t, &reference) / 9.0).exp();
+        assert!((all - m.nDTW).abs() > 1e-3, "{all}");
+        // a first FORWARD leaves the start out; an immediate STOP measures the start
+        assert_eq!(ndtw_positions(&[x(0.0), x(0.25)]), vec![x(0.25)]);
+        assert_eq!(ndtw_positions(&[x(0.0)]), vec![x(0.0)]);
     }
 }
