@@ -301,6 +301,32 @@ fn all_failed_and_empty_runs_exit_non_zero_and_episodes_0_means_all() {
     assert!(!out.join("metrics.json").exists());
 }
 
+/// Regression (issue 19): without `{split}_gt.json.gz` nDTW was measured against the sparse
+/// `reference_path` with no word. Now a warning says so and metrics.json records it.
+#[test]
+fn a_missing_ground_truth_is_warned_about_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let (_, gt) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    std::fs::remove_file(&gt).unwrap();
+    let out = dir.path().join("out");
+    let res = eval(
+        &["--agent", "shortest-path", "--episodes", "2"],
+        &data,
+        &out,
+    );
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        stderr.contains("sparse `reference_path`") && stderr.contains("is missing"),
+        "{stderr}"
+    );
+    assert_eq!(summary(&out).ndtw_reference, "reference_path");
+}
+
 #[test]
 fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     let src = small_data();
