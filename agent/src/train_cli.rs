@@ -61,6 +61,14 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
         (None, Some(d)) => (d.clone(), false),
         (None, None) => (PathBuf::from("runs").join(stage), false),
     };
+    // refused before anything is built (a feature cache takes minutes)
+    if resume && !dir.join(CHECKPOINT).is_file() {
+        bail!(
+            "--resume {}: no {CHECKPOINT} there, nothing to resume (a run writes it every `checkpoint_every` iterations); start a run with --out",
+            dir.display()
+        );
+    }
+    check_run_args(&dir, stage, a, resume)?;
     let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
     if let (Some(init), false) = (&a.init, resume) {
         let init = resolve(init);
@@ -186,6 +194,69 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
     );
     finish(&s.agent, &s.dir)?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The arguments that make a training run what it is, kept in its directory: a resume with
+/// another `--config`, `--set` or `--episodes` would mix two runs (`--iterations` may change:
+/// it says how far to go).
+pub const RUN_ARGS: &str = "train_run.json";
+
+fn run_args(stage: &str, a: &TrainArgs) -> serde_json::Value {
+    serde_json::json!({
+        "stage": stage,
+        "config": a.config.as_ref().map(|c| c.display().to_string()),
+        "set": a.set,
+        "episodes": a.episodes,
+    })
+}
+
+/// Writes `dir/train_run.json` for a new run; on `--resume`, refuses arguments that differ
+/// from the stored ones, naming the argument. A run from before the file existed resumes with
+/// a warning (and gets the file).
+fn check_run_args(dir: &Path, stage: &str, a: &TrainArgs, resume: bool) -> Result<()> {
+    let path = dir.join(RUN_ARGS);
+    let now = run_args(stage, a);
+    if resume && path.is_file() {
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let old: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a run description", path.display()))?;
+        if let Some(key) = ["stage", "config", "set", "episodes"]
+            .into_iter()
+            .find(|k| old.get(k) != now.get(k))
+        {
+            if key == "stage" {
+                bail!(
+                    "{}: a `{}` run, not `{stage}`",
+                    path.display(),
+                    old["stage"].as_str().unwrap_or("?")
+                );
+            }
+            let show = |v: &serde_json::Value| match v.get(key) {
+                Some(serde_json::Value::Null) | None => "(none)".to_string(),
+                Some(x) => x.to_string(),
+            };
+            bail!(
+                "--resume {}: the run was started with --{key} {}, this command gives {}: resume with the arguments it started with ({}), or start a new run with --out",
+                dir.display(),
+                show(&old),
+                show(&now),
+                path.display()
+            );
+        }
+        return Ok(());
+    }
+    if resume {
+        tracing::warn!(dir = %dir.display(), "this run predates {RUN_ARGS}: its --set / --episodes cannot be checked against the ones it started with");
+    } else if dir.join(CHECKPOINT).exists() {
+        return Ok(()); // another run's directory: the trainer refuses it; leave its files alone
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    stbooster_scenes::episodes::write_atomic(
+        &path,
+        (serde_json::to_string_pretty(&now)? + "\n").as_bytes(),
+    )
+    .with_context(|| format!("writing {}", path.display()))
 }
 
 /// `--iterations` and `--episodes` over the stage's config.

@@ -445,6 +445,42 @@ fn finetune_runs_online_validates_and_keeps_the_best() {
     let o = run("pretrain", &cfg, &["--resume", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("a `finetune` run"));
+    // regression (issue 19): another --set or --episodes silently mixed two runs
+    for (args, named) in [
+        (&["--set", "train.finetune.lr=0.5"][..], "--set"),
+        (&["--episodes", "3"][..], "--episodes"),
+    ] {
+        let mut all = vec!["--resume", out.to_str().unwrap()];
+        all.extend_from_slice(args);
+        let o = run("finetune", &cfg, &all);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{e}");
+        assert!(e.contains(&format!("started with {named}")), "{e}");
+    }
+}
+
+/// Regression (issue 19): `--resume` on a directory without a checkpoint built the whole
+/// feature cache before refusing.
+#[test]
+fn resume_without_a_checkpoint_is_refused_before_anything_is_built() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), SHORT);
+    let empty = d.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    for cmd in ["pretrain", "finetune"] {
+        let t = Instant::now();
+        let o = run(cmd, &cfg, &["--resume", empty.to_str().unwrap()]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && e.contains("nothing to resume"),
+            "{e}"
+        );
+        assert!(t.elapsed() < Duration::from_secs(30), "{:?}", t.elapsed());
+    }
+    assert!(
+        !d.path().join("cache").exists(),
+        "no feature cache was built"
+    );
 }
 
 /// MLM conditioned on the maps trains with the text encoder frozen: its loss falls on the small
