@@ -177,28 +177,163 @@ fn a_killed_run_resumes_to_the_same_files() {
     );
 }
 
+/// Copies a directory tree.
+fn copy_dir(from: &Path, to: &Path) {
+    let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
+    while let Some((f, t)) = stack.pop() {
+        std::fs::create_dir_all(&t).unwrap();
+        for e in std::fs::read_dir(&f).unwrap() {
+            let p = e.unwrap().path();
+            let q = t.join(p.file_name().unwrap());
+            if p.is_dir() {
+                stack.push((p, q));
+            } else {
+                std::fs::copy(&p, &q).unwrap();
+            }
+        }
+    }
+}
+
+/// Regression (issue 19): a goal at x = 1e308 panicked in `NavGrid::snap` and killed the
+/// evaluation, a reference-path point at −1e308 panicked while drawing its picture. Both are
+/// now their episode's error, found at reset; the other episodes run and are drawn.
+#[test]
+fn positions_outside_the_scene_are_that_episodes_error_not_a_crash() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    let mut file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    file["episodes"][1]["goals"][0]["position"][0] = serde_json::json!(1e308);
+    file["episodes"][2]["reference_path"][1][2] = serde_json::json!(-1e308);
+    stbooster_scenes::episodes::write_json(&p, &file).unwrap();
+    let out = dir.path().join("out");
+    let t = std::time::Instant::now();
+    eval(
+        &["--agent", "shortest-path", "--episodes", "4"],
+        &data,
+        &out,
+    );
+    assert!(t.elapsed().as_secs_f64() < 120.0, "{:?}", t.elapsed());
+    let recs = records(&out);
+    assert_eq!(recs.len(), 4);
+    let err = recs[1].error.as_deref().unwrap();
+    assert!(
+        err.contains("goals[0].position") && err.contains("outside the scene"),
+        "{err}"
+    );
+    let err = recs[2].error.as_deref().unwrap();
+    assert!(
+        err.contains("reference_path[1]") && err.contains("outside the scene"),
+        "{err}"
+    );
+    assert!(recs[0].error.is_none() && recs[3].error.is_none());
+    for r in &recs {
+        assert!(out.join(format!("pictures/{}.png", r.episode_id)).is_file());
+    }
+}
+
+/// Regression (issue 19): a run whose every episode failed exited 0 with `-0.0` metrics, an
+/// empty split exited 0, and `--episodes 0` meant none for `eval` but all for `pretrain`.
+#[test]
+fn all_failed_and_empty_runs_exit_non_zero_and_episodes_0_means_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let ep_dir = stbooster_scenes::generate::episodes_dir(&data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(&ep_dir, "val_unseen");
+    let mut file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    let n = file["episodes"].as_array().unwrap().len();
+
+    // --episodes 0: every episode of the split
+    let all = dir.path().join("all");
+    eval(
+        &["--agent", "shortest-path", "--episodes", "0"],
+        &data,
+        &all,
+    );
+    assert_eq!(records(&all).len(), n);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(all.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["episodes_total"], n);
+    assert_eq!(m["episodes_failed"], 0);
+    assert_eq!(m["complete"], true);
+    assert_eq!(m["ndtw_reference"], "gt_locations");
+
+    // every episode fails: non-zero, with metrics.json saying so
+    for ep in file["episodes"].as_array_mut().unwrap() {
+        ep["scene_id"] = serde_json::json!("house_9999");
+    }
+    stbooster_scenes::episodes::write_json(&p, &file).unwrap();
+    let out = dir.path().join("failed");
+    let res = try_eval(
+        &["--agent", "shortest-path", "--episodes", "2"],
+        &data,
+        &out,
+    );
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("every one of the 2 episodes failed"),
+        "{stderr}"
+    );
+    let s = summary(&out);
+    assert_eq!((s.episodes, s.episodes_total, s.episodes_failed), (0, 2, 2));
+    assert_eq!(s.SR.to_string(), "0", "not -0");
+
+    // an empty split: refused before anything runs
+    let (empty, _) = stbooster_scenes::episodes::split_paths(&ep_dir, "empty");
+    stbooster_scenes::episodes::write_json(&empty, &serde_json::json!({"episodes": []})).unwrap();
+    let out = dir.path().join("empty");
+    let res = try_eval(
+        &["--agent", "shortest-path", "--split", "empty"],
+        &data,
+        &out,
+    );
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        !res.status.success() && stderr.contains("has no episodes"),
+        "{stderr}"
+    );
+    assert!(!out.join("metrics.json").exists());
+}
+
+/// Regression (issue 19): without `{split}_gt.json.gz` nDTW was measured against the sparse
+/// `reference_path` with no word. Now a warning says so and metrics.json records it.
+#[test]
+fn a_missing_ground_truth_is_warned_about_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let (_, gt) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    std::fs::remove_file(&gt).unwrap();
+    let out = dir.path().join("out");
+    let res = eval(
+        &["--agent", "shortest-path", "--episodes", "2"],
+        &data,
+        &out,
+    );
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        stderr.contains("sparse `reference_path`") && stderr.contains("is missing"),
+        "{stderr}"
+    );
+    assert_eq!(summary(&out).ndtw_reference, "reference_path");
+}
+
 #[test]
 fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     let src = small_data();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     // a copy of the small set whose second val_unseen episode names a scene that is not there
-    let copy = |from: &Path, to: &Path| {
-        let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
-        while let Some((f, t)) = stack.pop() {
-            std::fs::create_dir_all(&t).unwrap();
-            for e in std::fs::read_dir(&f).unwrap() {
-                let p = e.unwrap().path();
-                let q = t.join(p.file_name().unwrap());
-                if p.is_dir() {
-                    stack.push((p, q));
-                } else {
-                    std::fs::copy(&p, &q).unwrap();
-                }
-            }
-        }
-    };
-    copy(src, &data);
+    copy_dir(src, &data);
     let (p, _) = stbooster_scenes::episodes::split_paths(
         &stbooster_scenes::generate::episodes_dir(&data),
         "val_unseen",
