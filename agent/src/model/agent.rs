@@ -319,7 +319,8 @@ impl Agent {
     /// `model.mlm_context`, and MLM's language-to-vision layers (`mlm.graph.*`, `mlm.grid.*`,
     /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room` and
     /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way; so
-    /// may `model.dropout`.
+    /// may `model.dropout`, and `model.step_ids` (a legacy-id checkpoint can start a run under
+    /// the fixed ids: its step embeddings then learn them).
     pub fn init_from(&self, path: &Path) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
@@ -332,6 +333,7 @@ impl Agent {
                 "model.goal_room",
                 "model.landmark",
                 "model.dropout",
+                "model.step_ids",
             ],
             &[
                 "mlm.graph.",

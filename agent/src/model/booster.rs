@@ -903,7 +903,9 @@ mod tests {
         let (skipped, made) = (view_of_angle(w[0].angle_rad), view_of_angle(w[1].angle_rad));
         let unused = (0..12).find(|v| *v != skipped && *v != made).unwrap();
         let mut mem = net.memory();
-        let (cur, cands) = net.update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0);
+        let (cur, cands) = net
+            .update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0)
+            .unwrap();
         assert_eq!(
             cands.nodes.len(),
             1,
@@ -941,7 +943,9 @@ mod tests {
         // third one at 180°: the third ghost is reached by candidate 2, not 1
         let w = vec![cand(0, 7), cand(1, 7), cand(60, 7)];
         let mut mem = net.memory();
-        let (cur, cands) = net.update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0);
+        let (cur, cands) = net
+            .update(&mut mem.topo, &mut mem.grid, &o, &views_v, &w, 0)
+            .unwrap();
         assert_eq!(cands.candidates, vec![vec![0, 1], vec![2]]);
         let out = net
             .pass(

@@ -589,11 +589,11 @@ mod tests {
     fn heads_that_do_not_divide_hidden_are_an_error() {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        let e = Attention::new(vb.clone(), 384, 7, 384)
+        let e = Attention::new(vb.clone(), 384, 7, 384, &Dropout::off())
             .unwrap_err()
             .to_string();
         assert!(e.contains("hidden 384 is not divisible by 7 heads"), "{e}");
-        assert!(Attention::new(vb.clone(), 384, 0, 384).is_err());
-        assert!(Attention::new(vb, 384, 12, 384).is_ok());
+        assert!(Attention::new(vb.clone(), 384, 0, 384, &Dropout::off()).is_err());
+        assert!(Attention::new(vb, 384, 12, 384, &Dropout::off()).is_ok());
     }
 }
