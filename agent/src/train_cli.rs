@@ -68,7 +68,9 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
             dir.display()
         );
     }
-    check_run_args(&dir, stage, a, resume)?;
+    if resume {
+        check_run_args(&dir, stage, a)?;
+    }
     let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
     if let (Some(init), false) = (&a.init, resume) {
         let init = resolve(init);
@@ -146,6 +148,7 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
         s.cfg.train.waypoints.iterations = n;
     }
     let wc = s.cfg.train.waypoints.clone();
+    record_run_args(&s.dir, "waypoints", &a, s.resume)?;
     let train = load_graphs(&s.data, &scenes_of(&split(&s.data, "train")?))?;
     let val = load_graphs(&s.data, &scenes_of(&split(&s.data, "val_unseen")?))?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
@@ -210,13 +213,12 @@ fn run_args(stage: &str, a: &TrainArgs) -> serde_json::Value {
     })
 }
 
-/// Writes `dir/train_run.json` for a new run; on `--resume`, refuses arguments that differ
-/// from the stored ones, naming the argument. A run from before the file existed resumes with
-/// a warning (and gets the file).
-fn check_run_args(dir: &Path, stage: &str, a: &TrainArgs, resume: bool) -> Result<()> {
+/// On `--resume`: refuses arguments that differ from those in `dir/train_run.json`, naming
+/// the argument. A run from before the file existed resumes with a warning (and gets the file).
+fn check_run_args(dir: &Path, stage: &str, a: &TrainArgs) -> Result<()> {
     let path = dir.join(RUN_ARGS);
     let now = run_args(stage, a);
-    if resume && path.is_file() {
+    if path.is_file() {
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
         let old: serde_json::Value = serde_json::from_str(&text)
@@ -246,11 +248,18 @@ fn check_run_args(dir: &Path, stage: &str, a: &TrainArgs, resume: bool) -> Resul
         }
         return Ok(());
     }
-    if resume {
-        tracing::warn!(dir = %dir.display(), "this run predates {RUN_ARGS}: its --set / --episodes cannot be checked against the ones it started with");
-    } else if dir.join(CHECKPOINT).exists() {
-        return Ok(()); // another run's directory: the trainer refuses it; leave its files alone
+    tracing::warn!(dir = %dir.display(), "this run predates {RUN_ARGS}: its --set / --episodes cannot be checked against the ones it started with");
+    record_run_args(dir, stage, a, false)
+}
+
+/// Writes `dir/train_run.json` when a run starts, after every refusal (a refused run leaves
+/// no directory); nothing for a directory that already holds a run (the trainer refuses it).
+fn record_run_args(dir: &Path, stage: &str, a: &TrainArgs, resume: bool) -> Result<()> {
+    let path = dir.join(RUN_ARGS);
+    if resume || dir.join(CHECKPOINT).exists() {
+        return Ok(());
     }
+    let now = run_args(stage, a);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     stbooster_scenes::episodes::write_atomic(
         &path,
@@ -290,6 +299,8 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
             .map_or("configs/cpu.toml".into(), |p| p.display().to_string());
         anyhow::bail!("{file}: {e}");
     }
+    stbooster::train::node_aux::check_heads(&s.agent, "pretrain", pc.goal_room, pc.landmark)?;
+    record_run_args(&s.dir, "pretrain", &a, s.resume)?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
     let cache = FeatureCache::new(&resolve(&s.cfg.train.cache_dir), &key);
@@ -364,6 +375,8 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     if a.init.is_none() && !s.resume {
         tracing::warn!("no --init: fine-tuning from the untrained model");
     }
+    stbooster::train::node_aux::check_heads(&s.agent, "finetune", fc.goal_room, fc.landmark)?;
+    record_run_args(&s.dir, "finetune", &a, s.resume)?;
     let file = split(&s.data, "train")?;
     let eps = selected(&file, fc.episodes);
     let val_file;
