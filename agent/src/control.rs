@@ -5,7 +5,7 @@
 
 use stbooster_scenes::geometry::{heading_of, wrap_angle, P2};
 use stbooster_scenes::Action;
-use stbooster_simbridge::{SimError, Simulator};
+use stbooster_sim::{SimError, Simulator};
 
 /// What the controller did.
 #[derive(Debug, Clone, Default, PartialEq)]

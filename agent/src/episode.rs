@@ -20,7 +20,7 @@ use stbooster_scenes::episodes::read_json;
 use stbooster_scenes::generate::scene_dir;
 use stbooster_scenes::viewpoints::ViewpointGraph;
 use stbooster_scenes::Action;
-use stbooster_simbridge::{Pose, SimError, Simulator};
+use stbooster_sim::{Pose, SimError, Simulator};
 
 use crate::control::{go_through, Executed};
 use crate::model::grid_map::{ego_to_world, world_to_ego};
@@ -408,7 +408,7 @@ mod tests {
 
     use stbooster_scenes::episodes::{load_split, Episode};
     use stbooster_scenes::generate::{episodes_dir, generate, GenerateOptions};
-    use stbooster_simbridge::{FakeSimulator, Panorama, Recording, SimConfig};
+    use stbooster_sim::{FakeSimulator, Panorama, Recording, SimConfig};
 
     use super::*;
     use crate::eval::run::{AgentKind, EvalConfig, Runner};

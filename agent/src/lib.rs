@@ -8,5 +8,6 @@ pub mod control;
 pub mod episode;
 pub mod eval;
 pub mod io;
+mod layers;
 pub mod model;
 pub mod train;

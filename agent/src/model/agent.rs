@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
-use stbooster_simbridge::{Panorama, Pose};
+use stbooster_sim::{Panorama, Pose};
 
 use super::booster::{Decision, EncodedText, Memory, Observation, PassOutput, StBooster};
 use super::checkpoint::{self, CheckpointError};
@@ -16,9 +16,8 @@ use super::encoders::depth::{DepthEncoder, DepthEncoderConfig};
 use super::encoders::text::{BertConfig, KeyLayout, TextEncoder, TextTokenizer};
 use super::encoders::{load_rgb_encoder, EncoderError, RgbEncoder, RgbEncoderConfig};
 use super::grid_map::avg_pool_depth;
+use super::heads::{MlmHead, NodeHead};
 use super::ModelConfig;
-use crate::train::goal_room::NodeHead;
-use crate::train::mlm::MlmHead;
 
 /// Which text encoder (`[encoders.text]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{linear, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
-use stbooster_simbridge::Pose;
+use stbooster_sim::Pose;
 
 use super::cell2node::CellSource;
 use super::gah::{fuse, polar_resample, GahGrid, Hffn};

@@ -55,12 +55,18 @@ pub enum CheckpointError {
     },
 }
 
+/// FNV-1a over bytes, continuing from `h`.
+pub fn fnv(h: u64, bytes: &[u8]) -> u64 {
+    bytes
+        .iter()
+        .fold(h, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
 /// FNV-1a (64 bits) over every tensor in name order: its name, dtype, shape and data bytes.
 /// Any change of one byte changes it (each FNV step is a bijection of the running hash).
 pub fn tensor_checksum<'a>(
     tensors: impl IntoIterator<Item = (&'a str, Dtype, &'a [usize], &'a [u8])>,
 ) -> String {
-    use crate::train::rollout::fnv;
     let mut sorted: Vec<_> = tensors.into_iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(b.0));
     let mut h = 0xcbf2_9ce4_8422_2325u64;

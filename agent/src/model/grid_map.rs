@@ -16,7 +16,7 @@ use std::sync::Arc;
 
 use candle_core::{bail, Result};
 use serde::{Deserialize, Serialize};
-use stbooster_simbridge::{Pose, VIEWS};
+use stbooster_sim::{Pose, VIEWS};
 
 /// The grid's geometry and the back-projection's filters. Defaults are BEVBert's / the paper's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -299,6 +299,7 @@ impl ModelConfig {
 pub mod encoders;
 pub mod gah;
 pub mod grid_map;
+pub mod heads;
 pub mod node2cell;
 pub mod topo_map;
 pub mod waypoint;

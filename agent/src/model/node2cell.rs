@@ -8,7 +8,7 @@
 //! paper's text is ambiguous; this is SPEC's reading). So `D_i` is 1 on the node's own cell and 0
 //! on the farthest cell.
 
-use stbooster_simbridge::Pose;
+use stbooster_sim::Pose;
 
 use super::grid_map::{world_to_ego, GridConfig};
 

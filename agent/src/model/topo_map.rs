@@ -16,7 +16,7 @@
 
 use std::collections::BTreeSet;
 
-use stbooster_simbridge::Pose;
+use stbooster_sim::Pose;
 
 use super::grid_map::world_to_ego;
 

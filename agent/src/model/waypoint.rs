@@ -18,7 +18,7 @@
 use candle_core::{bail, Module, Result, Tensor, D};
 use candle_nn::{linear, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
-use stbooster_simbridge::VIEWS;
+use stbooster_sim::VIEWS;
 
 use super::nn::{self, BertLayer, Dropout, Head};
 

@@ -8,34 +8,14 @@
 //! cross-modal layers (match the named room to what a node's views show) holds in houses never
 //! seen, where the policy's own use of the room names does not (docs/RESULTS.md §7).
 
-use candle_core::{Tensor, D};
-use candle_nn::{Module, VarBuilder};
+use candle_core::Tensor;
 use stbooster_scenes::catalogue::RoomKind;
 use stbooster_scenes::layout::House;
 use stbooster_scenes::P2;
 
 use crate::model::booster::PassOutput;
+pub use crate::model::heads::NodeHead;
 use crate::model::topo_map::{NodeId, NodeKind, TopoMap};
-
-/// A node head: `G̃^f` token → one logit (goal-room prediction: "in a room of the goal's kind";
-/// landmark grounding: "near a landmark the instruction names").
-#[derive(Debug, Clone)]
-pub struct NodeHead {
-    linear: candle_nn::Linear,
-}
-
-impl NodeHead {
-    pub fn new(vb: VarBuilder, hidden: usize) -> candle_core::Result<Self> {
-        Ok(NodeHead {
-            linear: candle_nn::linear(hidden, 1, vb.pp("linear"))?,
-        })
-    }
-
-    /// `graph: [1, N, h]` → `[N]` logits.
-    pub fn forward(&self, graph: &Tensor) -> candle_core::Result<Tensor> {
-        self.linear.forward(&graph.squeeze(0)?)?.squeeze(D::Minus1)
-    }
-}
 
 /// The room kind at a habitat-frame position (`None` outside every room's rectangle).
 pub fn kind_at(house: &House, position: [f64; 3]) -> Option<RoomKind> {

@@ -76,12 +76,7 @@ pub struct Rollout {
     pub steps: Vec<RolloutStep>,
 }
 
-/// FNV-1a over bytes.
-pub fn fnv(h: u64, bytes: &[u8]) -> u64 {
-    bytes
-        .iter()
-        .fold(h, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
+pub use crate::model::checkpoint::fnv;
 
 /// The cache key of an agent's frozen encoders on a simulator config.
 pub fn encoder_key(agent: &Agent, sim: &stbooster_simbridge::SimConfig) -> Result<String> {

@@ -2,7 +2,7 @@
 //! 12-view RGB-D panorama at the current pose, geodesic distance and the shortest-path next
 //! action. Everything is in the habitat frame.
 
-use numpy::ndarray::{Array3, Array4};
+use ndarray::{Array3, Array4};
 use serde::{Deserialize, Serialize};
 use stbooster_scenes::episodes::Episode;
 use stbooster_scenes::geometry::{heading_to_quat, heading_vector};
