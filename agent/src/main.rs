@@ -948,7 +948,7 @@ fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
             if f.swap(true, std::sync::atomic::Ordering::SeqCst) {
                 std::process::exit(130);
             }
-            eprintln!("stopping after the episodes in flight (everything finished is on disk; Ctrl-C again to abort)");
+            eprintln!("stopping after the episodes in flight (everything finished is on disk; Ctrl-C or SIGTERM again to abort)");
         });
         flag
     })

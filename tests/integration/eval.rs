@@ -725,3 +725,48 @@ fn a_recorded_stbooster_run_replays_bit_for_bit_without_the_bridge() {
         "{panoramas} panoramas, {steps} steps"
     );
 }
+
+/// SIGTERM (what schedulers and `kill` send) stops a run as Ctrl-C does (issue 19): the episodes
+/// in flight finish, `metrics.json` says the run is incomplete, and the process exits with an
+/// error status of its own instead of dying on the signal.
+#[test]
+fn sigterm_stops_a_run_like_ctrl_c_and_marks_it_incomplete() {
+    let data = default_data();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("term");
+    let mut child = stbooster()
+        .arg("eval")
+        .args(["--agent", "teacher", "--candidates", "oracle"])
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .args(["--log", "warn"])
+        .spawn()
+        .unwrap();
+    let jsonl = out.join("episodes.jsonl");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&jsonl)
+        .map(|s| s.lines().count())
+        .unwrap_or(0)
+        < 3
+        && t0.elapsed().as_secs() < 60
+    {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let killed = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let status = child.wait().unwrap();
+    let done = std::fs::read_to_string(&jsonl).unwrap().lines().count();
+    assert!(done < 129, "the run finished before the signal");
+    assert!(
+        status.code().is_some_and(|c| c != 0),
+        "SIGTERM must end the run with an error status of its own, got {status:?}"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["complete"], serde_json::json!(false), "{m}");
+}
