@@ -571,4 +571,14 @@ mod tests {
         let e = s.panorama(&mut p).unwrap_err().to_string();
         assert!(e.contains("no panorama was recorded at this pose"), "{e}");
     }
+
+    /// The fake refuses an episode whose positions lie off its scene, as the bridge does (one
+    /// check, `stbooster_sim::sim::check_inside_scene`), instead of measuring or walking them.
+    #[test]
+    fn the_fake_refuses_an_episode_off_its_scene_as_the_bridge_does() {
+        let mut ep = episodes()[0].clone();
+        ep.goals[0].position[0] = 1e308;
+        let e = sim().reset(&ep).unwrap_err().to_string();
+        assert!(e.contains("outside the scene"), "{e}");
+    }
 }

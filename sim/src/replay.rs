@@ -15,7 +15,7 @@ use stbooster_scenes::geometry::{quat_to_heading, wrap_angle, P2};
 use stbooster_scenes::{Action, NavGrid};
 
 use crate::error::{Result, SimError};
-use crate::sim::{Panorama, Pose, SimConfig, Simulator, StepOutcome, TopDown};
+use crate::sim::{check_inside_scene, Panorama, Pose, SimConfig, Simulator, StepOutcome, TopDown};
 
 /// A pose rounded to 1 mm and 10⁻⁴ rad, as a key of recorded observations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -144,6 +144,7 @@ impl Simulator for FakeSimulator {
             self.grid = Some(NavGrid::load(&scene_dir(&self.data, &episode.scene_id))?);
             self.scene = Some(episode.scene_id.clone());
         }
+        check_inside_scene(self.grid()?, episode)?;
         let heading = quat_to_heading(episode.start_rotation).ok_or(SimError::InvalidRotation {
             episode: id.clone(),
             rotation: episode.start_rotation,

@@ -8,7 +8,9 @@ use stbooster_scenes::episodes::Episode;
 use stbooster_scenes::geometry::{heading_to_quat, heading_vector};
 use stbooster_scenes::Action;
 
-use crate::error::Result;
+use stbooster_scenes::NavGrid;
+
+use crate::error::{Result, SimError};
 
 /// Number of views in a panorama; view `i` looks at heading θ + 30°·i (counter-clockwise).
 pub const VIEWS: usize = 12;
@@ -86,7 +88,7 @@ impl SimConfig {
     /// Checks ranges that serde cannot, naming the field.
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &str, value: String, message: &str| {
-            Err(crate::SimError::Config {
+            Err(SimError::Config {
                 field: format!("sim.{field}"),
                 value,
                 message: message.into(),
@@ -234,4 +236,25 @@ pub trait Simulator {
     fn topdown(&mut self, width_px: usize) -> Result<TopDown>;
     /// The simulator's settings.
     fn config(&self) -> &SimConfig;
+}
+
+/// How far outside its scene's navigation grid an episode's position may lie (metres) before
+/// the episode is refused at reset ([`SimError::OutsideScene`]).
+pub const OUTSIDE_SCENE_MARGIN_M: f64 = 1.0;
+
+/// Every grid-backed simulator's reset check: an episode position off the scene (a goal at
+/// x = 1e308) is that episode's error, before anything measures, follows or draws it.
+pub fn check_inside_scene(grid: &NavGrid, episode: &Episode) -> Result<()> {
+    let Some((field, position)) = grid.outside_episode(episode, OUTSIDE_SCENE_MARGIN_M) else {
+        return Ok(());
+    };
+    let (x0, z0, x1, z1) = grid.extent();
+    Err(SimError::OutsideScene {
+        episode: episode.episode_id.to_string(),
+        scene_id: episode.scene_id.clone(),
+        field,
+        detail: format!(
+            "{position:?} lies outside the scene (its navigation grid spans x {x0:.2} … {x1:.2} m, z {z0:.2} … {z1:.2} m)"
+        ),
+    })
 }

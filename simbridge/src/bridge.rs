@@ -16,11 +16,10 @@ use stbooster_scenes::{Action, NavGrid, SceneError};
 
 use crate::error::{Result, SimError};
 use crate::python::{init, py_err};
-use crate::sim::{BackendKind, Panorama, Pose, SimConfig, Simulator, StepOutcome, TopDown, VIEWS};
-
-/// How far outside its scene's navigation grid an episode's position may lie (metres) before
-/// the episode is refused at reset ([`SimError::OutsideScene`]).
-pub const OUTSIDE_SCENE_MARGIN_M: f64 = 1.0;
+use crate::sim::{
+    check_inside_scene, BackendKind, Panorama, Pose, SimConfig, Simulator, StepOutcome, TopDown,
+    VIEWS,
+};
 
 /// A simulator whose backend lives in the embedded Python.
 pub struct BridgeSimulator {
@@ -230,19 +229,7 @@ impl Simulator for BridgeSimulator {
         self.pose = None;
         self.load_scene(&episode.scene_id)?;
         if let Some(g) = &self.grid {
-            // positions off the scene (a goal at x = 1e308) are this episode's error, before
-            // anything measures, follows or draws them
-            if let Some((field, position)) = g.outside_episode(episode, OUTSIDE_SCENE_MARGIN_M) {
-                let (x0, z0, x1, z1) = g.extent();
-                return Err(SimError::OutsideScene {
-                    episode: id,
-                    scene_id: episode.scene_id.clone(),
-                    field,
-                    detail: format!(
-                        "{position:?} lies outside the scene (its navigation grid spans x {x0:.2} … {x1:.2} m, z {z0:.2} … {z1:.2} m)"
-                    ),
-                });
-            }
+            check_inside_scene(g, episode)?;
         }
         let heading = quat_to_heading(episode.start_rotation).ok_or(SimError::InvalidRotation {
             episode: id.clone(),
