@@ -425,11 +425,25 @@ impl Senses<'_> {
         Ok(Some(c))
     }
 
+    /// The robustness study's memory decay, after each walk.
+    fn decay(&mut self, topo: &mut TopoMap) {
+        if self.disturb.memory_decay > 0.0 {
+            memory_decay(topo, self.disturb.memory_decay, &mut self.drng);
+        }
+    }
+
     /// Renders the panorama at the current pose, with the local noise.
     fn look(&mut self, sim: &mut dyn Simulator) -> Result<(), EpisodeError> {
         sim.panorama(self.pano)?;
         local_noise(self.pano, self.disturb.noise_level, &mut self.drng);
         Ok(())
+    }
+}
+
+/// The driver's choice (after the last-decision rule) into the decision's record.
+fn record_choice(records: &mut [DecisionRecord], target: Option<[f64; 3]>) {
+    if let Some(d) = records.last_mut() {
+        d.chosen = target;
     }
 }
 
@@ -513,16 +527,11 @@ impl Navigator for BoosterNav<'_> {
     }
 
     fn chose(&mut self, _at: &DecisionPoint, target: Option<[f64; 3]>) {
-        if let Some(d) = self.records.last_mut() {
-            d.chosen = target;
-        }
+        record_choice(self.records, target);
     }
 
     fn walked(&mut self, _ex: &crate::control::Executed) {
-        let s = &mut self.senses;
-        if s.disturb.memory_decay > 0.0 {
-            memory_decay(&mut self.mem.topo, s.disturb.memory_decay, &mut s.drng);
-        }
+        self.senses.decay(&mut self.mem.topo);
     }
 }
 
@@ -596,16 +605,11 @@ impl Navigator for MapNav<'_> {
     }
 
     fn chose(&mut self, _at: &DecisionPoint, target: Option<[f64; 3]>) {
-        if let Some(d) = self.records.last_mut() {
-            d.chosen = target;
-        }
+        record_choice(self.records, target);
     }
 
     fn walked(&mut self, _ex: &crate::control::Executed) {
-        let s = &mut self.senses;
-        if s.disturb.memory_decay > 0.0 {
-            memory_decay(&mut self.topo, s.disturb.memory_decay, &mut s.drng);
-        }
+        self.senses.decay(&mut self.topo);
     }
 }
 

@@ -564,8 +564,7 @@ pub fn pretrain(
                 // nothing to learn from (no masked token) adds nothing: the draw still
                 // advanced the RNG
                 let loss = poison_for_test(loss, tr.iteration)?;
-                item.loss = Some(loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?);
-                gb.add(&tr, &loss, 1.0 / pc.batch as f64, &batch)?;
+                item.loss = Some(gb.add(&tr, &loss, 1.0 / pc.batch as f64, &batch)?);
             }
             items.push(item);
         }

@@ -153,8 +153,9 @@ pub struct GradBatch {
 }
 
 impl GradBatch {
-    /// Adds `weight · loss`'s gradients; a non-finite loss is refused before its backward.
-    pub fn add(&mut self, tr: &Trainer, loss: &Tensor, weight: f64, batch: &str) -> Result<()> {
+    /// Adds `weight · loss`'s gradients and returns the loss's value; a non-finite loss is
+    /// refused before its backward.
+    pub fn add(&mut self, tr: &Trainer, loss: &Tensor, weight: f64, batch: &str) -> Result<f64> {
         let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         if !value.is_finite() {
             return Err(TrainError::NonFinite {
@@ -189,7 +190,7 @@ impl GradBatch {
                 }
             }
         }
-        Ok(())
+        Ok(value)
     }
 }
 
