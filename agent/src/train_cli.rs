@@ -30,6 +30,11 @@ pub struct TrainArgs {
     /// Start from these weights (a model or training checkpoint made with the same config).
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Read only the variables under this name prefix from --init (repeatable), e.g.
+    /// `--init-only depth. --init-only booster.waypoint.`: a fresh policy over the trained
+    /// waypoint predictor of a shipped checkpoint.
+    #[arg(long = "init-only", value_name = "PREFIX", requires = "init")]
+    pub init_only: Vec<String>,
     /// Data directory (default: the `data/` that ./scripts/setup generates).
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -75,7 +80,7 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
     if let (Some(init), false) = (&a.init, resume) {
         let init = resolve(init);
         agent
-            .init_from(&init)
+            .init_from(&init, &a.init_only)
             .with_context(|| format!("--init {}", init.display()))?;
         tracing::info!("initialised from {}", init.display());
     }

@@ -309,6 +309,7 @@ impl Agent {
                 "model.dropout",
             ],
             &["goal_room.", "landmark."],
+            &[],
         )?)
     }
 
@@ -319,8 +320,10 @@ impl Agent {
     /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room` and
     /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way; so
     /// may `model.dropout`, and `model.step_ids` (a legacy-id checkpoint can start a run under
-    /// the fixed ids: its step embeddings then learn them).
-    pub fn init_from(&self, path: &Path) -> Result<()> {
+    /// the fixed ids: its step embeddings then learn them). With `only` non-empty, only the
+    /// variables under those prefixes are read (`--init-only booster.waypoint.`: a fresh policy
+    /// over a trained waypoint predictor); the rest keep their built values.
+    pub fn init_from(&self, path: &Path, only: &[String]) -> Result<()> {
         Ok(checkpoint::load_starting(
             &self.vars,
             path,
@@ -341,6 +344,7 @@ impl Agent {
                 "goal_room.",
                 "landmark.",
             ],
+            only,
         )?)
     }
 

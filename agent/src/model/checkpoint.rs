@@ -359,7 +359,7 @@ pub fn load_matching(
     expected_config: Option<&str>,
     ignore: &[&str],
 ) -> Result<()> {
-    load_starting(vars, path, expected_config, ignore, &[])
+    load_starting(vars, path, expected_config, ignore, &[], &[])
 }
 
 /// [`load_matching`] for the weights a run starts from: a variable under one of the `fresh`
@@ -371,6 +371,7 @@ pub fn load_starting(
     expected_config: Option<&str>,
     ignore: &[&str],
     fresh: &[&str],
+    only: &[String],
 ) -> Result<()> {
     let bytes = read_bytes(path)?;
     if let Some(want) = expected_config {
@@ -396,7 +397,19 @@ pub fn load_starting(
         path: path.to_path_buf(),
         message: "variable map lock poisoned".into(),
     })?;
-    let mut names: Vec<&String> = data.keys().collect();
+    if let Some(p) = only
+        .iter()
+        .find(|p| !data.keys().any(|n| n.starts_with(p.as_str())))
+    {
+        return Err(CheckpointError::Tensor {
+            path: path.to_path_buf(),
+            message: format!("--init-only `{p}` names no variable of the model"),
+        });
+    }
+    let mut names: Vec<&String> = data
+        .keys()
+        .filter(|n| only.is_empty() || only.iter().any(|p| n.starts_with(p.as_str())))
+        .collect();
     names.sort();
     for name in names {
         let var = &data[name];
