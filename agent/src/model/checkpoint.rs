@@ -680,4 +680,37 @@ mod tests {
         let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/cpu.safetensors");
         assert_eq!(read_metadata(&shipped, CHECKSUM_KEY).unwrap(), None);
     }
+
+    /// `--init-only`: only the named prefixes are read; the rest keep their built values, and a
+    /// prefix naming no variable is refused.
+    #[test]
+    fn init_only_reads_the_named_prefixes_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = VarMap::new();
+        let vb = VarBuilder::from_varmap(&a, DType::F32, &Device::Cpu);
+        linear(4, 3, vb.pp("waypoint")).unwrap();
+        linear(4, 3, vb.pp("policy")).unwrap();
+        let p = dir.path().join("a.safetensors");
+        save(&a, "{}", &p).unwrap();
+        let b = VarMap::new();
+        let vb = VarBuilder::from_varmap(&b, DType::F32, &Device::Cpu);
+        linear(4, 3, vb.pp("waypoint")).unwrap();
+        linear(4, 3, vb.pp("policy")).unwrap();
+        let get = |vm: &VarMap, n: &str| {
+            vm.data().lock().unwrap()[n]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let fresh = get(&b, "policy.weight");
+        load_starting(&b, &p, Some("{}"), &[], &[], &["waypoint.".into()]).unwrap();
+        assert_eq!(get(&b, "waypoint.weight"), get(&a, "waypoint.weight"));
+        assert_eq!(get(&b, "waypoint.bias"), get(&a, "waypoint.bias"));
+        assert_eq!(get(&b, "policy.weight"), fresh);
+        assert_ne!(get(&b, "policy.weight"), get(&a, "policy.weight"));
+        let e = load_starting(&b, &p, Some("{}"), &[], &[], &["nothing.".into()]).unwrap_err();
+        assert!(e.to_string().contains("`nothing.` names no variable"), "{e}");
+    }
 }
