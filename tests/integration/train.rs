@@ -378,6 +378,9 @@ fn init_from_another_config_is_refused() {
             "model.ablation.expert=graph",
             "--set",
             "model.ablation.mgaf=false",
+            // no weight depends on the token limit
+            "--set",
+            "encoders.text.max_tokens=47",
             "--iterations",
             "2",
             "--out",
@@ -387,7 +390,8 @@ fn init_from_another_config_is_refused() {
     let meta =
         stbooster::model::checkpoint::read_config(&variant.join("model.safetensors")).unwrap();
     assert!(
-        meta.contains(r#""ablation":{"expert":"graph","mgaf":false}"#),
+        meta.contains(r#""ablation":{"expert":"graph","mgaf":false}"#)
+            && meta.contains(r#""text_max_tokens":47"#),
         "{meta}"
     );
 }

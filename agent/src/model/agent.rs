@@ -320,7 +320,8 @@ impl Agent {
     /// `mlm.to_text.*`) start fresh when the file has none; so may `model.goal_room` and
     /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way; so
     /// may `model.dropout`, and `model.step_ids` (a legacy-id checkpoint can start a run under
-    /// the fixed ids: its step embeddings then learn them). With `only` non-empty, only the
+    /// the fixed ids: its step embeddings then learn them); so may `encoders.text.max_tokens`
+    /// (no weight depends on it: MiniLM has 512 positions). With `only` non-empty, only the
     /// variables under those prefixes are read (`--init-only booster.waypoint.`: a fresh policy
     /// over a trained waypoint predictor); the rest keep their built values.
     pub fn init_from(&self, path: &Path, only: &[String]) -> Result<()> {
@@ -336,6 +337,7 @@ impl Agent {
                 "model.landmark",
                 "model.dropout",
                 "model.step_ids",
+                "encoders.text_max_tokens",
             ],
             &[
                 "mlm.graph.",

@@ -711,6 +711,9 @@ mod tests {
         assert_eq!(get(&b, "policy.weight"), fresh);
         assert_ne!(get(&b, "policy.weight"), get(&a, "policy.weight"));
         let e = load_starting(&b, &p, Some("{}"), &[], &[], &["nothing.".into()]).unwrap_err();
-        assert!(e.to_string().contains("`nothing.` names no variable"), "{e}");
+        assert!(
+            e.to_string().contains("`nothing.` names no variable"),
+            "{e}"
+        );
     }
 }

@@ -17,6 +17,10 @@ pub struct TrainConfig {
     pub cache_dir: PathBuf,
     /// Dropout on the RGB features in pretraining and fine-tuning (DUET/ETPNav: 0.4; 0: off).
     pub feat_dropout: f64,
+    /// EnvDrop's environmental dropout (`train::dropout::EnvDrop`): the probability of each RGB
+    /// feature channel being dropped in every view of one episode (0: off, the default; not in
+    /// the paper).
+    pub env_dropout: f64,
     /// Weight of the experts' own cross-entropies added to HSAP's fused one (0: the fused loss
     /// alone, as SPEC §4 states HSAP; DUET's pretraining sums all three).
     pub expert_loss: f64,
@@ -32,6 +36,7 @@ impl Default for TrainConfig {
             weight_decay: 0.01,
             cache_dir: PathBuf::from("cache"),
             feat_dropout: 0.0,
+            env_dropout: 0.0,
             expert_loss: 0.0,
             waypoints: WaypointTrainConfig::default(),
             pretrain: PretrainConfig::default(),
@@ -47,6 +52,12 @@ impl TrainConfig {
             return Err(format!(
                 "train.feat_dropout = {} must be in [0, 1)",
                 self.feat_dropout
+            ));
+        }
+        if !(0.0..1.0).contains(&self.env_dropout) {
+            return Err(format!(
+                "train.env_dropout = {} must be in [0, 1)",
+                self.env_dropout
             ));
         }
         if !(self.expert_loss >= 0.0 && self.expert_loss.is_finite()) {

@@ -20,7 +20,7 @@ use stbooster_scenes::episodes::Episode;
 use stbooster_simbridge::{Panorama, Simulator};
 
 use super::config::{StudentAction, TrainConfig};
-use super::dropout::feature_dropout;
+use super::dropout::{feature_dropout, EnvDrop};
 use super::losses;
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::{teacher_ratio, LrSchedule};
@@ -89,6 +89,8 @@ struct Student<'r> {
     tcfg: &'r TrainConfig,
     ratio: f64,
     rng: &'r mut rand_chacha::ChaCha8Rng,
+    /// The episode's environmental dropout (`train.env_dropout`).
+    env: EnvDrop,
     graphs: &'r mut ViewpointGraphs,
     aux: Option<NodeAuxRun<'r>>,
     use_gah: bool,
@@ -113,6 +115,7 @@ impl Navigator for Student<'_> {
         let t = Instant::now();
         let obs = detached(self.agent.observe(self.pano, pose)?);
         let obs = feature_dropout(&obs, self.tcfg.feat_dropout, self.rng)?;
+        let obs = self.env.apply(obs, self.rng)?;
         self.encode_s += t.elapsed().as_secs_f64();
         let given = match self.ecfg.candidates {
             CandidateSource::Predictor => None,
@@ -229,6 +232,7 @@ fn run_episode(
         tcfg,
         ratio,
         rng,
+        env: EnvDrop::new(tcfg.env_dropout)?,
         graphs,
         aux,
         use_gah: agent.model_cfg.gah_use == GahUse::AlsoFinetune,

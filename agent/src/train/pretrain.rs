@@ -16,7 +16,7 @@ use std::time::Instant;
 use rand::Rng;
 
 use super::config::TrainConfig;
-use super::dropout::feature_dropout;
+use super::dropout::{feature_dropout, EnvDrop};
 use super::losses;
 use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
@@ -165,12 +165,14 @@ pub fn rollout_loss(
         .filter(|_| task == Task::Hsap)
         .zip(goal)
         .map(|(a, g)| NodeAuxRun::new(a, g, &r.instruction));
+    let mut env = EnvDrop::new(tcfg.env_dropout)?;
     for (k, s) in r.steps.iter().enumerate() {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
             tcfg.feat_dropout,
             rng,
         )?;
+        let obs = env.apply(obs, rng)?;
         if task == Task::Mlm && k + 1 < r.steps.len() {
             // MLM reads the last step's maps only: the earlier steps just build them
             net.remember(&mut mem, &obs, &s.candidates)?;
@@ -282,12 +284,14 @@ pub fn contrast_loss(
     let mut terms = vec![];
     let (mut own, mut alt) = (vec![], vec![]);
     let (mut correct, mut correct_other) = (0, 0);
+    let mut env = EnvDrop::new(tcfg.env_dropout)?;
     for s in &r.steps {
         let obs = feature_dropout(
             &cache.get(&r.scene_id, s.pose(), &agent.device)?,
             tcfg.feat_dropout,
             rng,
         )?;
+        let obs = env.apply(obs, rng)?;
         let outs = net.decide_each(&mut mem, &[text, other], &obs, &s.candidates)?;
         if let (Some((l, ok)), Some((l0, _)), Some((l1, ok1))) = (
             losses::hsap(&outs[0], s.teacher, tcfg.expert_loss)?,
