@@ -321,7 +321,8 @@ impl Agent {
     /// `model.landmark`, whose heads (`goal_room.*`, `landmark.*`) start fresh the same way; so
     /// may `model.dropout`, and `model.step_ids` (a legacy-id checkpoint can start a run under
     /// the fixed ids: its step embeddings then learn them); so may `encoders.text.max_tokens`
-    /// (no weight depends on it: MiniLM has 512 positions). With `only` non-empty, only the
+    /// (no weight depends on it: MiniLM has 512 positions); so may `model.text_layers`, whose
+    /// layers (`booster.text_layers.*`) start fresh when the file has none. With `only` non-empty, only the
     /// variables under those prefixes are read (`--init-only booster.waypoint.`: a fresh policy
     /// over a trained waypoint predictor); the rest keep their built values.
     pub fn init_from(&self, path: &Path, only: &[String]) -> Result<()> {
@@ -338,6 +339,7 @@ impl Agent {
                 "model.dropout",
                 "model.step_ids",
                 "encoders.text_max_tokens",
+                "model.text_layers",
             ],
             &[
                 "mlm.graph.",
@@ -345,6 +347,7 @@ impl Agent {
                 "mlm.to_text.",
                 "goal_room.",
                 "landmark.",
+                "booster.text_layers.",
             ],
             only,
         )?)

@@ -17,7 +17,7 @@ use super::cell2node::CellSource;
 use super::gah::{fuse, polar_resample, GahGrid, Hffn};
 use super::grid_map::{ego_to_world, world_to_ego, GridMap};
 use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
-use super::nn::{additive_mask, softmax, Dropout, LinearLn};
+use super::nn::{additive_mask, softmax, BertLayer, Dropout, LinearLn};
 use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
 use super::pano::PanoEncoder;
 use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
@@ -179,6 +179,8 @@ pub struct StBooster {
     pub waypoint: WaypointPredictor,
     grid_in: LinearLn,
     text_proj: Option<Linear>,
+    /// `model.text_layers` trainable layers over the text encoder's tokens.
+    text_layers: Vec<BertLayer>,
     pub mgaf: Mgaf,
     pub hffn: Hffn,
     pub policy: Policy,
@@ -210,6 +212,18 @@ impl StBooster {
             } else {
                 None
             },
+            text_layers: (0..cfg.text_layers)
+                .map(|i| {
+                    BertLayer::new(
+                        vb.pp("text_layers").pp(i),
+                        h,
+                        cfg.heads,
+                        cfg.ffn,
+                        cfg.layer_norm_eps,
+                        &dropout,
+                    )
+                })
+                .collect::<Result<_>>()?,
             mgaf: Mgaf::new(vb.pp("mgaf"), cfg, &dropout)?,
             hffn: Hffn::new(vb.pp("hffn"), h, &cfg.grid, &cfg.gah)?,
             policy: Policy::new(vb.pp("policy"), cfg)?,
@@ -293,11 +307,15 @@ impl StBooster {
     /// The instruction's tokens at `hidden` (projected when the text encoder's size differs) and
     /// their additive mask.
     pub fn encode_text(&self, text: &EncodedText) -> Result<(Tensor, Tensor)> {
-        let t = match &self.text_proj {
+        let mut t = match &self.text_proj {
             Some(p) => p.forward(&text.tokens)?,
             None => text.tokens.clone(),
         };
-        Ok((t, additive_mask(&text.mask)?))
+        let mask = additive_mask(&text.mask)?;
+        for layer in &self.text_layers {
+            t = layer.forward(&t, Some(&mask))?;
+        }
+        Ok((t, mask))
     }
 
     /// One ST-Booster call on maps `(topo, grid)` seen from `pose`; `live` are this step's view
@@ -981,10 +999,12 @@ mod tests {
         let mut cfg = ModelConfig::tiny();
         // big enough layers for a σ estimate to within a few per cent
         (cfg.hidden, cfg.ffn, cfg.text_dim) = (64, 128, 64);
+        cfg.text_layers = 1;
         let vm = VarMap::new();
         let vb = crate::model::init::seeded_builder(&vm, 11, DType::F32, &Device::Cpu);
         StBooster::new(vb, &cfg).unwrap();
         let data = vm.data().lock().unwrap();
+        assert!(data.contains_key("text_layers.0.attention.self.query.weight"));
         let transformer = |n: &str| {
             n.contains(".attention.")
                 || n.contains(".cross_attention.")
@@ -1010,6 +1030,67 @@ mod tests {
         }
         // per layer: Q, K, V, output and FFN up / down (weight and bias), 2 LayerNorms
         assert!(checked >= 16 * 6, "{checked} variables checked");
+    }
+
+    /// `model.text_layers`: the layers read the instruction's tokens under its mask (a padded
+    /// token changes nothing) and change what the cross-modal layers see; 0 is the identity.
+    #[test]
+    fn text_layers_transform_the_tokens_under_the_mask() {
+        let dev = Device::Cpu;
+        let mut cfg = ModelConfig::tiny();
+        let net = |cfg: &ModelConfig| {
+            let vm = VarMap::new();
+            let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &dev);
+            (StBooster::new(vb, cfg).unwrap(), vm)
+        };
+
+        let tokens = Tensor::randn(0f32, 1.0, (1, 4, cfg.text_dim), &dev).unwrap();
+        let text = |tokens: &Tensor, mask: &[u32]| EncodedText {
+            tokens: tokens.clone(),
+            mask: Tensor::new(mask, &dev).unwrap().unsqueeze(0).unwrap(),
+        };
+        let (plain, _) = net(&cfg);
+        let (t0, _) = plain.encode_text(&text(&tokens, &[1, 1, 1, 0])).unwrap();
+        assert_eq!(
+            t0.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        cfg.text_layers = 2;
+        let (deep, vm) = net(&cfg);
+        assert_eq!(
+            vm.data()
+                .lock()
+                .unwrap()
+                .keys()
+                .filter(|n| n.starts_with("text_layers."))
+                .count(),
+            2 * 16
+        );
+        let (t1, _) = deep.encode_text(&text(&tokens, &[1, 1, 1, 0])).unwrap();
+        assert_ne!(
+            t1.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            t0.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        // the padded last token does not reach the others
+        let other = Tensor::cat(
+            &[
+                tokens.narrow(1, 0, 3).unwrap(),
+                Tensor::randn(0f32, 1.0, (1, 1, cfg.text_dim), &dev).unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
+        let (t2, _) = deep.encode_text(&text(&other, &[1, 1, 1, 0])).unwrap();
+        let first3 = |t: &Tensor| {
+            t.narrow(1, 0, 3)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let (a, b) = (first3(&t1), first3(&t2));
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5));
     }
 
     /// Dropout acts in training passes only: two identical short trainings (dropout 0.1, its

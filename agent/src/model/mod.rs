@@ -91,6 +91,18 @@ pub struct ModelConfig {
     /// `from_one`, since its step embeddings learnt the other ids.
     #[serde(default, skip_serializing_if = "StepIds::is_legacy")]
     pub step_ids: StepIds,
+    /// Trainable transformer layers (`text_layers.*`, BERT-initialised, `model.dropout`) over the
+    /// frozen text encoder's tokens, before the cross-modal layers read them: with the text
+    /// encoder frozen, the only place the policy can learn which words matter for navigating
+    /// (which mentioned room is the goal, how far along the instruction it is); not in the paper,
+    /// whose text encoder trains. 0 (the default) adds none and is left out of a checkpoint's
+    /// config, so checkpoints from before it read the same.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub text_layers: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// `model.step_ids`.
@@ -293,6 +305,7 @@ impl ModelConfig {
             dropout: DEFAULT_DROPOUT,
             landmark: false,
             step_ids: StepIds::FromOne,
+            text_layers: 0,
         }
     }
 }
