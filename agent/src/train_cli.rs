@@ -308,7 +308,11 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     record_run_args(&s.dir, "pretrain", &a, s.resume)?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
-    let cache = FeatureCache::new(&resolve(&s.cfg.train.cache_dir), &key);
+    let cache = FeatureCache::with_dtype(
+        &resolve(&s.cfg.train.cache_dir),
+        &key,
+        s.cfg.train.cache_dtype,
+    );
     tracing::info!("feature cache {}", cache.root.display());
     let mut rollouts = vec![];
     for name in &pc.splits {
@@ -330,7 +334,19 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
             &eps,
             &s.agent,
             &mut sim,
-            |i| pb.set_position(i as u64),
+            |i| {
+                pb.set_position(i as u64);
+                // off a terminal the bar is hidden: a log line every 5% with the estimate
+                let step = (eps.len() / 20).max(1);
+                if pb.is_hidden() && i % step == 0 && i < eps.len() {
+                    tracing::info!(
+                        "{what}: {i}/{} episodes, {:.2}/s, about {} min left",
+                        eps.len(),
+                        pb.per_sec(),
+                        pb.eta().as_secs().div_ceil(60)
+                    );
+                }
+            },
         )?);
         pb.finish_and_clear();
     }
@@ -491,9 +507,10 @@ pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
     let file = split(&data, &a.split)?;
     let eps = selected(&file, a.episodes);
     let mut sim = BridgeSimulator::new(&cfg.sim, &data)?;
-    let cache = FeatureCache::new(
+    let cache = FeatureCache::with_dtype(
         &resolve(&cfg.train.cache_dir),
         &encoder_key(&agent, &cfg.sim)?,
+        cfg.train.cache_dtype,
     );
     let spec = RolloutSpec {
         split: &a.split,

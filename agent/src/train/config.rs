@@ -5,6 +5,15 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+/// `train.cache_dtype`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CacheDtype {
+    #[default]
+    F32,
+    F16,
+}
+
 /// `[train]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -15,6 +24,9 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// Where `pretrain` caches encoder features (keyed by encoder, scene and pose).
     pub cache_dir: PathBuf,
+    /// The dtype of the cached features: `f32` (the default, what every run so far read) or
+    /// `f16` (half the disk, for training sets of hundreds of houses; its own cache directory).
+    pub cache_dtype: CacheDtype,
     /// Dropout on the RGB features in pretraining and fine-tuning (DUET/ETPNav: 0.4; 0: off).
     pub feat_dropout: f64,
     /// EnvDrop's environmental dropout (`train::dropout::EnvDrop`): the probability of each RGB
@@ -35,6 +47,7 @@ impl Default for TrainConfig {
             clip_norm: 5.0,
             weight_decay: 0.01,
             cache_dir: PathBuf::from("cache"),
+            cache_dtype: CacheDtype::F32,
             feat_dropout: 0.0,
             env_dropout: 0.0,
             expert_loss: 0.0,

@@ -106,7 +106,11 @@ pub fn encoder_key(agent: &Agent, sim: &stbooster_simbridge::SimConfig) -> Resul
 #[derive(Debug, Clone)]
 pub struct FeatureCache {
     pub root: PathBuf,
+    /// The dtype new features are written in (`train.cache_dtype`); reading takes each file's own.
+    dtype: CacheDtype,
 }
+
+pub use super::config::CacheDtype;
 
 fn pose_key(p: &Pose) -> String {
     format!(
@@ -118,9 +122,21 @@ fn pose_key(p: &Pose) -> String {
 }
 
 impl FeatureCache {
+    /// The f32 cache of `key` under `cache_dir`.
     pub fn new(cache_dir: &Path, key: &str) -> FeatureCache {
+        FeatureCache::with_dtype(cache_dir, key, CacheDtype::F32)
+    }
+
+    /// The cache of `key` storing `dtype`: an f16 cache is its own directory (`<key>-f16`), so
+    /// the two never mix and a run reads the values it always read.
+    pub fn with_dtype(cache_dir: &Path, key: &str, dtype: CacheDtype) -> FeatureCache {
+        let dir = match dtype {
+            CacheDtype::F32 => key.to_string(),
+            CacheDtype::F16 => format!("{key}-f16"),
+        };
         FeatureCache {
-            root: cache_dir.join(key),
+            root: cache_dir.join(dir),
+            dtype,
         }
     }
 
@@ -167,18 +183,23 @@ impl FeatureCache {
         let mut owned = vec![];
         for (n, t) in tensors {
             let vals: Vec<f32> = t.flatten_all()?.to_vec1()?;
-            owned.push((
-                n,
-                t.dims().to_vec(),
-                vals.iter()
-                    .flat_map(|x| x.to_le_bytes())
-                    .collect::<Vec<u8>>(),
-            ));
+            let bytes: Vec<u8> = match self.dtype {
+                CacheDtype::F32 => vals.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                CacheDtype::F16 => vals
+                    .iter()
+                    .flat_map(|x| half::f16::from_f32(*x).to_le_bytes())
+                    .collect(),
+            };
+            owned.push((n, t.dims().to_vec(), bytes));
         }
+        let dtype = match self.dtype {
+            CacheDtype::F32 => safetensors::Dtype::F32,
+            CacheDtype::F16 => safetensors::Dtype::F16,
+        };
         let views: Vec<(String, safetensors::tensor::TensorView)> = owned
             .iter()
             .map(|(n, s, b)| {
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                safetensors::tensor::TensorView::new(dtype, s.clone(), b)
                     .map(|v| (n.clone(), v))
                     .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
             })
@@ -206,13 +227,25 @@ impl FeatureCache {
             let v = st.tensor(name).map_err(|_| {
                 TrainError::Invalid(format!("{}: tensor `{name}` is missing", path.display()))
             })?;
-            Ok((
-                v.data()
+            let vals = match v.dtype() {
+                safetensors::Dtype::F32 => v
+                    .data()
                     .chunks_exact(4)
                     .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                     .collect(),
-                v.shape().to_vec(),
-            ))
+                safetensors::Dtype::F16 => v
+                    .data()
+                    .chunks_exact(2)
+                    .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                    .collect(),
+                d => {
+                    return Err(TrainError::Invalid(format!(
+                        "{}: tensor `{name}` is {d:?}, not F32 or F16",
+                        path.display()
+                    )))
+                }
+            };
+            Ok((vals, v.shape().to_vec()))
         };
         let (g, gs) = read("rgb_global")?;
         let (patches, ps) = read("rgb_patches")?;
@@ -447,5 +480,64 @@ mod tests {
         assert_eq!(next_reference_waypoint(&r, [2.4, 0.0, 0.0]), Some(r[2]));
         assert_eq!(next_reference_waypoint(&r, [5.0, 0.0, 0.0]), Some(r[2]));
         assert_eq!(next_reference_waypoint(&[], [0.0; 3]), None);
+    }
+
+    /// An f16 cache is its own directory, half the size on disk, and reads back the values
+    /// rounded to f16; the f32 cache reads back exactly.
+    #[test]
+    fn an_f16_cache_stores_half_the_bytes_in_its_own_directory() {
+        let dev = Device::Cpu;
+        let dir = tempfile::tempdir().unwrap();
+        let vals: Vec<f32> = (0..12 * 20)
+            .map(|i| (i as f32 * 0.37).sin() * 3.0)
+            .collect();
+        let obs = Observation {
+            pose: Pose {
+                position: [1.0, 0.0, -2.5],
+                heading: 0.3,
+            },
+            rgb_global: Tensor::from_vec(vals.clone(), (12, 20), &dev).unwrap(),
+            rgb_patches: (0..12 * 2 * 2 * 4).map(|i| i as f32 / 7.0).collect(),
+            patch_grid: 2,
+            depth: Tensor::from_vec(vals.clone(), (12, 20), &dev).unwrap(),
+            pooled_depth: (0..12 * 4).map(|i| i as f32 / 3.0).collect(),
+        };
+        let (a, b) = (
+            FeatureCache::new(dir.path(), "k"),
+            FeatureCache::with_dtype(dir.path(), "k", CacheDtype::F16),
+        );
+        assert_ne!(a.root, b.root);
+        a.put("s", &obs).unwrap();
+        b.put("s", &obs).unwrap();
+        let size = |c: &FeatureCache| {
+            std::fs::metadata(c.feature_path("s", &obs.pose))
+                .unwrap()
+                .len()
+        };
+        assert!(size(&b) * 10 < size(&a) * 6, "{} vs {}", size(&b), size(&a));
+        let (ra, rb) = (
+            a.get("s", obs.pose, &dev).unwrap(),
+            b.get("s", obs.pose, &dev).unwrap(),
+        );
+        let g = |o: &Observation| {
+            o.rgb_global
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(g(&ra), vals);
+        assert_eq!(ra.rgb_patches, obs.rgb_patches);
+        let want: Vec<f32> = vals
+            .iter()
+            .map(|x| half::f16::from_f32(*x).to_f32())
+            .collect();
+        assert_eq!(g(&rb), want);
+        assert_eq!(rb.patch_grid, 2);
+        assert!(rb
+            .pooled_depth
+            .iter()
+            .zip(&obs.pooled_depth)
+            .all(|(x, y)| (x - y).abs() <= y.abs() * 1e-3));
     }
 }
