@@ -133,14 +133,16 @@ pub fn bench_model(
             .net
             .update(&mut topo, &mut grid, &obs, &views_v, &cands, mem.step)?;
         let out = agent.net.pass(
-            &topo,
-            &grid,
-            &mem.cell_features,
-            cur,
-            &current,
-            &cands,
-            &obs.pose,
-            &views,
+            agent.net.pass_inputs(
+                &topo,
+                &grid,
+                &mem.cell_features,
+                cur,
+                &current,
+                &cands,
+                &obs.pose,
+                &views,
+            )?,
             &text,
         )?;
         let target = out.tokens.len() - 1;

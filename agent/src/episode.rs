@@ -23,7 +23,7 @@ use stbooster_scenes::Action;
 use stbooster_sim::{Pose, SimError, Simulator};
 
 use crate::control::{go_through, Executed};
-use crate::model::grid_map::{ego_to_world, world_to_ego};
+use crate::model::frame::{ego_to_world, world_to_ego};
 use crate::model::topo_map::{NodeId, NodeKind, TopoMap};
 use crate::model::waypoint::{Candidate, WaypointConfig};
 

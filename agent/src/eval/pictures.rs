@@ -18,7 +18,8 @@ use stbooster_simbridge::TopDown;
 
 use super::record::{DecisionRecord, EpisodeRecord};
 use crate::io::{disc, line, save_png, topdown_image};
-use crate::model::grid_map::{world_to_ego, GridConfig};
+use crate::model::frame::world_to_ego;
+use crate::model::grid_map::GridConfig;
 
 /// The reference path.
 pub const REFERENCE: Rgb<u8> = Rgb([30, 90, 230]);

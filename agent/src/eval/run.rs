@@ -24,7 +24,7 @@ use crate::episode::{
 };
 use crate::model::agent::Agent;
 use crate::model::booster::{Choice, EncodedText, Memory};
-use crate::model::grid_map::ego_to_world;
+use crate::model::frame::ego_to_world;
 use crate::model::policy::{argmax, NodeKind as TokenKind};
 use crate::model::topo_map::{NodeId, TopoMap};
 use crate::model::waypoint::{nms, Candidate, WaypointConfig};

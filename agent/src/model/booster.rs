@@ -14,11 +14,12 @@ use serde::{Deserialize, Serialize};
 use stbooster_sim::Pose;
 
 use super::cell2node::CellSource;
+use super::frame::{ego_to_world, world_to_ego};
 use super::gah::{fuse, polar_resample, GahGrid, Hffn};
-use super::grid_map::{ego_to_world, world_to_ego, GridMap};
+use super::grid_map::GridMap;
 use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
 use super::nn::{additive_mask, softmax, BertLayer, Dropout, LinearLn};
-use super::node2cell::{discount_matrix, nodes_in_range, NODE_RANGE_M};
+use super::node2cell::node_to_cell_weights;
 use super::pano::PanoEncoder;
 use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
 use super::policy::{Expert, TrainedExpert};
@@ -172,6 +173,25 @@ pub struct PassOutput {
     pub gah: Tensor,
 }
 
+/// The inputs of one pass ([`StBooster::pass_inputs`]): [`MgafInputs`] without the text, owned,
+/// and the action layout.
+#[derive(Debug, Clone)]
+pub struct PassInputs {
+    pub nodes: Tensor,
+    pub sources: Vec<CellSource>,
+    pub steps: Vec<u32>,
+    pub positions: Tensor,
+    pub distances: Tensor,
+    pub cells: Tensor,
+    pub nonempty: Vec<bool>,
+    pub cell_positions: Tensor,
+    pub nav: Vec<u32>,
+    pub node_to_cell: Tensor,
+    pub layout: ActionLayout,
+    /// The graph's tokens in order (stop, visited, ghosts).
+    pub tokens: Vec<NodeId>,
+}
+
 /// The ST-Booster network.
 #[derive(Debug, Clone)]
 pub struct StBooster {
@@ -318,12 +338,42 @@ impl StBooster {
         Ok((t, mask))
     }
 
-    /// One ST-Booster call on maps `(topo, grid)` seen from `pose`; `live` are this step's view
-    /// embeddings (`[12, h]`, with their graph) so that gradients reach the panorama encoder:
-    /// each current ghost's through the views of the `candidates` that reached it (`current`,
-    /// from [`StBooster::update`] on the same `candidates`).
+    /// One ST-Booster call on the inputs [`StBooster::pass_inputs`] built from the maps.
+    pub fn pass(&self, inp: PassInputs, text: &EncodedText) -> Result<PassOutput> {
+        let (text_t, text_mask) = self.encode_text(text)?;
+        let mgaf = self.mgaf.forward(&MgafInputs {
+            nodes: inp.nodes,
+            sources: &inp.sources,
+            steps: &inp.steps,
+            positions: inp.positions,
+            distances: inp.distances,
+            cells: inp.cells,
+            nonempty: &inp.nonempty,
+            cell_positions: inp.cell_positions,
+            nav: &inp.nav,
+            node_to_cell: inp.node_to_cell,
+            text: text_t,
+            text_mask: Some(text_mask),
+        })?;
+        let logits = self.policy.forward(&mgaf.graph, &mgaf.grid, &inp.layout)?;
+        let gah = self.hffn.forward(&mgaf.grid)?;
+        Ok(PassOutput {
+            mgaf,
+            logits,
+            layout: inp.layout,
+            tokens: inp.tokens,
+            gah,
+        })
+    }
+
+    /// What one pass reads, built from the maps `(topo, grid)` seen from `pose`; `live` are this
+    /// step's view embeddings (`[12, h]`, with their graph) so that gradients reach the panorama
+    /// encoder: each current ghost's through the views of the `candidates` that reached it
+    /// (`current`, from [`StBooster::update`] on the same `candidates`). MGAF's inputs (node features with this step's
+    /// live gradients, their cell sources, step ids, positions and distances, the grid's cells,
+    /// Node2Cell's weights) and the action layout the policy scores.
     #[allow(clippy::too_many_arguments)] // the maps, the step's ids and the live features
-    pub fn pass(
+    pub fn pass_inputs(
         &self,
         topo: &TopoMap,
         grid: &GridMap,
@@ -333,8 +383,7 @@ impl StBooster {
         candidates: &[Candidate],
         pose: &Pose,
         live: &Tensor,
-        text: &EncodedText,
-    ) -> Result<PassOutput> {
+    ) -> Result<PassInputs> {
         let current = current_ghosts.nodes.as_slice();
         let dev = live.device();
         let h = self.cfg.hidden;
@@ -426,36 +475,8 @@ impl StBooster {
             .filter(|(_, &id)| topo.node(id).is_some_and(|n| n.kind == NodeKind::Visited))
             .filter_map(|(t, &id)| Some((t, topo.node(id)?.position)))
             .collect();
-        let vpos: Vec<[f64; 3]> = visited.iter().map(|v| v.1).collect();
-        let in_range = nodes_in_range(&vpos, pose, g, NODE_RANGE_M);
-        let disc = discount_matrix(
-            &in_range.iter().map(|x| x.1).collect::<Vec<_>>(),
-            g.rows,
-            g.cols,
-        );
-        let mut w = vec![0f32; n_cells * n];
-        for ((i, _), d) in in_range.iter().zip(&disc) {
-            let t = visited[*i].0;
-            for (cell, v) in d.iter().enumerate() {
-                w[cell * n + t] = *v;
-            }
-        }
+        let w = node_to_cell_weights(&visited, n, pose, g);
         let node_to_cell = Tensor::from_vec(w, (n_cells, n), dev)?;
-        let (text_t, text_mask) = self.encode_text(text)?;
-        let mgaf = self.mgaf.forward(&MgafInputs {
-            nodes,
-            sources: &sources,
-            steps: &steps,
-            positions,
-            distances,
-            cells,
-            nonempty: &nonempty,
-            cell_positions,
-            nav: &nav,
-            node_to_cell,
-            text: text_t,
-            text_mask: Some(text_mask),
-        })?;
         let centre = (g.rows / 2) * g.cols + g.cols / 2;
         let visited_cells: Vec<usize> = visited
             .iter()
@@ -477,14 +498,19 @@ impl StBooster {
             visited_cells,
             centre_cell: centre,
         };
-        let logits = self.policy.forward(&mgaf.graph, &mgaf.grid, &layout)?;
-        let gah = self.hffn.forward(&mgaf.grid)?;
-        Ok(PassOutput {
-            mgaf,
-            logits,
+        Ok(PassInputs {
+            nodes,
+            sources,
+            steps,
+            positions,
+            distances,
+            cells,
+            nonempty,
+            cell_positions,
+            nav,
+            node_to_cell,
             layout,
             tokens,
-            gah,
         })
     }
 
@@ -565,19 +591,20 @@ impl StBooster {
             candidates,
             mem.step,
         )?;
+        // the maps' inputs once, every instruction's pass on them
+        let inp = self.pass_inputs(
+            &mem.topo,
+            &mem.grid,
+            &mem.cell_features,
+            cur,
+            &cands,
+            candidates,
+            &obs.pose,
+            views,
+        )?;
         let mut outs = Vec::with_capacity(texts.len());
         for text in texts {
-            outs.push(self.pass(
-                &mem.topo,
-                &mem.grid,
-                &mem.cell_features,
-                cur,
-                &cands,
-                candidates,
-                &obs.pose,
-                views,
-                text,
-            )?);
+            outs.push(self.pass(inp.clone(), text)?);
         }
         if let Some(c) = outs
             .first()
@@ -649,14 +676,16 @@ impl StBooster {
             let (mut t1, mut g1) = (mem.topo.clone(), mem.grid.clone());
             let (cur1, cands1) = self.update(&mut t1, &mut g1, obs, &views_v, &w, step)?;
             let s1 = self.pass(
-                &t1,
-                &g1,
-                &mem.cell_features,
-                cur1,
-                &cands1,
-                &w,
-                &obs.pose,
-                &views,
+                self.pass_inputs(
+                    &t1,
+                    &g1,
+                    &mem.cell_features,
+                    cur1,
+                    &cands1,
+                    &w,
+                    &obs.pose,
+                    &views,
+                )?,
                 text,
             )?;
             let mut h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
@@ -933,14 +962,17 @@ mod tests {
         let t = text(&cfg);
         let out = net
             .pass(
-                &mem.topo,
-                &mem.grid,
-                &mem.cell_features,
-                cur,
-                &cands,
-                &w,
-                &o.pose,
-                live.as_tensor(),
+                net.pass_inputs(
+                    &mem.topo,
+                    &mem.grid,
+                    &mem.cell_features,
+                    cur,
+                    &cands,
+                    &w,
+                    &o.pose,
+                    live.as_tensor(),
+                )
+                .unwrap(),
                 &t,
             )
             .unwrap();
@@ -967,14 +999,17 @@ mod tests {
         assert_eq!(cands.candidates, vec![vec![0, 1], vec![2]]);
         let out = net
             .pass(
-                &mem.topo,
-                &mem.grid,
-                &mem.cell_features,
-                cur,
-                &cands,
-                &w,
-                &o.pose,
-                live.as_tensor(),
+                net.pass_inputs(
+                    &mem.topo,
+                    &mem.grid,
+                    &mem.cell_features,
+                    cur,
+                    &cands,
+                    &w,
+                    &o.pose,
+                    live.as_tensor(),
+                )
+                .unwrap(),
                 &t,
             )
             .unwrap();
@@ -1273,14 +1308,17 @@ mod tests {
             .unwrap();
         let out = net
             .pass(
-                &topo,
-                &grid,
-                &mem.cell_features,
-                cur,
-                &cands,
-                &w,
-                &o.pose,
-                &views,
+                net.pass_inputs(
+                    &topo,
+                    &grid,
+                    &mem.cell_features,
+                    cur,
+                    &cands,
+                    &w,
+                    &o.pose,
+                    &views,
+                )
+                .unwrap(),
                 &t,
             )
             .unwrap();

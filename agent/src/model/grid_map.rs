@@ -18,6 +18,8 @@ use candle_core::{bail, Result};
 use serde::{Deserialize, Serialize};
 use stbooster_sim::{Pose, VIEWS};
 
+use super::frame::{ego_to_world, world_to_ego};
+
 /// The grid's geometry and the back-projection's filters. Defaults are BEVBert's / the paper's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -93,23 +95,6 @@ impl GridConfig {
             })
             .collect()
     }
-}
-
-/// Ego coordinates `(fwd, left)` of habitat point `q` seen from `origin` at habitat `heading`.
-pub fn world_to_ego(origin: [f64; 3], heading: f64, q: [f64; 3]) -> (f64, f64) {
-    let (dx, dz) = (q[0] - origin[0], q[2] - origin[2]);
-    let (s, c) = heading.sin_cos();
-    (-dx * s - dz * c, -dx * c + dz * s)
-}
-
-/// The habitat point at ego `(fwd, left)` from `origin` at `heading`, at the origin's height.
-pub fn ego_to_world(origin: [f64; 3], heading: f64, fwd: f64, left: f64) -> [f64; 3] {
-    let (s, c) = heading.sin_cos();
-    [
-        origin[0] - fwd * s - left * c,
-        origin[1],
-        origin[2] - fwd * c + left * s,
-    ]
 }
 
 /// One back-projected patch: which patch, and where it lands in the ego frame (metres; `height`
@@ -329,18 +314,7 @@ mod tests {
     }
 
     #[test]
-    fn ego_frame_round_trip_and_cells() {
-        let o = [1.0, 0.3, -2.0];
-        // heading 0 looks along −z, left is −x
-        let (f, l) = world_to_ego(o, 0.0, [1.0, 0.0, -5.0]);
-        assert!((f - 3.0).abs() < 1e-12 && l.abs() < 1e-12);
-        let (f, l) = world_to_ego(o, 0.0, [-1.0, 0.0, -2.0]);
-        assert!(f.abs() < 1e-12 && (l - 2.0).abs() < 1e-12);
-        for h in [0.0, 0.4, -2.0, 3.1] {
-            let w = ego_to_world(o, h, 1.5, -0.7);
-            let (f, l) = world_to_ego(o, h, w);
-            assert!((f - 1.5).abs() < 1e-12 && (l + 0.7).abs() < 1e-12);
-        }
+    fn cells_of_the_ego_frame() {
         let g = GridConfig::default();
         assert_eq!(g.cell_centre_ego(5, 5), (0.0, 0.0));
         assert_eq!(g.cell_centre_ego(0, 0), (5.0, 5.0));

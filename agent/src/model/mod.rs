@@ -310,6 +310,7 @@ impl ModelConfig {
     }
 }
 pub mod encoders;
+pub mod frame;
 pub mod gah;
 pub mod grid_map;
 pub mod heads;

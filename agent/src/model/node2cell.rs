@@ -10,7 +10,8 @@
 
 use stbooster_sim::Pose;
 
-use super::grid_map::{world_to_ego, GridConfig};
+use super::frame::world_to_ego;
+use super::grid_map::GridConfig;
 
 /// Visited nodes within this distance of the agent project onto the grid (U_b), metres.
 pub const NODE_RANGE_M: f64 = 5.5;
@@ -57,6 +58,32 @@ pub fn nodes_in_range(
             (fwd.hypot(left) <= radius_m).then(|| (i, grid.cell_of_ego_clamped(fwd, left)))
         })
         .collect()
+}
+
+/// Node2Cell's weights `[cells][n_tokens]` row-major (`MgafInputs::node_to_cell`): column `t` is
+/// `D_i` for a visited node (token `t`, habitat position) within [`NODE_RANGE_M`] of the agent at
+/// `pose`, zeros for every other token.
+pub fn node_to_cell_weights(
+    visited: &[(usize, [f64; 3])],
+    n_tokens: usize,
+    pose: &Pose,
+    grid: &GridConfig,
+) -> Vec<f32> {
+    let positions: Vec<[f64; 3]> = visited.iter().map(|v| v.1).collect();
+    let in_range = nodes_in_range(&positions, pose, grid, NODE_RANGE_M);
+    let disc = discount_matrix(
+        &in_range.iter().map(|x| x.1).collect::<Vec<_>>(),
+        grid.rows,
+        grid.cols,
+    );
+    let mut w = vec![0f32; grid.num_cells() * n_tokens];
+    for ((i, _), d) in in_range.iter().zip(&disc) {
+        let t = visited[*i].0;
+        for (cell, v) in d.iter().enumerate() {
+            w[cell * n_tokens + t] = *v;
+        }
+    }
+    w
 }
 
 #[cfg(test)]
@@ -112,5 +139,28 @@ mod tests {
             got,
             vec![(0, (5, 5)), (1, (3, 5)), (2, (5, 1)), (4, (10, 5))]
         );
+    }
+
+    /// A node in range fills its token's column with its discount; one beyond the range and
+    /// every other token stay zero.
+    #[test]
+    fn node_to_cell_weights_fill_the_columns_of_the_visited_nodes_in_range() {
+        let g = GridConfig::default();
+        let pose = Pose {
+            position: [0.0, 0.0, 0.0],
+            heading: 0.0,
+        };
+        // token 1 at the agent, token 3 2 m ahead, token 2 far away; 4 tokens in all
+        let visited = [
+            (1, [0.0, 0.0, 0.0]),
+            (2, [0.0, 0.0, -20.0]),
+            (3, [0.0, 0.0, -2.0]),
+        ];
+        let w = node_to_cell_weights(&visited, 4, &pose, &g);
+        let col = |t: usize| -> Vec<f32> { (0..g.num_cells()).map(|c| w[c * 4 + t]).collect() };
+        let want = discount_matrix(&[(5, 5), (3, 5)], g.rows, g.cols);
+        assert_eq!(col(1), want[0]);
+        assert_eq!(col(3), want[1]);
+        assert!(col(0).iter().chain(&col(2)).all(|v| *v == 0.0));
     }
 }

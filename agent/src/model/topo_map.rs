@@ -18,7 +18,7 @@ use std::collections::BTreeSet;
 
 use stbooster_sim::Pose;
 
-use super::grid_map::world_to_ego;
+use super::frame::world_to_ego;
 
 /// A node's index in the map; stable for the map's life (a removed ghost leaves a gap).
 pub type NodeId = usize;

@@ -6,8 +6,8 @@ use candle_core::{Device, Tensor, D};
 use stbooster_simbridge::Pose;
 
 use crate::model::booster::PassOutput;
+use crate::model::frame::world_to_ego;
 use crate::model::gah::{gah_loss, gah_target, GahGrid};
-use crate::model::grid_map::world_to_ego;
 use crate::model::nn::log_softmax;
 use crate::model::policy::{argmax, ActionLayout, ActionLogits};
 use crate::model::topo_map::{NodeId, STOP};
@@ -117,7 +117,7 @@ mod tests {
             position: [1.0, 0.0, 2.0],
             heading: 0.7,
         };
-        let q = crate::model::grid_map::ego_to_world(pose.position, pose.heading, 2.0, 1.0);
+        let q = crate::model::frame::ego_to_world(pose.position, pose.heading, 2.0, 1.0);
         let t = gah_target_at(&cfg, &pose, q, &Device::Cpu).unwrap();
         let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
         let k = argmax(&v);

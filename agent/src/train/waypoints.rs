@@ -22,7 +22,7 @@ use super::config::TrainConfig;
 use super::optim::LrSchedule;
 use super::state::{poison_for_test, select_vars, Result, RunSpec, TrainError, Trainer};
 use crate::model::agent::Agent;
-use crate::model::grid_map::{ego_to_world, world_to_ego};
+use crate::model::frame::{ego_to_world, world_to_ego};
 use crate::model::waypoint::{heatmap_probs, nms, waypoint_loss, waypoint_targets};
 
 /// The viewpoint graphs of some houses.
