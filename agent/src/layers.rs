@@ -1,5 +1,6 @@
 //! The layer rule (ARCHITECTURE.md), checked: imports point down. Within the agent crate the
-//! layers are, bottom up, `model` → `control` → `episode` → `eval` → `train` → the command line;
+//! layers are, bottom up, `model` → `control` → `episode` → `eval` → `train` → the command line
+//! (the binary: `main.rs` and `cli/`, which the library cannot name);
 //! the model links neither Python nor the bridge (it takes the simulator's types from the
 //! pyo3-free `stbooster-sim`), and the scenes crate knows no simulator. A test reads the sources
 //! (their test modules aside) and names every import that points up.
@@ -17,7 +18,6 @@ mod tests {
                 "crate::episode",
                 "crate::eval",
                 "crate::train",
-                "crate::bench",
                 "stbooster_simbridge",
                 "pyo3",
                 "numpy",

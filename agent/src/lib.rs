@@ -2,7 +2,6 @@
 //! command-line front end's building blocks and, as the model lands, the step loop; the
 //! simulator lives behind `stbooster_simbridge::Simulator` and the houses in `stbooster_scenes`.
 
-pub mod bench;
 pub mod config;
 pub mod control;
 pub mod episode;

@@ -1,4 +1,5 @@
-//! The training commands' front end: `train-waypoints`, `pretrain`, `finetune`.
+//! The training commands' front end: `train-waypoints`, `pretrain`, `finetune`,
+//! `probe-instruction`, and the checkpoint commands `init-checkpoint`, `export-checkpoint`, `plot`.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -15,6 +16,8 @@ use stbooster::train::state::CHECKPOINT;
 use stbooster_scenes::episodes::{load_ground_truth, load_split, Episode, EpisodeFile};
 use stbooster_scenes::generate::episodes_dir;
 use stbooster_simbridge::BridgeSimulator;
+
+use super::load_agent;
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -104,7 +107,7 @@ fn scenes_of(file: &EpisodeFile) -> Vec<String> {
 }
 
 fn bar(len: u64, what: &str, done: u64) -> ProgressBar {
-    let pb = crate::progress_bar(len, what);
+    let pb = super::progress_bar(len, what);
     pb.set_position(done);
     pb
 }
@@ -538,6 +541,72 @@ pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
         100.0 * rep.agreement_own,
         100.0 * rep.agreement_other,
         a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `init-checkpoint`: the untrained model (pretrained encoders, a fresh ST-Booster).
+pub fn init_checkpoint(config: Option<PathBuf>, out: &Path) -> Result<ExitCode> {
+    let agent = load_agent(config.as_deref())?;
+    agent.save_checkpoint(out)?;
+    let n: usize = agent.vars.all_vars().iter().map(|v| v.elem_count()).sum();
+    println!(
+        "wrote {} ({:.1} M trainable values, untrained ST-Booster)",
+        out.display(),
+        n as f64 / 1e6
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `plot`: a training run's plots redrawn from its `train.jsonl`.
+pub fn plot(run: &Path) -> Result<ExitCode> {
+    let files = write_plots(run)?;
+    println!(
+        "wrote {} plots in {}",
+        files.len(),
+        run.join("plots").display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `export-checkpoint`: F16, leaving out the tensors equal to the pretrained text encoder.
+pub fn export_checkpoint(config: Option<PathBuf>, from: &Path, out: &Path) -> Result<ExitCode> {
+    let agent = load_agent(config.as_deref())?;
+    let snapshot = |prefix: &str| -> Result<Vec<(String, Vec<f32>)>> {
+        let data = agent
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("lock"))?;
+        let mut v: Vec<(String, Vec<f32>)> = vec![];
+        for (n, t) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
+            v.push((n.clone(), t.as_tensor().flatten_all()?.to_vec1()?));
+        }
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(v)
+    };
+    let pretrained = snapshot("text.")?;
+    agent
+        .load_checkpoint(from)
+        .with_context(|| format!("--from {}", from.display()))?;
+    let omit: Vec<String> = if snapshot("text.")? == pretrained {
+        vec!["text.".into()]
+    } else {
+        vec![]
+    };
+    stbooster::model::checkpoint::save_compact(&agent.vars, &omit, &agent.config_json(), out)?;
+    println!(
+        "wrote {} ({:.1} MB, F16{})",
+        out.display(),
+        std::fs::metadata(out)?.len() as f64 / 1e6,
+        if omit.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "; left out, as equal to the pretrained files: {}",
+                omit.join(", ")
+            )
+        }
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -1,20 +1,180 @@
-//! Model benchmarks (`stbooster bench-model`): where the time of one decision goes, and one
-//! training step's forward + backward, on a panorama rendered by the real bridge.
+//! The benchmarks: `bench` (render, step, bridge and geodesic costs) and `bench-model` (where
+//! the time of one decision goes, and one training step's forward + backward, on a panorama
+//! rendered by the real bridge).
 
+use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, D};
-
-use crate::config::Config;
-use crate::model::agent::Agent;
-use crate::model::encoders::text::BertConfig;
-use crate::model::gah::{gah_loss, gah_target, GahGrid};
-use crate::model::nn::log_softmax;
-use crate::model::waypoint::{heatmap_probs, nms, waypoint_loss, waypoint_targets};
+use clap::Args;
+use stbooster::config::{default_data_dir, Config};
+use stbooster::model::agent::Agent;
+use stbooster::model::encoders::text::BertConfig;
+use stbooster::model::gah::{gah_loss, gah_target, GahGrid};
+use stbooster::model::nn::log_softmax;
+use stbooster::model::waypoint::{heatmap_probs, nms, waypoint_loss, waypoint_targets};
 use stbooster_scenes::episodes::load_split;
 use stbooster_scenes::generate::episodes_dir;
-use stbooster_simbridge::{BridgeSimulator, Panorama, Simulator};
+use stbooster_scenes::Action;
+use stbooster_simbridge::{BridgeSimulator, Panorama, SimConfig, Simulator};
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Episodes of val_unseen to measure on.
+    #[arg(long, default_value_t = 3)]
+    episodes: usize,
+    /// Repetitions per measurement.
+    #[arg(long, default_value_t = 20)]
+    iters: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchModelArgs {
+    /// Config files to measure (default: configs/cpu.toml).
+    #[arg(long = "config")]
+    configs: Vec<PathBuf>,
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Build the encoders untrained (for configs whose weights are not on this machine).
+    #[arg(long)]
+    untrained: bool,
+    #[arg(long, default_value_t = 5)]
+    iters: usize,
+}
+
+fn ms(t: Instant, n: usize) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3 / n as f64
+}
+
+pub fn bench(a: BenchArgs) -> Result<ExitCode> {
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let file = load_split(&episodes_dir(&data), "val_unseen")?;
+    let eps: Vec<_> = file
+        .episodes
+        .iter()
+        .step_by(12)
+        .take(a.episodes.max(1))
+        .collect();
+    println!("| measurement | value |\n| --- | --- |");
+    let sizes: [(&str, usize, usize); 4] = [
+        ("RGB 224², depth 256² (VLN-CE)", 224, 256),
+        ("224²", 224, 224),
+        ("128² (CPU default)", 128, 128),
+        ("64²", 64, 64),
+    ];
+    for (name, rgb, depth) in sizes {
+        let cfg = SimConfig {
+            rgb_height: rgb,
+            rgb_width: rgb,
+            depth_height: depth,
+            depth_width: depth,
+            ..SimConfig::default()
+        };
+        let mut sim = BridgeSimulator::new(&cfg, &data)?;
+        let mut pano = Panorama::new(&cfg);
+        let mut total = 0.0;
+        for ep in &eps {
+            sim.reset(ep)?;
+            sim.panorama(&mut pano)?; // warm-up: textures upload on first render
+            let t = Instant::now();
+            for _ in 0..a.iters {
+                sim.panorama(&mut pano)?;
+            }
+            total += ms(t, a.iters);
+        }
+        println!(
+            "| panorama (12 views RGB-D) {name} | {:.1} ms |",
+            total / eps.len() as f64
+        );
+    }
+    let cfg = Config::cpu_default().sim;
+    let mut sim = BridgeSimulator::new(&cfg, &data)?;
+    let ep = eps[0];
+    sim.reset(ep)?;
+    let n = a.iters * 50;
+    let t = Instant::now();
+    for _ in 0..n {
+        sim.read_pose()?;
+    }
+    println!(
+        "| Rust↔Python round trip (get_pose) | {:.1} µs |",
+        ms(t, n) * 1e3
+    );
+    let mut steps = 0;
+    let mut step_time = 0.0;
+    let mut follow_time = 0.0;
+    for ep in &eps {
+        sim.reset(ep)?;
+        let goal = ep.goals[0].position;
+        for _ in 0..500 {
+            let t = Instant::now();
+            let act = sim.next_action(goal)?;
+            follow_time += t.elapsed().as_secs_f64();
+            if act == Action::Stop {
+                break;
+            }
+            let t = Instant::now();
+            sim.step(act)?;
+            step_time += t.elapsed().as_secs_f64();
+            steps += 1;
+        }
+    }
+    println!(
+        "| low-level action (step + pose read back) | {:.3} ms |",
+        step_time * 1e3 / steps as f64
+    );
+    println!(
+        "| shortest-path next action (Rust, grid) | {:.3} ms |",
+        follow_time * 1e3 / steps as f64
+    );
+    // cold: a new goal each query (one Dijkstra field); warm: the same goal from new starts
+    let (mut cold, mut warm, mut nc, mut nw) = (0.0, 0.0, 0, 0);
+    for ep in &eps {
+        sim.reset(ep)?;
+        for p in &ep.reference_path {
+            let t = Instant::now();
+            sim.geodesic_distance(ep.start_position, *p)?;
+            cold += t.elapsed().as_secs_f64();
+            nc += 1;
+        }
+        let goal = ep.goals[0].position;
+        sim.geodesic_distance(ep.start_position, goal)?;
+        for p in &ep.reference_path {
+            let t = Instant::now();
+            sim.geodesic_distance(*p, goal)?;
+            warm += t.elapsed().as_secs_f64();
+            nw += 1;
+        }
+    }
+    println!(
+        "| geodesic distance, new goal (Rust, grid: Dijkstra + string pulling) | {:.3} ms |",
+        cold * 1e3 / nc as f64
+    );
+    println!(
+        "| geodesic distance, cached goal field | {:.3} ms |",
+        warm * 1e3 / nw as f64
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `bench-model`: [`bench_model`] over each config (default: configs/cpu.toml).
+pub fn bench_models(a: BenchModelArgs) -> Result<ExitCode> {
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let configs = if a.configs.is_empty() {
+        vec![PathBuf::from("configs/cpu.toml")]
+    } else {
+        a.configs.clone()
+    };
+    for c in &configs {
+        let cfg = Config::load(c)?;
+        bench_model(&cfg, &c.display().to_string(), &data, a.untrained, a.iters)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
 
 /// Mean milliseconds of `f` over `iters` runs after one warm-up.
 fn time<T>(iters: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
@@ -38,7 +198,7 @@ pub fn bench_model(
     let dev = Device::Cpu;
     let agent = if untrained {
         let tok =
-            crate::model::agent::resolve(std::path::Path::new("models/minilm/tokenizer.json"));
+            stbooster::model::agent::resolve(std::path::Path::new("models/minilm/tokenizer.json"));
         let bert = if cfg.model.text_dim == 768 {
             BertConfig::lxmert_language()
         } else {

@@ -1,0 +1,593 @@
+//! `eval` (a run directory: resumable, with workers, sweeps) and its worker, `eval-worker`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use stbooster::config::{default_data_dir, Config};
+use stbooster_scenes::episodes::{load_split, EpisodeFile};
+use stbooster_scenes::generate::episodes_dir;
+use stbooster_simbridge::{BridgeSimulator, Simulator};
+
+use super::progress_bar;
+
+#[derive(Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// Config file (default: configs/cpu.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long, default_value = "val_unseen")]
+    pub split: String,
+    /// Episodes: a count (the first N; 0 for all, as for pretrain and finetune) or
+    /// comma-separated episode ids; all when absent.
+    #[arg(long)]
+    pub episodes: Option<String>,
+    /// Trained weights (needed by the model and by predictor candidates).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "stbooster")]
+    pub agent: stbooster::eval::run::AgentKind,
+    /// Candidate waypoints: `predictor` or `oracle` (overrides `[eval] candidates`).
+    #[arg(long)]
+    pub candidates: Option<String>,
+    /// Which expert decides (overrides `[eval] expert`): the expert ablation, LSR / GSR.
+    #[arg(long, value_enum)]
+    pub expert: Option<stbooster::model::policy::Expert>,
+    /// The GAH at evaluation (overrides `[eval] gah`): model, off, on, only, noise.
+    #[arg(long, value_enum)]
+    pub gah: Option<stbooster::eval::run::GahEval>,
+    /// The instruction given (overrides `[eval] instruction`): given, empty, other (another
+    /// episode's), or the own with one class of words changed (directions: left ↔ right; rooms;
+    /// objects: furniture names and colours): the language ablation.
+    #[arg(long, value_enum)]
+    pub instruction: Option<stbooster::eval::run::InstructionEval>,
+    #[arg(long, default_value = "out/eval")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Seed of the random agent (overrides `[eval] seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Worker processes (each with its own Python and simulator); 0 runs in this process.
+    #[arg(long, default_value_t = 0)]
+    pub workers: usize,
+    /// A worker silent for longer than this on one episode is killed and restarted.
+    #[arg(long, default_value_t = 900)]
+    pub episode_timeout_s: u64,
+    /// Override a config value (repeatable): `--set disturb.noise_level=0.3`,
+    /// `--set eval.gah_delta=1e-4`, `--set model.ablation.expert=graph` (an ablation variant).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// Sweep a disturbance: `--sweep disturb.waypoint_ratio=0,0.1,0.2`; a run per level under
+    /// `--out`, then `sweep.json` and `sweep.png` there.
+    #[arg(long)]
+    pub sweep: Option<String>,
+}
+
+pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    if let Some(sweep) = &a.sweep {
+        use stbooster::eval::sweep::{write_sweep, SweepRow};
+        let (key, values) = sweep
+            .split_once('=')
+            .with_context(|| format!("--sweep {sweep}: expected KEY=V1,V2,…"))?;
+        let levels: Vec<f64> = values
+            .split(',')
+            .map(|v| {
+                v.trim()
+                    .parse::<f64>()
+                    .with_context(|| format!("--sweep {sweep}: `{v}` is not a number"))
+            })
+            .collect::<Result<_>>()?;
+        let label = match &a.checkpoint {
+            Some(c) => format!(
+                "{} {}",
+                a.agent.name(),
+                c.file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            ),
+            None => a.agent.name().to_string(),
+        };
+        let mut rows = vec![];
+        for level in levels {
+            let mut one = a.clone();
+            one.sweep = None;
+            one.set.push(format!("{key}={level}"));
+            one.out = a
+                .out
+                .join(format!("{}-{key}={level}", label.replace(' ', "_")));
+            let s = run_eval(&one)?;
+            println!(
+                "{key} = {level}: SR {:.1}%, SPL {:.1}% ({} episodes)",
+                s.SR * 100.0,
+                s.SPL * 100.0,
+                s.episodes
+            );
+            rows.push(SweepRow {
+                label: label.clone(),
+                key: key.to_string(),
+                level,
+                summary: s,
+            });
+        }
+        write_sweep(&a.out, key, &rows)?;
+        println!("wrote {}/{{sweep.json, sweep.png}}", a.out.display());
+        return Ok(ExitCode::SUCCESS);
+    }
+    let s = run_eval(&a)?;
+    println!(
+        "{} on {} ({} episodes): TL {:.2} m, NE {:.2} m, OSR {:.1}%, SR {:.1}%, SPL {:.1}%, nDTW {:.1}%, SDTW {:.1}%\nwrote {}/{{metrics.json, episodes.jsonl}}",
+        s.agent, s.split, s.episodes, s.TL, s.NE, s.OSR * 100.0, s.SR * 100.0, s.SPL * 100.0, s.nDTW * 100.0, s.SDTW * 100.0,
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Everything an evaluation needs, resolved from its arguments.
+struct Prepared {
+    cfg: Config,
+    data: PathBuf,
+    file: EpisodeFile,
+    gt: Option<std::collections::BTreeMap<String, stbooster_scenes::episodes::GroundTruth>>,
+    /// Indices into `file.episodes` of the selected episodes, in split order.
+    selected: Vec<usize>,
+    agent: Option<stbooster::model::agent::Agent>,
+    /// FNV-1a of the checkpoint file when the run uses it.
+    checkpoint_fnv: Option<String>,
+}
+
+impl Prepared {
+    fn reference(&self, id: &str) -> Vec<[f64; 3]> {
+        self.gt
+            .as_ref()
+            .and_then(|g| g.get(id))
+            .map(|g| g.locations.clone())
+            .unwrap_or_default()
+    }
+
+    /// What nDTW / SDTW of the episodes `ids` are measured against (`metrics.json`'s
+    /// `ndtw_reference`): the dense ground truth when it holds them all, else (loudly) the
+    /// sparse `reference_path`.
+    fn ndtw_reference(&self, ids: &[String]) -> &'static str {
+        use stbooster::eval::record::{DENSE_REFERENCE, SPARSE_REFERENCE};
+        let have = self
+            .gt
+            .as_ref()
+            .map_or(0, |g| ids.iter().filter(|id| g.contains_key(*id)).count());
+        if have == ids.len() {
+            return DENSE_REFERENCE;
+        }
+        tracing::warn!(
+            "nDTW and SDTW of {} of {} episodes are measured against their sparse `reference_path`, not the benchmark's dense ground truth (`{{split}}_gt.json.gz` {}): they are not comparable with published numbers",
+            ids.len() - have,
+            ids.len(),
+            if self.gt.is_some() { "lacks them" } else { "is missing" }
+        );
+        if have == 0 {
+            SPARSE_REFERENCE
+        } else {
+            "mixed"
+        }
+    }
+}
+
+fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
+    use stbooster::eval::run::{AgentKind, CandidateSource};
+    // disturb.* and eval.gah_delta are checked here; any other key edits the config file's
+    // text before validation (e.g. model.ablation.expert=graph for an ablation variant)
+    let (special, rest): (Vec<String>, Vec<String>) = a
+        .set
+        .iter()
+        .cloned()
+        .partition(|kv| kv.starts_with("disturb.") || kv.starts_with("eval.gah_delta="));
+    let mut cfg = Config::load_with(a.config.as_deref(), &rest)?;
+    if let Some(seed) = a.seed {
+        cfg.eval.seed = seed;
+    }
+    if let Some(c) = &a.candidates {
+        cfg.eval.candidates = match c.as_str() {
+            "oracle" => CandidateSource::Oracle,
+            "predictor" => CandidateSource::Predictor,
+            other => bail!("--candidates {other}: expected `predictor` or `oracle`"),
+        };
+    }
+    if let Some(e) = a.expert {
+        cfg.eval.expert = e;
+    }
+    if let Some(g) = a.gah {
+        cfg.eval.gah = g;
+    }
+    if let Some(i) = a.instruction {
+        cfg.eval.instruction = i;
+    }
+    for kv in &special {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        let v: f64 = v
+            .parse()
+            .with_context(|| format!("--set {kv}: `{v}` is not a number"))?;
+        if k == "eval.gah_delta" {
+            cfg.eval.gah_delta = Some(v);
+            continue;
+        }
+        let key = k.strip_prefix("disturb.").unwrap_or(k);
+        cfg.disturb
+            .set(key, v)
+            .map_err(|e| anyhow::anyhow!("--set: {e}"))?;
+    }
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let mut file = load_split(&episodes_dir(&data), &a.split)
+        .with_context(|| format!("loading split {} from {}", a.split, data.display()))?;
+    cfg.eval
+        .instruction
+        .apply(&mut file.episodes)
+        .map_err(|e| anyhow::anyhow!("split {} of {}: {e}", a.split, data.display()))?;
+    // the dense ground truth nDTW is measured against; a file that is there must load
+    let (_, gt_path) = stbooster_scenes::episodes::split_paths(&episodes_dir(&data), &a.split);
+    let gt = if gt_path.is_file() {
+        Some(stbooster_scenes::episodes::load_ground_truth(
+            &episodes_dir(&data),
+            &a.split,
+        )?)
+    } else {
+        None
+    };
+    let mut selected: Vec<usize> = (0..file.episodes.len()).collect();
+    if let Some(sel) = &a.episodes {
+        if let Ok(n) = sel.parse::<usize>() {
+            if n > 0 {
+                selected.truncate(n);
+            }
+        } else {
+            let ids: Vec<&str> = sel.split(',').map(str::trim).collect();
+            for id in &ids {
+                if !file
+                    .episodes
+                    .iter()
+                    .any(|e| e.episode_id.to_string() == *id)
+                {
+                    bail!("--episodes: split {} has no episode {id}", a.split);
+                }
+            }
+            selected.retain(|&i| ids.contains(&file.episodes[i].episode_id.to_string().as_str()));
+        }
+    }
+    if selected.is_empty() {
+        bail!(
+            "split {} of {} has no episodes: nothing to evaluate",
+            a.split,
+            data.display()
+        );
+    }
+    let needs_model = a.agent == AgentKind::Stbooster
+        || (a.agent != AgentKind::ShortestPath
+            && cfg.eval.candidates == CandidateSource::Predictor);
+    // the weights' content, so that a rerun into a run directory with a retrained checkpoint at
+    // the same path is refused instead of resuming the old weights' episodes
+    let checkpoint_fnv = if needs_model {
+        let ck = stbooster::model::agent::resolve(
+            a.checkpoint
+                .as_deref()
+                .unwrap_or(Path::new("checkpoints/cpu.safetensors")),
+        );
+        std::fs::read(&ck).ok().map(|b| {
+            format!(
+                "{:016x}",
+                stbooster::train::rollout::fnv(0xcbf2_9ce4_8422_2325, &b)
+            )
+        })
+    } else {
+        None
+    };
+    let agent = if needs_model && load_model {
+        let ck = a
+            .checkpoint
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("checkpoints/cpu.safetensors"));
+        let ck = stbooster::model::agent::resolve(&ck);
+        if !ck.is_file() {
+            bail!(
+                "no checkpoint at {}: the `{}` agent with `{:?}` candidates needs trained weights (pass --checkpoint), \
+                 or run a model-free agent: --agent teacher|random --candidates oracle, or --agent shortest-path",
+                ck.display(),
+                a.agent.name(),
+                cfg.eval.candidates
+            );
+        }
+        let agent = stbooster::model::agent::Agent::new(
+            &cfg.model,
+            &cfg.encoders,
+            &candle_core::Device::Cpu,
+        )?;
+        agent.load_checkpoint(&ck)?;
+        Some(agent)
+    } else {
+        None
+    };
+    Ok(Prepared {
+        cfg,
+        data,
+        file,
+        gt,
+        selected,
+        agent,
+        checkpoint_fnv,
+    })
+}
+
+static STOP: std::sync::OnceLock<std::sync::Arc<std::sync::atomic::AtomicBool>> =
+    std::sync::OnceLock::new();
+
+/// The Ctrl-C flag (the handler is installed once per process).
+fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    STOP.get_or_init(|| {
+        let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let f = flag.clone();
+        let _ = ctrlc::set_handler(move || {
+            if f.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("stopping after the episodes in flight (everything finished is on disk; Ctrl-C or SIGTERM again to abort)");
+        });
+        flag
+    })
+    .clone()
+}
+
+pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
+    use stbooster::eval::output::RunDir;
+    use stbooster::eval::record::EpisodeRecord;
+    use stbooster::eval::run::Runner;
+    use stbooster::eval::workers::{run_parallel, Outcome, WorkerCommand};
+    use std::sync::atomic::Ordering;
+    let p = prepare(a, a.workers == 0)?;
+    let stop = stop_flag();
+    let eps: Vec<&stbooster_scenes::episodes::Episode> =
+        p.selected.iter().map(|&i| &p.file.episodes[i]).collect();
+    let order: Vec<String> = eps.iter().map(|e| e.episode_id.to_string()).collect();
+    // said before the run starts (a warning when it is not the benchmark's reference)
+    let ndtw_reference = p.ndtw_reference(&order);
+    let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
+    let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
+    runner.set_disturb(p.cfg.disturb.clone());
+    // what this run is: a rerun into the same directory must be the same run to resume it
+    // (the config without `[train]`, which an evaluation does not read)
+    let mut config = serde_json::to_value(&p.cfg)?;
+    if let Some(m) = config.as_object_mut() {
+        m.remove("train");
+    }
+    let identity = serde_json::json!({
+        "split": a.split,
+        "agent": a.agent.name(),
+        "checkpoint": a.checkpoint,
+        "checkpoint_fnv": p.checkpoint_fnv,
+        "config": config,
+    });
+    let id_path = a.out.join("run.json");
+    if id_path.is_file() {
+        let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&id_path)?)
+            .with_context(|| format!("{}: unreadable run description", id_path.display()))?;
+        if old != identity {
+            let field = ["split", "agent", "checkpoint", "checkpoint_fnv", "config"]
+                .into_iter()
+                .find(|k| old.get(k) != identity.get(k))
+                .unwrap_or("config");
+            bail!(
+                "{} holds a run with another `{field}` ({} vs {}): use another --out to start a new run, or the same arguments to resume",
+                a.out.display(),
+                old.get(field).map(|v| v.to_string()).unwrap_or_default().chars().take(120).collect::<String>(),
+                identity.get(field).map(|v| v.to_string()).unwrap_or_default().chars().take(120).collect::<String>()
+            );
+        }
+    } else {
+        std::fs::create_dir_all(&a.out)?;
+        stbooster_scenes::episodes::write_atomic(
+            &id_path,
+            (serde_json::to_string_pretty(&identity)? + "\n").as_bytes(),
+        )?;
+    }
+    let mut run = RunDir::open(&a.out)?;
+    let done = run.finished_ids();
+    let todo: Vec<_> = eps
+        .iter()
+        .filter(|e| !done.contains(&e.episode_id.to_string()))
+        .collect();
+    if !done.is_empty() {
+        tracing::info!(finished = done.len(), remaining = todo.len(), "resuming");
+    }
+    let pb = progress_bar(todo.len() as u64, "episodes");
+    let plain = pb.is_hidden();
+    let start = Instant::now();
+    let (mut ok, mut succ, mut k) = (0usize, 0usize, 0usize);
+    let total = todo.len();
+    let mut record = |run: &mut RunDir, rec: EpisodeRecord| -> Result<()> {
+        if let Some(e) = &rec.error {
+            tracing::warn!(episode = %rec.episode_id, error = %e, "episode failed");
+        } else {
+            ok += 1;
+            succ += rec.success as usize;
+        }
+        run.append(rec)?;
+        k += 1;
+        let sr = succ as f64 / ok.max(1) as f64;
+        let per_min = k as f64 / start.elapsed().as_secs_f64().max(1e-9) * 60.0;
+        pb.set_message(format!(
+            "episodes (SR {:.1}%, {per_min:.1}/min)",
+            sr * 100.0
+        ));
+        pb.inc(1);
+        if plain && (k % 10 == 0 || k == total) {
+            tracing::info!(
+                "{k}/{total} episodes, SR so far {:.1}%, {per_min:.1} episodes/min",
+                sr * 100.0
+            );
+        }
+        Ok(())
+    };
+    if a.workers == 0 {
+        for ep in &todo {
+            if stop.load(Ordering::SeqCst) {
+                break;
+            }
+            let rec = runner.run_episode(ep, &p.reference(&ep.episode_id.to_string()));
+            record(&mut run, rec)?;
+        }
+    } else {
+        let mut args: Vec<String> = [
+            "eval-worker",
+            "--split",
+            &a.split,
+            "--agent",
+            a.agent.name(),
+            "--log",
+            "warn",
+        ]
+        .map(String::from)
+        .to_vec();
+        let mut opt = |flag: &str, v: Option<String>| {
+            if let Some(v) = v {
+                args.push(flag.into());
+                args.push(v);
+            }
+        };
+        opt(
+            "--config",
+            a.config.as_ref().map(|c| c.display().to_string()),
+        );
+        opt(
+            "--checkpoint",
+            a.checkpoint.as_ref().map(|c| c.display().to_string()),
+        );
+        opt("--candidates", a.candidates.clone());
+        fn value<V: clap::ValueEnum>(v: &Option<V>) -> Option<String> {
+            v.as_ref()
+                .and_then(|v| v.to_possible_value())
+                .map(|p| p.get_name().to_string())
+        }
+        opt("--expert", value(&a.expert));
+        opt("--gah", value(&a.gah));
+        opt("--instruction", value(&a.instruction));
+        opt("--seed", Some(p.cfg.eval.seed.to_string()));
+        opt("--data", Some(p.data.display().to_string()));
+        for kv in &a.set {
+            opt("--set", Some(kv.clone()));
+        }
+        let cmd = WorkerCommand {
+            program: std::env::current_exe()?,
+            args,
+        };
+        let ids: Vec<String> = todo.iter().map(|e| e.episode_id.to_string()).collect();
+        let timeout = std::time::Duration::from_secs(a.episode_timeout_s);
+        run_parallel(&cmd, ids, a.workers, timeout, stop.clone(), |o| {
+            let rec = match o {
+                Outcome::Record(r) => *r,
+                Outcome::Failed { episode_id, error } => {
+                    let ep = eps
+                        .iter()
+                        .find(|e| e.episode_id.to_string() == episode_id)
+                        .context("a worker answered for an unknown episode")?;
+                    EpisodeRecord::empty(ep, Some(error))
+                }
+            };
+            record(&mut run, rec)
+        })?;
+    }
+    pb.finish_and_clear();
+    run.rewrite_in_order(&order)?;
+    let (s, recs) = run.write_metrics(&a.split, a.agent.name(), &order, ndtw_reference)?;
+    stbooster::eval::report::write_report(&a.out, &s, &recs, p.cfg.eval.expert)?;
+    // pictures: one top-down render per scene
+    let mut tops: std::collections::HashMap<String, stbooster_simbridge::TopDown> =
+        Default::default();
+    for rec in &recs {
+        let Some(ep) = eps
+            .iter()
+            .find(|e| e.episode_id.to_string() == rec.episode_id)
+        else {
+            continue;
+        };
+        if !tops.contains_key(&rec.scene_id) {
+            if runner.sim_mut().load_scene(&rec.scene_id).is_err() {
+                continue; // a missing scene is already this episode's error
+            }
+            tops.insert(rec.scene_id.clone(), runner.sim_mut().topdown(600)?);
+        }
+        let goal = ep
+            .goals
+            .first()
+            .map(|g| (g.position, g.radius.unwrap_or(3.0)));
+        if let (Some(td), Some((goal, radius))) = (tops.get(&rec.scene_id), goal) {
+            stbooster::eval::pictures::write_episode_picture(
+                &a.out,
+                td,
+                &ep.reference_path,
+                goal,
+                radius,
+                rec,
+            )?;
+        }
+    }
+    if let Some(problem) = s.problem() {
+        bail!("{}: {problem}", a.out.display());
+    }
+    Ok(s)
+}
+
+/// `stbooster eval-worker`: the worker side of `eval --workers N`.
+pub fn eval_worker(a: EvalArgs) -> Result<ExitCode> {
+    use stbooster::eval::run::Runner;
+    use std::io::{BufRead, Write};
+    let p = prepare(&a, true)?;
+    let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
+    let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
+    runner.set_disturb(p.cfg.disturb.clone());
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "ready")?;
+    out.flush()?;
+    for line in std::io::stdin().lock().lines() {
+        let id = line?;
+        test_hooks(&id);
+        let Some(ep) = p
+            .file
+            .episodes
+            .iter()
+            .find(|e| e.episode_id.to_string() == id)
+        else {
+            bail!("worker: no episode {id} in split {}", a.split);
+        };
+        let rec = runner.run_episode(ep, &p.reference(&id));
+        writeln!(out, "{}", serde_json::to_string(&rec)?)?;
+        out.flush()?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Fault injection for the worker tests: `STBOOSTER_TEST_KILL_ONCE=ID:MARKER` makes a worker
+/// SIGKILL itself on episode ID (once: the marker file records that it happened), and
+/// `STBOOSTER_TEST_HANG_ONCE=ID:MARKER` makes it hang.
+fn test_hooks(id: &str) {
+    for (var, hang) in [
+        ("STBOOSTER_TEST_KILL_ONCE", false),
+        ("STBOOSTER_TEST_HANG_ONCE", true),
+    ] {
+        let Ok(v) = std::env::var(var) else { continue };
+        let Some((want, marker)) = v.split_once(':') else {
+            continue;
+        };
+        if want != id || Path::new(marker).exists() {
+            continue;
+        }
+        let _ = std::fs::write(marker, b"");
+        if hang {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        } else {
+            let _ = std::process::Command::new("kill")
+                .args(["-9", &std::process::id().to_string()])
+                .status();
+            std::thread::sleep(std::time::Duration::from_secs(60));
+        }
+    }
+}
