@@ -338,7 +338,7 @@ fn stop_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
 }
 
 pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
-    use stbooster::eval::output::RunDir;
+    use stbooster::eval::output::{RunDir, RunIdentity};
     use stbooster::eval::record::EpisodeRecord;
     use stbooster::eval::run::Runner;
     use stbooster::eval::workers::{run_parallel, Outcome, WorkerCommand};
@@ -354,41 +354,14 @@ pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
     runner.set_disturb(p.cfg.disturb.clone());
     // what this run is: a rerun into the same directory must be the same run to resume it
-    // (the config without `[train]`, which an evaluation does not read)
-    let mut config = serde_json::to_value(&p.cfg)?;
-    if let Some(m) = config.as_object_mut() {
-        m.remove("train");
-    }
-    let identity = serde_json::json!({
-        "split": a.split,
-        "agent": a.agent.name(),
-        "checkpoint": a.checkpoint,
-        "checkpoint_fnv": p.checkpoint_fnv,
-        "config": config,
-    });
-    let id_path = a.out.join("run.json");
-    if id_path.is_file() {
-        let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&id_path)?)
-            .with_context(|| format!("{}: unreadable run description", id_path.display()))?;
-        if old != identity {
-            let field = ["split", "agent", "checkpoint", "checkpoint_fnv", "config"]
-                .into_iter()
-                .find(|k| old.get(k) != identity.get(k))
-                .unwrap_or("config");
-            bail!(
-                "{} holds a run with another `{field}` ({} vs {}): use another --out to start a new run, or the same arguments to resume",
-                a.out.display(),
-                old.get(field).map(|v| v.to_string()).unwrap_or_default().chars().take(120).collect::<String>(),
-                identity.get(field).map(|v| v.to_string()).unwrap_or_default().chars().take(120).collect::<String>()
-            );
-        }
-    } else {
-        std::fs::create_dir_all(&a.out)?;
-        stbooster_scenes::episodes::write_atomic(
-            &id_path,
-            (serde_json::to_string_pretty(&identity)? + "\n").as_bytes(),
-        )?;
-    }
+    RunIdentity::new(
+        &a.split,
+        a.agent.name(),
+        a.checkpoint.as_deref(),
+        p.checkpoint_fnv.as_deref(),
+        &p.cfg,
+    )?
+    .claim(&a.out)?;
     let mut run = RunDir::open(&a.out)?;
     let done = run.finished_ids();
     let todo: Vec<_> = eps

@@ -1,16 +1,93 @@
 //! The run directory: `episodes.jsonl` appended and flushed per episode (a killed run loses at
 //! most the episode in flight; a torn last line is dropped on resume), `metrics.json` written
-//! atomically from all finished episodes, in the split's episode order.
+//! atomically from all finished episodes, in the split's episode order; `run.json` says what
+//! the run is, so that a rerun into the directory resumes only the same run.
 
 use std::collections::HashSet;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
 use stbooster_scenes::episodes::write_atomic;
 
 use super::record::{EpisodeRecord, Summary};
+
+/// What a run is (`run.json`): its split, agent, checkpoint (path and content) and config. A
+/// rerun into the same directory must be the same run to resume it: a retrained checkpoint at
+/// the same path, another agent or another config is refused.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunIdentity {
+    value: serde_json::Value,
+}
+
+impl RunIdentity {
+    /// The fields of `run.json`, compared in this order (the first that differs is named).
+    const FIELDS: [&'static str; 5] = ["split", "agent", "checkpoint", "checkpoint_fnv", "config"];
+
+    /// `checkpoint_fnv`: FNV-1a of the checkpoint file's bytes when the run reads it; `config`:
+    /// the resolved config, whose `[train]` table is left out (an evaluation reads none of it).
+    pub fn new(
+        split: &str,
+        agent: &str,
+        checkpoint: Option<&Path>,
+        checkpoint_fnv: Option<&str>,
+        config: &impl Serialize,
+    ) -> Result<RunIdentity> {
+        let mut config = serde_json::to_value(config)?;
+        if let Some(m) = config.as_object_mut() {
+            m.remove("train");
+        }
+        Ok(RunIdentity {
+            value: serde_json::json!({
+                "split": split,
+                "agent": agent,
+                "checkpoint": checkpoint,
+                "checkpoint_fnv": checkpoint_fnv,
+                "config": config,
+            }),
+        })
+    }
+
+    /// Claims `dir` for this run: writes `dir/run.json` when there is none (a new run), and
+    /// refuses a directory whose `run.json` describes another run, naming the first field that
+    /// differs and both values.
+    pub fn claim(&self, dir: &Path) -> Result<()> {
+        let id_path = dir.join("run.json");
+        if id_path.is_file() {
+            let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&id_path)?)
+                .with_context(|| format!("{}: unreadable run description", id_path.display()))?;
+            if old != self.value {
+                let field = Self::FIELDS
+                    .into_iter()
+                    .find(|k| old.get(k) != self.value.get(k))
+                    .unwrap_or("config");
+                let shown = |v: &serde_json::Value| {
+                    v.get(field)
+                        .map(|v| v.to_string())
+                        .unwrap_or_default()
+                        .chars()
+                        .take(120)
+                        .collect::<String>()
+                };
+                bail!(
+                    "{} holds a run with another `{field}` ({} vs {}): use another --out to start a new run, or the same arguments to resume",
+                    dir.display(),
+                    shown(&old),
+                    shown(&self.value)
+                );
+            }
+        } else {
+            std::fs::create_dir_all(dir)?;
+            write_atomic(
+                &id_path,
+                (serde_json::to_string_pretty(&self.value)? + "\n").as_bytes(),
+            )?;
+        }
+        Ok(())
+    }
+}
 
 /// An open run directory.
 #[derive(Debug)]
@@ -150,6 +227,80 @@ mod tests {
 
     fn metrics(dir: &Path) -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    }
+
+    fn identity(agent: &str, fnv: Option<&str>, config: serde_json::Value) -> RunIdentity {
+        RunIdentity::new(
+            "val_unseen",
+            agent,
+            Some(Path::new("checkpoints/cpu.safetensors")),
+            fnv,
+            &config,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_run_directory_is_claimed_once_and_resumed_by_the_same_run_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        let cfg = serde_json::json!({"eval": {"seed": 1}, "train": {"lr": 0.1}});
+        let id = identity("teacher", Some("00ff"), cfg.clone());
+        id.claim(&out).unwrap();
+        let written: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+        assert_eq!(
+            written,
+            serde_json::json!({
+                "split": "val_unseen", "agent": "teacher",
+                "checkpoint": "checkpoints/cpu.safetensors", "checkpoint_fnv": "00ff",
+                "config": {"eval": {"seed": 1}},
+            })
+        );
+        // the same run resumes, and so does one whose `[train]` alone differs
+        id.claim(&out).unwrap();
+        let other_train = serde_json::json!({"eval": {"seed": 1}, "train": {"lr": 0.5}});
+        identity("teacher", Some("00ff"), other_train)
+            .claim(&out)
+            .unwrap();
+        // another run is refused, its first differing field and both values named
+        let err = identity("random", Some("00ff"), cfg.clone())
+            .claim(&out)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("another `agent` (\"teacher\" vs \"random\")")
+                && err.contains(&out.display().to_string()),
+            "{err}"
+        );
+        let err = identity("teacher", Some("0100"), cfg.clone())
+            .claim(&out)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("another `checkpoint_fnv`"), "{err}");
+        let err = identity(
+            "teacher",
+            Some("00ff"),
+            serde_json::json!({"eval": {"seed": 2}}),
+        )
+        .claim(&out)
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("another `config`"), "{err}");
+    }
+
+    #[test]
+    fn an_unreadable_run_description_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("run.json"), "{ torn").unwrap();
+        let err = identity("teacher", None, serde_json::json!({}))
+            .claim(dir.path())
+            .unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("run.json: unreadable run description"),
+            "{msg}"
+        );
     }
 
     /// Regression (issue 19): an interrupted run and a run whose every episode failed wrote
