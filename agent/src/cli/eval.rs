@@ -214,9 +214,7 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             continue;
         }
         let key = k.strip_prefix("disturb.").unwrap_or(k);
-        cfg.disturb
-            .set(key, v)
-            .map_err(|e| anyhow::anyhow!("--set: {e}"))?;
+        cfg.disturb.set(key, v).context("--set")?;
     }
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let mut file = load_split(&episodes_dir(&data), &a.split)
@@ -224,7 +222,7 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     cfg.eval
         .instruction
         .apply(&mut file.episodes)
-        .map_err(|e| anyhow::anyhow!("split {} of {}: {e}", a.split, data.display()))?;
+        .with_context(|| format!("split {} of {}", a.split, data.display()))?;
     // the dense ground truth nDTW is measured against; a file that is there must load
     let (_, gt_path) = stbooster_scenes::episodes::split_paths(&episodes_dir(&data), &a.split);
     let gt = if gt_path.is_file() {

@@ -10,6 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use stbooster_simbridge::Panorama;
 
+use super::EvalError;
 use crate::model::topo_map::TopoMap;
 use crate::model::waypoint::{Candidate, WaypointConfig};
 
@@ -32,18 +33,21 @@ impl DisturbConfig {
     }
 
     /// Sets one field by name (`waypoint_ratio`, `noise_level`, `memory_decay`), for sweeps.
-    pub fn set(&mut self, key: &str, value: f64) -> Result<(), String> {
+    pub fn set(&mut self, key: &str, value: f64) -> Result<(), EvalError> {
         if !(0.0..=1.0).contains(&value) {
-            return Err(format!("disturb.{key} = {value}: must be in [0, 1]"));
+            return Err(EvalError::DisturbLevel {
+                key: key.to_string(),
+                value,
+            });
         }
         match key {
             "waypoint_ratio" => self.waypoint_ratio = value,
             "noise_level" => self.noise_level = value,
             "memory_decay" => self.memory_decay = value,
             _ => {
-                return Err(format!(
-                    "disturb.{key}: unknown (waypoint_ratio, noise_level, memory_decay)"
-                ))
+                return Err(EvalError::DisturbKey {
+                    key: key.to_string(),
+                })
             }
         }
         Ok(())
@@ -155,6 +159,18 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use stbooster_simbridge::SimConfig;
+
+    #[test]
+    fn a_level_is_set_by_name_and_a_bad_key_or_level_is_named() {
+        let mut d = DisturbConfig::default();
+        d.set("noise_level", 0.3).unwrap();
+        assert_eq!(d.noise_level, 0.3);
+        let err = d.set("memory_decay", 1.5).unwrap_err().to_string();
+        assert_eq!(err, "disturb.memory_decay = 1.5: must be in [0, 1]");
+        let err = d.set("wind", 0.1).unwrap_err().to_string();
+        assert!(err.starts_with("disturb.wind: unknown"), "{err}");
+        assert_eq!(d.memory_decay, 0.0);
+    }
 
     #[test]
     fn waypoint_disturbance_replaces_that_ratio() {

@@ -1,6 +1,7 @@
 //! Evaluation: VLN-CE metrics (and, next, the episode loop, records and reports).
 
 pub mod disturb;
+pub mod error;
 pub mod metrics;
 pub mod output;
 pub mod pictures;
@@ -10,3 +11,5 @@ pub mod report;
 pub mod run;
 pub mod sweep;
 pub mod workers;
+
+pub use error::EvalError;

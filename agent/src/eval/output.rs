@@ -8,11 +8,13 @@ use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use stbooster_scenes::episodes::write_atomic;
 
 use super::record::{EpisodeRecord, Summary};
+use super::EvalError;
+
+type Result<T, E = EvalError> = std::result::Result<T, E>;
 
 /// What a run is (`run.json`): its split, agent, checkpoint (path and content) and config. A
 /// rerun into the same directory must be the same run to resume it: a retrained checkpoint at
@@ -35,7 +37,8 @@ impl RunIdentity {
         checkpoint_fnv: Option<&str>,
         config: &impl Serialize,
     ) -> Result<RunIdentity> {
-        let mut config = serde_json::to_value(config)?;
+        let mut config =
+            serde_json::to_value(config).map_err(|e| EvalError::serialise("the config", e))?;
         if let Some(m) = config.as_object_mut() {
             m.remove("train");
         }
@@ -56,8 +59,13 @@ impl RunIdentity {
     pub fn claim(&self, dir: &Path) -> Result<()> {
         let id_path = dir.join("run.json");
         if id_path.is_file() {
-            let old: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&id_path)?)
-                .with_context(|| format!("{}: unreadable run description", id_path.display()))?;
+            let text = std::fs::read_to_string(&id_path)
+                .map_err(|e| EvalError::io("reading", &id_path, e))?;
+            let old: serde_json::Value =
+                serde_json::from_str(&text).map_err(|error| EvalError::RunDescription {
+                    path: id_path.clone(),
+                    error,
+                })?;
             if old != self.value {
                 let field = Self::FIELDS
                     .into_iter()
@@ -71,19 +79,18 @@ impl RunIdentity {
                         .take(120)
                         .collect::<String>()
                 };
-                bail!(
-                    "{} holds a run with another `{field}` ({} vs {}): use another --out to start a new run, or the same arguments to resume",
-                    dir.display(),
-                    shown(&old),
-                    shown(&self.value)
-                );
+                return Err(EvalError::AnotherRun {
+                    dir: dir.to_path_buf(),
+                    field,
+                    old: shown(&old),
+                    new: shown(&self.value),
+                });
             }
         } else {
-            std::fs::create_dir_all(dir)?;
-            write_atomic(
-                &id_path,
-                (serde_json::to_string_pretty(&self.value)? + "\n").as_bytes(),
-            )?;
+            std::fs::create_dir_all(dir).map_err(|e| EvalError::io("creating", dir, e))?;
+            let text = serde_json::to_string_pretty(&self.value)
+                .map_err(|e| EvalError::serialise("run.json", e))?;
+            write_atomic(&id_path, (text + "\n").as_bytes())?;
         }
         Ok(())
     }
@@ -100,12 +107,12 @@ pub struct RunDir {
 impl RunDir {
     /// Opens (or creates) `dir`, reading the episodes already finished there.
     pub fn open(dir: &Path) -> Result<RunDir> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::create_dir_all(dir).map_err(|e| EvalError::io("creating", dir, e))?;
         let path = dir.join("episodes.jsonl");
         let mut done = vec![];
         let mut good_len = 0u64;
         if path.exists() {
-            let f = File::open(&path).with_context(|| format!("reading {}", path.display()))?;
+            let f = File::open(&path).map_err(|e| EvalError::io("reading", &path, e))?;
             let mut reader = BufReader::new(f);
             let mut line = String::new();
             let mut n = 0;
@@ -113,7 +120,7 @@ impl RunDir {
                 line.clear();
                 let read = reader
                     .read_line(&mut line)
-                    .with_context(|| format!("reading {}", path.display()))?;
+                    .map_err(|e| EvalError::io("reading", &path, e))?;
                 if read == 0 {
                     break;
                 }
@@ -122,9 +129,12 @@ impl RunDir {
                     tracing::warn!(file = %path.display(), line = n, "dropping a torn last line (the run was killed while writing it)");
                     break;
                 }
-                let rec: EpisodeRecord = serde_json::from_str(&line).with_context(|| {
-                    format!("{}: line {n} is not an episode record", path.display())
-                })?;
+                let rec: EpisodeRecord =
+                    serde_json::from_str(&line).map_err(|error| EvalError::Record {
+                        path: path.clone(),
+                        line: n,
+                        error,
+                    })?;
                 done.push(rec);
                 good_len += read as u64;
             }
@@ -135,11 +145,12 @@ impl RunDir {
             .write(true)
             .truncate(false)
             .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
+            .map_err(|e| EvalError::io("opening", &path, e))?;
         file.set_len(good_len)
-            .with_context(|| format!("truncating {}", path.display()))?;
+            .map_err(|e| EvalError::io("truncating", &path, e))?;
         let mut file = file;
-        std::io::Seek::seek(&mut file, std::io::SeekFrom::End(0))?;
+        std::io::Seek::seek(&mut file, std::io::SeekFrom::End(0))
+            .map_err(|e| EvalError::io("seeking", &path, e))?;
         Ok(RunDir {
             dir: dir.to_path_buf(),
             file,
@@ -153,11 +164,14 @@ impl RunDir {
 
     /// Appends one record and flushes it to disk.
     pub fn append(&mut self, rec: EpisodeRecord) -> Result<()> {
-        let mut line = serde_json::to_string(&rec)?;
+        let mut line = serde_json::to_string(&rec)
+            .map_err(|e| EvalError::serialise(format!("episode {}'s record", rec.episode_id), e))?;
         line.push('\n');
-        self.file.write_all(line.as_bytes())?;
-        self.file.flush()?;
-        self.file.sync_data()?;
+        let path = self.dir.join("episodes.jsonl");
+        let io = |e| EvalError::io("appending to", &path, e);
+        self.file.write_all(line.as_bytes()).map_err(io)?;
+        self.file.flush().map_err(io)?;
+        self.file.sync_data().map_err(io)?;
         self.done.push(rec);
         Ok(())
     }
@@ -169,7 +183,9 @@ impl RunDir {
         self.done.sort_by_key(|r| pos(&r.episode_id));
         let mut text = String::new();
         for r in &self.done {
-            text.push_str(&serde_json::to_string(r)?);
+            text.push_str(&serde_json::to_string(r).map_err(|e| {
+                EvalError::serialise(format!("episode {}'s record", r.episode_id), e)
+            })?);
             text.push('\n');
         }
         let path = self.dir.join("episodes.jsonl");
@@ -177,7 +193,7 @@ impl RunDir {
         self.file = OpenOptions::new()
             .append(true)
             .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
+            .map_err(|e| EvalError::io("opening", &path, e))?;
         Ok(())
     }
 
@@ -204,7 +220,9 @@ impl RunDir {
             .collect();
         recs.sort_by_key(|r| pos[r.episode_id.as_str()]);
         let summary = Summary::of_run(split, agent, &recs, order.len(), ndtw_reference);
-        let text = serde_json::to_string_pretty(&summary)? + "\n";
+        let text = serde_json::to_string_pretty(&summary)
+            .map_err(|e| EvalError::serialise("metrics.json", e))?
+            + "\n";
         write_atomic(&self.dir.join("metrics.json"), text.as_bytes())?;
         Ok((summary, recs))
     }
@@ -296,9 +314,31 @@ mod tests {
         let err = identity("teacher", None, serde_json::json!({}))
             .claim(dir.path())
             .unwrap_err();
-        let msg = format!("{err:#}");
+        let msg = err.to_string();
         assert!(
             msg.contains("run.json: unreadable run description"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn a_line_that_is_no_record_names_the_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::open(dir.path()).unwrap();
+        run.append(rec("1", None)).unwrap();
+        drop(run);
+        let path = dir.path().join("episodes.jsonl");
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("{\"episode_id\": 2}\n");
+        std::fs::write(&path, text).unwrap();
+        let err = RunDir::open(dir.path()).unwrap_err();
+        assert!(matches!(err, EvalError::Record { line: 2, .. }), "{err:?}");
+        let msg = err.to_string();
+        assert!(
+            msg.starts_with(&format!(
+                "{}: line 2 is not an episode record",
+                path.display()
+            )),
             "{msg}"
         );
     }

@@ -13,10 +13,10 @@ use crate::model::policy::Expert;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
 use stbooster_scenes::episodes::write_atomic;
 
 use super::record::{EpisodeRecord, Summary};
+use super::EvalError;
 
 /// The normal quantile of a two-sided 95 % interval.
 pub const Z_95: f64 = 1.959_963_984_540_054;
@@ -452,13 +452,12 @@ pub fn write_report(
     summary: &Summary,
     records: &[EpisodeRecord],
     expert: Expert,
-) -> Result<PathBuf> {
+) -> Result<PathBuf, EvalError> {
     let path = dir.join("report.md");
     write_atomic(
         &path,
         render_report_expert(summary, records, expert).as_bytes(),
-    )
-    .with_context(|| format!("writing {}", path.display()))?;
+    )?;
     Ok(path)
 }
 

@@ -17,6 +17,7 @@ use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, SimError, Simulator};
 use super::disturb::{disturb_waypoints, local_noise, memory_decay, DisturbConfig};
 use super::metrics::episode_metrics;
 use super::record::{DecisionRecord, EpisodeRecord, RecordedCandidate};
+use super::EvalError;
 pub use crate::episode::CandidateSource;
 use crate::episode::{
     add_to_map, drive, fxhash, teacher_choice, DecisionPoint, EpisodeError, Limits, Navigator,
@@ -123,13 +124,14 @@ impl InstructionEval {
 
     /// Applies the ablation to a split's episodes, in split order (the same pairing whatever
     /// the `--episodes` selection and in every worker). `other` needs two episodes at least.
-    pub fn apply(self, episodes: &mut [stbooster_scenes::episodes::Episode]) -> Result<(), String> {
+    pub fn apply(
+        self,
+        episodes: &mut [stbooster_scenes::episodes::Episode],
+    ) -> Result<(), EvalError> {
         if self == InstructionEval::Other && episodes.len() < 2 {
-            return Err(format!(
-                "instruction = \"other\" needs a split of two episodes or more (this one has {}): \
-                 each episode takes another's instruction",
-                episodes.len()
-            ));
+            return Err(EvalError::OtherInstruction {
+                episodes: episodes.len(),
+            });
         }
         match self {
             InstructionEval::Given => {}
@@ -661,7 +663,10 @@ mod tests {
         );
         assert_eq!(e[0].instruction.instruction_tokens, vec![2]);
         let mut one = episodes(1);
-        let err = InstructionEval::Other.apply(&mut one).unwrap_err();
+        let err = InstructionEval::Other
+            .apply(&mut one)
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("two episodes or more (this one has 1)"),
             "{err}"
