@@ -186,7 +186,7 @@ fn mlm_over_the_maps_reads_the_graph_and_the_grid() {
     let text_agent = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
     let p_text = dir.path().join("text.safetensors");
     text_agent.save_checkpoint(&p_text).unwrap();
-    agent.init_from(&p_text).unwrap();
+    agent.init_from(&p_text, &[]).unwrap();
     let err = agent.load_checkpoint(&p_text).unwrap_err().to_string();
     assert!(err.contains("mlm.graph.0"), "{err}");
     let p_maps = dir.path().join("maps.safetensors");
