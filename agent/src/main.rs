@@ -91,7 +91,8 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
     },
-    /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
+    /// (internal) One evaluation worker: episode ids on stdin, records on the pipe that was its
+    /// stdout (taken over at start; fd 1 then goes to stderr).
     #[command(hide = true)]
     EvalWorker(EvalArgs),
 }
@@ -1158,11 +1159,12 @@ fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
 fn eval_worker(a: EvalArgs) -> Result<ExitCode> {
     use stbooster::eval::run::Runner;
     use std::io::{BufRead, Write};
+    // first: the protocol gets its own descriptor, and stdout goes to stderr from here on
+    let mut out = std::io::BufWriter::new(stbooster::eval::workers::protocol_output()?);
     let p = prepare(&a, true)?;
     let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
     runner.set_disturb(p.cfg.disturb.clone());
-    let mut out = std::io::stdout().lock();
     writeln!(out, "ready")?;
     out.flush()?;
     for line in std::io::stdin().lock().lines() {

@@ -425,6 +425,64 @@ fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
     );
 }
 
+/// A backend that prints on stdout when it loads a scene (MuJoCo with `SIMBRIDGE_TEST_STDOUT`,
+/// from Python and straight onto fd 1, as habitat-sim's Magnum does) cannot reach the workers'
+/// protocol: the records equal a single-process run's and the text ends up on stderr.
+#[test]
+fn a_backend_printing_on_stdout_does_not_break_the_workers() {
+    let data = small_data();
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "4",
+    ];
+    let run = |name: &str, workers: &str| {
+        let out = dir.path().join(name);
+        let res = stbooster()
+            .arg("eval")
+            .args(args)
+            .args(["--workers", workers, "--log", "warn"])
+            .arg("--data")
+            .arg(data)
+            .arg("--out")
+            .arg(&out)
+            .env("SIMBRIDGE_TEST_STDOUT", "1")
+            // this checkout's simbridge (the virtualenv's editable install may be another's)
+            .env("PYTHONPATH", crate::common::repo().join("simbridge/python"))
+            .output()
+            .unwrap();
+        assert!(
+            res.status.success(),
+            "{}",
+            String::from_utf8_lossy(&res.stderr)
+        );
+        (out, res)
+    };
+    let (single, _) = run("single", "0");
+    let (par, res) = run("par", "2");
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("Renderer: simbridge") && err.contains("OpenGL version: simbridge"),
+        "the workers' backends printed, onto stderr: {err}"
+    );
+    assert!(!err.contains("restarting the worker"), "{err}");
+    let recs = records(&par);
+    assert_eq!(recs.len(), 4);
+    assert!(recs.iter().all(|r| r.error.is_none()), "{recs:?}");
+    assert_eq!(
+        std::fs::read(single.join("episodes.jsonl")).unwrap(),
+        std::fs::read(par.join("episodes.jsonl")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(single.join("metrics.json")).unwrap(),
+        std::fs::read(par.join("metrics.json")).unwrap()
+    );
+}
+
 #[test]
 fn disturbances_degrade_the_teacher_and_a_sweep_writes_its_rows_and_plot() {
     let data = default_data();

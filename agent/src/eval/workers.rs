@@ -1,6 +1,9 @@
 //! Parallel evaluation (`stbooster eval --workers N`): N worker processes, each embedding its own
 //! Python and simulator (`stbooster eval-worker`), fed episode ids on stdin and answering one
-//! JSON record per line on stdout. A worker that crashes (a segfault, a SIGKILL, an exit) or
+//! JSON record per line on the pipe that was its stdout. The worker takes that pipe for itself
+//! before anything else runs ([`protocol_output`]) and points its fd 1 at stderr, so whatever a
+//! backend prints (Magnum's `Renderer: …`, a stray `print`) goes to the log, never into the
+//! protocol. A worker that crashes (a segfault, a SIGKILL, an exit) or
 //! hangs past the timeout is killed and restarted; its episode is retried once, then recorded
 //! with its error, and the run goes on.
 
@@ -16,6 +19,30 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 
 use super::record::EpisodeRecord;
+
+/// The worker's side of the protocol: takes the process's stdout (the pipe to the parent) as
+/// the protocol's own file descriptor and points fd 1 at stderr, so that nothing printed later,
+/// by Rust, by Python or by a C library, can reach the parent as a record. Call it first thing,
+/// before Python is initialised.
+pub fn protocol_output() -> Result<std::fs::File> {
+    use std::os::fd::AsFd;
+    let stdout = std::io::stdout();
+    let mut lock = stdout.lock();
+    lock.flush().context("flushing stdout")?;
+    // a duplicate at fd >= 3, close-on-exec: a subprocess the backend starts does not get it
+    let proto = lock
+        .as_fd()
+        .try_clone_to_owned()
+        .context("duplicating stdout for the worker protocol")?;
+    // SAFETY: dup2 takes two plain descriptor numbers; fds 1 and 2 are this process's standard
+    // streams and stay open, and fd 1's Rust handle (`lock`) is flushed and held meanwhile.
+    if unsafe { libc::dup2(libc::STDERR_FILENO, libc::STDOUT_FILENO) } < 0 {
+        return Err(std::io::Error::last_os_error())
+            .context("pointing stdout at stderr in the worker");
+    }
+    drop(lock);
+    Ok(std::fs::File::from(proto))
+}
 
 /// How to start one worker.
 #[derive(Debug, Clone)]

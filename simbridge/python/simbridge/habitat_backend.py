@@ -12,6 +12,7 @@ queries use habitat's pathfinder (``find_path`` on the navmesh) and ``GreedyGeod
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,14 @@ TOPDOWN_BLOCKED = (40, 40, 40)
 
 
 def import_habitat_sim() -> Any:
-    """Import ``habitat_sim`` or raise :class:`BackendUnavailable` with the install hint."""
+    """Import ``habitat_sim`` or raise :class:`BackendUnavailable` with the install hint.
+
+    Magnum and habitat-sim log to stdout (``Renderer: …`` when the GL context starts); they are
+    told to be quiet first (a user's own setting wins). The evaluation workers keep their
+    protocol off stdout anyway (docs/BRIDGE.md, "Standard output").
+    """
+    os.environ.setdefault("MAGNUM_LOG", "quiet")
+    os.environ.setdefault("HABITAT_SIM_LOG", "quiet")
     try:
         import habitat_sim
         import habitat_sim.utils.common  # noqa: F401  (quat helpers)

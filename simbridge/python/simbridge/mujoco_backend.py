@@ -74,6 +74,11 @@ TOPDOWN_CLEARANCE_M = 1.0
 
 _CAT_ALL = mujoco.mjtCatBit.mjCAT_ALL.value
 
+#: Set (to anything) to make :meth:`MujocoBackend.load_scene` print on stdout, from Python and
+#: straight onto fd 1, as habitat-sim's Magnum does when its GL context starts: the check that
+#: no backend output can reach the `eval --workers` protocol (docs/BRIDGE.md, "Standard output").
+STDOUT_TEST_VAR = "SIMBRIDGE_TEST_STDOUT"
+
 _GL_HINT = (
     "MuJoCo could not create an offscreen OpenGL context. Install an EGL driver (e.g. "
     "`apt-get install libegl1 libgl1-mesa-dri` for Mesa's software renderer, or an NVIDIA "
@@ -148,6 +153,9 @@ class MujocoBackend(Backend):
 
     def load_scene(self, path: str) -> None:
         self._check_open()
+        if os.environ.get(STDOUT_TEST_VAR):
+            print(f"Renderer: simbridge ({STDOUT_TEST_VAR}, loading {path})", flush=True)
+            os.write(1, f"OpenGL version: simbridge ({STDOUT_TEST_VAR})\n".encode())
         scene_dir = Path(path)
         if not scene_dir.is_dir():
             raise SceneError(f"scene directory {str(scene_dir)!r} does not exist")
