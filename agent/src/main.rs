@@ -881,6 +881,33 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             data.display()
         );
     }
+    if cfg.sim.backend == stbooster_simbridge::BackendKind::Habitat
+        && cfg.eval.candidates == CandidateSource::Oracle
+        && a.agent != AgentKind::ShortestPath
+    {
+        // oracle candidates come from each scene's viewpoint graph, which a Matterport3D scene
+        // does not come with: say so now, not once per episode
+        let mut scenes: Vec<&str> = selected
+            .iter()
+            .map(|&i| file.episodes[i].scene_id.as_str())
+            .collect();
+        scenes.sort_unstable();
+        scenes.dedup();
+        let missing: Vec<PathBuf> = scenes
+            .iter()
+            .map(|s| generate::scene_dir(&data, s).join("viewpoints.json"))
+            .filter(|p| !p.is_file())
+            .collect();
+        if let Some(first) = missing.first() {
+            bail!(
+                "--candidates oracle reads each scene's viewpoint graph, and {} of the {} scenes of split {} have none ({} does not exist): the habitat backend's Matterport3D scenes come without one; use --candidates predictor",
+                missing.len(),
+                scenes.len(),
+                a.split,
+                first.display()
+            );
+        }
+    }
     let needs_model = a.agent == AgentKind::Stbooster
         || (a.agent != AgentKind::ShortestPath
             && cfg.eval.candidates == CandidateSource::Predictor);

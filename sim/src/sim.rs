@@ -131,8 +131,27 @@ impl SimConfig {
         Ok(())
     }
 
-    /// The dictionary the Python backend takes (docs/BRIDGE.md).
+    /// The dictionary the Python backend takes (docs/BRIDGE.md, "Backend interface"): the
+    /// rendering and motion settings of [`SimConfig::bridge_json`] and the follower's goal
+    /// radius (which habitat's follower needs; it changes no pixel).
+    pub fn backend_json(&self) -> String {
+        let mut v = self.bridge_value();
+        if let Some(m) = v.as_object_mut() {
+            m.insert(
+                "follower_goal_radius_m".into(),
+                self.follower_goal_radius_m.into(),
+            );
+        }
+        v.to_string()
+    }
+
+    /// What the simulator renders and how it moves: the encoders' feature-cache key
+    /// (`train::rollout::encoder_key`), so the follower's radius is not in it.
     pub fn bridge_json(&self) -> String {
+        self.bridge_value().to_string()
+    }
+
+    fn bridge_value(&self) -> serde_json::Value {
         serde_json::json!({
             "rgb_height": self.rgb_height,
             "rgb_width": self.rgb_width,
@@ -146,7 +165,6 @@ impl SimConfig {
             "turn_angle_deg": self.turn_angle_deg,
             "depth_max_m": self.depth_max_m,
         })
-        .to_string()
     }
 }
 
@@ -257,4 +275,31 @@ pub fn check_inside_scene(grid: &NavGrid, episode: &Episode) -> Result<()> {
             "{position:?} lies outside the scene (its navigation grid spans x {x0:.2} … {x1:.2} m, z {z0:.2} … {z1:.2} m)"
         ),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The backend gets the follower's radius; the feature-cache key (`bridge_json`) stays as
+    /// it was, so existing caches keep their key.
+    #[test]
+    fn the_backend_gets_the_follower_radius_and_the_cache_key_keeps_its_text() {
+        let cfg = SimConfig {
+            follower_goal_radius_m: 0.4,
+            ..SimConfig::default()
+        };
+        let backend: serde_json::Value = serde_json::from_str(&cfg.backend_json()).expect("json");
+        assert_eq!(backend["follower_goal_radius_m"], 0.4);
+        assert_eq!(
+            cfg.bridge_json(),
+            r#"{"agent_height_m":1.5,"agent_radius_m":0.1,"camera_height_m":1.25,"depth_height":256,"depth_max_m":10.0,"depth_width":256,"forward_step_m":0.25,"hfov_deg":90.0,"rgb_height":224,"rgb_width":224,"turn_angle_deg":15.0}"#
+        );
+        let mut without = backend;
+        without
+            .as_object_mut()
+            .expect("object")
+            .remove("follower_goal_radius_m");
+        assert_eq!(without.to_string(), cfg.bridge_json());
+    }
 }

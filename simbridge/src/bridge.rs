@@ -66,7 +66,7 @@ impl BridgeSimulator {
                 .map_err(|e| py_err(py, "import simbridge", e))?;
             let json = py.import("json").map_err(|e| py_err(py, call, e))?;
             let dict = json
-                .call_method1("loads", (cfg.bridge_json(),))
+                .call_method1("loads", (cfg.backend_json(),))
                 .map_err(|e| py_err(py, call, e))?;
             let b = m
                 .call_method1("make_backend", (cfg.backend.name(), dict))

@@ -362,6 +362,41 @@ fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     assert_eq!(summary(&out).episodes, n - 1);
 }
 
+/// habitat scenes (Matterport3D) have no viewpoint graph: `--candidates oracle` is refused
+/// before anything starts (habitat-sim is not even imported), naming the file and the way out.
+#[test]
+fn oracle_candidates_on_habitat_scenes_without_viewpoints_fail_early() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    // the small set's episodes, without its scenes
+    copy_dir(
+        &stbooster_scenes::generate::episodes_dir(small_data()),
+        &stbooster_scenes::generate::episodes_dir(&data),
+    );
+    let config = crate::common::repo().join("configs/habitat.toml");
+    let res = try_eval(
+        &[
+            "--config",
+            config.to_str().unwrap(),
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+        ],
+        &data,
+        &dir.path().join("out"),
+    );
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success(), "{err}");
+    assert!(
+        err.contains("--candidates oracle reads each scene's viewpoint graph")
+            && err.contains("viewpoints.json does not exist")
+            && err.contains("use --candidates predictor"),
+        "{err}"
+    );
+    assert!(!err.contains("habitat-sim >= 0.3.4"), "{err}");
+}
+
 #[test]
 fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
     let data = default_data();

@@ -85,6 +85,7 @@ def make_config(**overrides: object) -> dict:
         "forward_step_m": 0.25,
         "turn_angle_deg": 15.0,
         "depth_max_m": 10.0,
+        "follower_goal_radius_m": 0.25,
     }
     cfg.update(overrides)
     return cfg

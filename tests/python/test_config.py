@@ -60,7 +60,19 @@ def test_habitat_unavailable_says_what_to_install(monkeypatch: pytest.MonkeyPatc
     with pytest.raises(BackendUnavailable) as err:
         simbridge.make_backend("habitat", make_config())
     msg = str(err.value)
-    assert "conda install habitat-sim" in msg
-    assert "headless" in msg
-    assert "-c conda-forge -c aihabitat" in msg
+    # a recipe that can work: a conda env with Python 3.10-3.12, habitat-sim >= 0.3.4 built
+    # headless into it, the setup pointed at that env's Python
+    assert "habitat-sim >= 0.3.4" in msg
+    assert "python=3.12" in msg and "Python 3.10-3.12" in msg
+    assert "HABITAT_BUILD_GUI_VIEWERS=OFF" in msg and "--branch v0.3.4" in msg
+    assert "PYTHON=$CONDA_PREFIX/bin/python ./scripts/setup" in msg
     assert isinstance(err.value, simbridge.BridgeError)
+
+
+def test_the_follower_radius_is_a_required_positive_key() -> None:
+    raw = make_config()
+    del raw["follower_goal_radius_m"]
+    with pytest.raises(ConfigError, match="follower_goal_radius_m"):
+        BackendConfig.from_dict(raw)
+    with pytest.raises(ConfigError, match="follower_goal_radius_m"):
+        BackendConfig.from_dict(make_config(follower_goal_radius_m=-0.5))

@@ -50,7 +50,10 @@ class BackendConfig:
     turn_angle_deg: float
     """Angle of one TURN_LEFT / TURN_RIGHT action, degrees."""
     depth_max_m: float
-    """Depth is clipped to ``[0, depth_max_m]``, metres."""
+    """Depth is clipped to ``[0, depth_max_m]``, metres; a pixel that sees nothing reads it."""
+    follower_goal_radius_m: float
+    """The shortest-path follower (``next_action``) stops within this distance of its goal,
+    metres (habitat; MuJoCo's follower runs in Rust with the same value)."""
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any]) -> BackendConfig:
@@ -104,6 +107,7 @@ class BackendConfig:
             "forward_step_m",
             "turn_angle_deg",
             "depth_max_m",
+            "follower_goal_radius_m",
         ):
             v = getattr(self, name)
             if not v > 0.0:

@@ -5,8 +5,14 @@ through unchanged. ``habitat_sim`` is imported when the backend is created, neve
 import, and a missing install raises :class:`~simbridge.BackendUnavailable` saying what to install.
 
 The agent carries one RGB and one depth pinhole sensor at the camera height; a panorama turns the
-agent to each of the twelve view headings in turn and restores its pose afterwards. Navigation
-queries use habitat's pathfinder (``find_path`` on the navmesh) and ``GreedyGeodesicFollower``.
+agent to each of the twelve view headings in turn and restores its pose afterwards; depth pixels
+that see nothing (habitat writes 0) read ``depth_max_m``. Actions go through ``Agent.act``, which
+returns the collided flag and renders nothing. A start just off the navmesh is snapped onto it
+(within :data:`START_SNAP_M`). Navigation queries use habitat's pathfinder (``find_path`` on the
+navmesh) and ``GreedyGeodesicFollower`` with the bridge's ``follower_goal_radius_m``.
+
+Written for habitat-sim >= 0.3.4 (:func:`check_version`); every habitat_sim name used here is
+checked against that version's API by ``tests/python/test_habitat_backend.py``.
 """
 
 from __future__ import annotations
@@ -34,12 +40,27 @@ from .backend import (
 )
 from .errors import BackendUnavailable, BridgeError, InvalidPose, SceneError
 
+#: The oldest habitat-sim this module is written for (its API: tests/python/habitat_sim_api.json).
+MIN_VERSION = (0, 3, 4)
+
 INSTALL_HINT = (
-    "the habitat backend needs habitat-sim, which is not on PyPI: install its headless build "
-    "with conda, `conda install habitat-sim headless -c conda-forge -c aihabitat` "
-    "(see https://github.com/facebookresearch/habitat-sim#installation), or use the 'mujoco' "
-    "backend"
+    "the habitat backend needs habitat-sim >= 0.3.4 in the Python this binary embeds (the "
+    "Python .venv was made from). It is not on PyPI, and its conda builds stop at 0.3.3 for "
+    "Python 3.9: make a conda env with Python 3.10-3.12 (`conda create -n stb-habitat -c "
+    "conda-forge python=3.12 cmake=3.27`), build habitat-sim v0.3.4 into it "
+    "(`git clone --branch v0.3.4 https://github.com/facebookresearch/habitat-sim`, then in it "
+    "`pip install -r requirements.txt && HABITAT_BUILD_GUI_VIEWERS=OFF pip install . "
+    "--no-build-isolation`), then point the setup at that env's Python (`rm -rf .venv && "
+    "PYTHON=$CONDA_PREFIX/bin/python ./scripts/setup`; README, Troubleshooting); or use the "
+    "'mujoco' backend"
 )
+
+#: A start that habitat's navmesh does not hold is moved to the nearest navigable point when
+#: that is at most this far away horizontally (VLN-CE places the agent where the episode
+#: says; R2R-CE starts sit on the navmesh up to rounding), metres.
+START_SNAP_M = 0.2
+#: ... and at most this far vertically (``PathFinder.is_navigable``'s own ``max_y_delta``).
+START_SNAP_DY_M = 0.5
 
 RGB_UUID = "rgb"
 DEPTH_UUID = "depth"
@@ -56,6 +77,82 @@ TOPDOWN_FREE = (255, 255, 255)
 TOPDOWN_BLOCKED = (40, 40, 40)
 
 
+def parse_version(version: str) -> tuple[int, ...]:
+    """``"0.3.4"``, ``"0.3.4.dev2024"``, ``"0.3.4+abc"`` -> ``(0, 3, 4)``; unparsable -> ``()``."""
+    parts = []
+    for p in str(version).split("+")[0].split(".")[:3]:
+        digits = "".join(ch for ch in p if ch.isdigit()) if p[:1].isdigit() else ""
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+def check_version(version: str, has_sensor_registry: bool) -> None:
+    """Refuse a habitat-sim older than :data:`MIN_VERSION` with :data:`INSTALL_HINT`.
+
+    habitat-sim v0.3.4 still reports ``__version__ == "0.3.3"`` (its ``__init__.py`` and
+    ``pyproject.toml`` were not bumped), so a "0.3.3" counts as 0.3.4 when it has 0.3.4's
+    sensor registry (``Simulator.render_sensors``, from "Decouple Agents and Sensors").
+
+    Raises:
+        BackendUnavailable: naming the version found and how to install a newer one.
+    """
+    v = parse_version(version)
+    if v >= MIN_VERSION or (v == (0, 3, 3) and has_sensor_registry):
+        return
+    raise BackendUnavailable(f"{INSTALL_HINT} (found habitat-sim {version!r})")
+
+
+def depth_to_bridge(raw: Any, depth_max_m: float, out: np.ndarray) -> None:
+    """habitat's depth image -> the bridge's (docs/BRIDGE.md, "Panorama"), into ``out``.
+
+    habitat-sim writes 0 where a ray hits nothing (a hole in the scan, beyond the far plane);
+    the bridge promises ``depth_max_m`` there, as MuJoCo gives, and clips the rest to
+    ``[0, depth_max_m]``. Non-finite values count as nothing hit as well.
+    """
+    d = np.asarray(raw, dtype=np.float32).reshape(out.shape)
+    empty = ~np.isfinite(d) | (d <= 0.0)
+    np.clip(d, 0.0, depth_max_m, out=out, where=~empty)
+    out[empty] = depth_max_m
+
+
+def follower_kwargs(config: BackendConfig) -> dict[str, Any]:
+    """Keyword arguments of ``GreedyGeodesicFollower`` (after the pathfinder and the agent):
+    the action keys, and the goal radius the Rust follower uses (``follower_goal_radius_m``)
+    instead of habitat's default of 0.75 forward steps."""
+    return {
+        "goal_radius": config.follower_goal_radius_m,
+        "stop_key": _STOP_KEY,
+        "forward_key": ACTION_KEYS[FORWARD],
+        "left_key": ACTION_KEYS[TURN_LEFT],
+        "right_key": ACTION_KEYS[TURN_RIGHT],
+    }
+
+
+def snapped_start(requested: np.ndarray, snapped: Any, scene: str | None) -> np.ndarray:
+    """The start to use for ``requested`` when the navmesh does not hold it: ``snapped``
+    (``PathFinder.snap_point``'s answer) if it is within :data:`START_SNAP_M` horizontally and
+    :data:`START_SNAP_DY_M` vertically.
+
+    Raises:
+        InvalidPose: no navigable point (habitat answers NaN) or the nearest one is too far.
+    """
+    s = np.asarray(snapped, dtype=np.float64).reshape(-1)
+    where = f"habitat position {[float(v) for v in requested]} of {scene!r}"
+    if s.shape != (3,) or not np.all(np.isfinite(s)):
+        raise InvalidPose(f"agent at {where} is off the navmesh and no navigable point is near")
+    dxz = float(np.hypot(s[0] - requested[0], s[2] - requested[2]))
+    dy = abs(float(s[1] - requested[1]))
+    if dxz > START_SNAP_M or dy > START_SNAP_DY_M:
+        raise InvalidPose(
+            f"agent at {where} is off the navmesh: the nearest navigable point "
+            f"{[round(float(v), 3) for v in s]} is {dxz:.2f} m away horizontally and {dy:.2f} m "
+            f"vertically (at most {START_SNAP_M} m and {START_SNAP_DY_M} m are snapped)"
+        )
+    return s.astype(np.float32)
+
+
 def import_habitat_sim() -> Any:
     """Import ``habitat_sim`` or raise :class:`BackendUnavailable` with the install hint.
 
@@ -70,6 +167,10 @@ def import_habitat_sim() -> Any:
         import habitat_sim.utils.common  # noqa: F401  (quat helpers)
     except ImportError as e:
         raise BackendUnavailable(f"{INSTALL_HINT} (import error: {e})") from e
+    check_version(
+        getattr(habitat_sim, "__version__", "unknown"),
+        hasattr(getattr(habitat_sim, "Simulator", None), "render_sensors"),
+    )
     return habitat_sim
 
 
@@ -149,12 +250,7 @@ class HabitatBackend(Backend):
             if not self._sim.recompute_navmesh(pf, settings):
                 raise SceneError(f"{str(scene)!r} has no navmesh and none could be computed")
         self._follower = self._hs.GreedyGeodesicFollower(
-            pf,
-            self._agent,
-            stop_key=_STOP_KEY,
-            forward_key=ACTION_KEYS[FORWARD],
-            left_key=ACTION_KEYS[TURN_LEFT],
-            right_key=ACTION_KEYS[TURN_RIGHT],
+            pf, self._agent, **follower_kwargs(self.config)
         )
         self._scene = str(scene)
 
@@ -172,11 +268,9 @@ class HabitatBackend(Backend):
         p = np.asarray(position, dtype=np.float32)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise InvalidPose(f"position must be 3 finite numbers, got {position!r}")
-        if not self._sim.pathfinder.is_navigable(p):
-            raise InvalidPose(
-                f"agent at habitat position {[float(v) for v in p]} is not on the navigable "
-                f"area of {self._scene!r}"
-            )
+        pf = self._sim.pathfinder
+        if not pf.is_navigable(p):
+            p = snapped_start(p, pf.snap_point(p), self._scene)
         self._agent.set_state(self._agent_state(p, theta), reset_sensors=True)
 
     def get_pose(self) -> tuple[list[float], list[float]]:
@@ -198,8 +292,9 @@ class HabitatBackend(Backend):
         a = check_action(action)
         if a == STOP:
             return False
-        self._sim.step(ACTION_KEYS[a])
-        return bool(self._sim.previous_step_collided)
+        # the agent's own act: returns whether the move collided, and renders nothing
+        # (Simulator.step would render every sensor after each action)
+        return bool(self._agent.act(ACTION_KEYS[a]))
 
     # -------------------------------------------------------------- rendering
 
@@ -215,8 +310,7 @@ class HabitatBackend(Backend):
                 self._agent.set_state(self._agent_state(position, view_heading), reset_sensors=True)
                 obs = self._sim.get_sensor_observations()
                 np.copyto(rgb_out[i], np.asarray(obs[RGB_UUID])[..., :3])
-                depth = np.asarray(obs[DEPTH_UUID], dtype=np.float32).reshape(depth_out[i].shape)
-                np.clip(depth, 0.0, self.config.depth_max_m, out=depth_out[i])
+                depth_to_bridge(obs[DEPTH_UUID], self.config.depth_max_m, depth_out[i])
         finally:
             self._agent.set_state(saved, reset_sensors=True)
 
