@@ -21,6 +21,8 @@ pub enum SceneError {
     Image { path: PathBuf, message: String },
     #[error("scene `{scene_id}` not found: expected a scene directory at {path} (generate scenes with `stbooster scenes generate`, or pass --data)")]
     MissingScene { scene_id: String, path: PathBuf },
+    #[error("scene `{scene_id}`: {file} is missing from its directory {dir} (deleted? regenerate the scene set with `stbooster scenes generate`)", file = path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(), dir = path.parent().map(|d| d.display().to_string()).unwrap_or_default())]
+    MissingSceneFile { scene_id: String, path: PathBuf },
     #[error("{path}: field `{field}` = {value}: {message}")]
     Invalid {
         path: PathBuf,

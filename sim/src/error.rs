@@ -50,6 +50,10 @@ pub enum SimError {
     },
     #[error("no episode loaded: call reset first")]
     NotReset,
+    /// The backend could not load a scene file it found (one line: file, line, the engine's
+    /// message; the Python traceback goes to the debug log).
+    #[error("scene `{scene_id}`: {message}")]
+    SceneLoad { scene_id: String, message: String },
     #[error("config: field `{field}` = {value}: {message}")]
     Config {
         field: String,

@@ -106,10 +106,18 @@ impl BridgeSimulator {
         match self.cfg.backend {
             BackendKind::Mujoco => {
                 let dir = scene_dir(&self.data_dir, scene_id);
-                if !dir.join("house.xml").is_file() {
+                if !dir.is_dir() {
                     return Err(SceneError::MissingScene {
                         scene_id: scene_id.to_string(),
                         path: dir,
+                    }
+                    .into());
+                }
+                let xml = dir.join("house.xml");
+                if !xml.is_file() {
+                    return Err(SceneError::MissingSceneFile {
+                        scene_id: scene_id.to_string(),
+                        path: xml,
                     }
                     .into());
                 }
@@ -148,6 +156,23 @@ impl BridgeSimulator {
         Python::attach(|py| {
             self.call(py, "load_scene", (path.to_string_lossy().to_string(),))
                 .map(|_| ())
+        })
+        .map_err(|e| match e {
+            // the backend's own verdict on a file it found: one line for the episode's record,
+            // the traceback for the debug log
+            SimError::Python {
+                kind,
+                message,
+                traceback,
+                ..
+            } if kind == "SceneError" => {
+                tracing::debug!(scene = scene_id, %traceback, "the backend could not load the scene");
+                SimError::SceneLoad {
+                    scene_id: scene_id.to_string(),
+                    message: message.lines().next().unwrap_or_default().to_string(),
+                }
+            }
+            other => other,
         })?;
         self.scene_id = Some(scene_id.to_string());
         Ok(())

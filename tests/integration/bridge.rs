@@ -214,8 +214,10 @@ fn missing_scene_is_a_clear_error() {
     );
 }
 
+/// A scene file MuJoCo refuses is one line (file, line, MuJoCo's message; the traceback goes to
+/// the debug log); any other Python exception carries its traceback.
 #[test]
-fn a_python_exception_carries_its_traceback() {
+fn a_broken_scene_is_one_line_and_a_python_exception_carries_its_traceback() {
     let data = room_data();
     let scene = data.path().join("scenes").join("room");
     std::fs::write(
@@ -226,14 +228,31 @@ fn a_python_exception_carries_its_traceback() {
     let mut sim = BridgeSimulator::new(&tiny(), data.path()).unwrap();
     let err = sim.reset(&room_episode(0.0, 0.0, 0.0)).unwrap_err();
     match &err {
+        SimError::SceneLoad { scene_id, message } => {
+            assert_eq!(scene_id, "room");
+            let want = format!("{}: line 1: ", scene.join("house.xml").display());
+            assert!(
+                message.contains(&want)
+                    && message.contains("invalid keyword: 'nonsense'")
+                    && !message.contains('\n'),
+                "{message}"
+            );
+        }
+        other => panic!("expected a scene-load error, got {other}"),
+    }
+    let good = room_data();
+    let mut sim = BridgeSimulator::new(&tiny(), good.path()).unwrap();
+    sim.reset(&room_episode(0.0, 0.0, 0.0)).unwrap();
+    let err = sim.topdown(0).unwrap_err(); // the backend refuses a width of 0 px
+    match &err {
         SimError::Python {
             kind,
             traceback,
             message,
             ..
         } => {
-            assert_eq!(kind, "SceneError", "{err}");
-            assert!(message.contains("house.xml"), "{message}");
+            assert_eq!(kind, "ValueError", "{err}");
+            assert!(message.contains("width_px"), "{message}");
             assert!(
                 traceback.contains("Traceback") && traceback.contains("mujoco_backend.py"),
                 "{traceback}"

@@ -362,6 +362,78 @@ fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     assert_eq!(summary(&out).episodes, n - 1);
 }
 
+/// Regression (issue 19): a broken `house.xml` put the whole Python traceback into the episode's
+/// `error`, and a deleted one said "expected a scene directory" of a directory that exists.
+/// Now: one line (file, line, MuJoCo's message) with the traceback in the debug log, and "house.xml
+/// is missing from its directory".
+#[test]
+fn a_broken_or_deleted_house_xml_is_one_clear_line_in_the_episodes_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    let file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    let scene = file["episodes"][0]["scene_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let xml = stbooster_scenes::generate::scene_dir(&data, &scene).join("house.xml");
+    let text = std::fs::read_to_string(&xml).unwrap();
+    assert!(text.contains(r#"type="box""#));
+    std::fs::write(&xml, text.replacen(r#"type="box""#, r#"type="boxx""#, 1)).unwrap();
+    let on_scene = |recs: &[EpisodeRecord]| {
+        assert!(
+            recs.iter()
+                .any(|r| r.scene_id != scene && r.error.is_none()),
+            "the other scene's episodes run"
+        );
+        recs.iter()
+            .filter(|r| r.scene_id == scene)
+            .map(|r| r.error.clone().expect("this scene's episodes fail"))
+            .collect::<Vec<String>>()
+    };
+    let args = ["--agent", "teacher", "--candidates", "oracle"];
+    let out = dir.path().join("broken");
+    let res = stbooster()
+        .arg("eval")
+        .args(args)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_LOG", "warn,stbooster_simbridge=debug")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(res.status.success(), "{stderr}");
+    for err in on_scene(&records(&out)) {
+        assert!(
+            err.contains(&format!("{}: line ", xml.display()))
+                && err.contains("invalid keyword: 'boxx'")
+                && !err.contains('\n')
+                && !err.contains("Traceback"),
+            "{err}"
+        );
+    }
+    assert!(
+        stderr.contains("the backend could not load the scene") && stderr.contains("Traceback"),
+        "the traceback is in the debug log: {stderr}"
+    );
+    std::fs::remove_file(&xml).unwrap();
+    let out = dir.path().join("deleted");
+    eval(&args, &data, &out);
+    for err in on_scene(&records(&out)) {
+        assert!(
+            err.contains("house.xml is missing from its directory")
+                && !err.contains("expected a scene directory"),
+            "{err}"
+        );
+    }
+}
+
 /// habitat scenes (Matterport3D) have no viewpoint graph: `--candidates oracle` is refused
 /// before anything starts (habitat-sim is not even imported), naming the file and the way out.
 #[test]

@@ -292,6 +292,34 @@ def test_missing_scene_dir_is_named(tmp_path: Path) -> None:
             b.load_scene(str(bad))
 
 
+@pytest.mark.parametrize(
+    ("xml", "want"),
+    [
+        # MuJoCo's messages span lines; the error is one line with the line number first
+        (
+            "<mujoco>\n  <worldbody>\n    <geom type='boxx' size='1 1 1'/>\n  </worldbody>\n"
+            "</mujoco>\n",
+            ": line 3: XML Error: invalid keyword: 'boxx'; Element 'geom'",
+        ),
+        (
+            "<mujoco>\n  <worldbody>\n    <geom type='box' size='1 1 1'\n  </worldbody>\n"
+            "</mujoco>\n",
+            ": line 3: XML parse error 6: Error=XML_ERROR_PARSING_ELEMENT",
+        ),
+    ],
+)
+def test_a_broken_house_xml_is_one_line_with_file_and_line(
+    tmp_path: Path, xml: str, want: str
+) -> None:
+    bad = write_scene(tmp_path, xml)
+    with simbridge.make_backend("mujoco", make_config()) as b:
+        with pytest.raises(SceneError) as err:
+            b.load_scene(str(bad))
+    msg = str(err.value)
+    assert msg.startswith(f"cannot parse {bad / 'house.xml'}{want}"), msg
+    assert "\n" not in msg
+
+
 def test_reloading_scenes_reuses_the_backend(tmp_path: Path) -> None:
     small = write_scene(tmp_path, room_xml(half=1.0), name="small")
     big = write_scene(tmp_path, room_xml(half=2.0), name="big")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -165,7 +166,7 @@ class MujocoBackend(Backend):
         try:
             spec = mujoco.MjSpec.from_file(str(xml))
         except Exception as e:
-            raise SceneError(f"cannot parse {str(xml)!r}: {e}") from e
+            raise SceneError(f"cannot parse {mujoco_error_line(xml, e)}") from e
         if spec.body(AGENT_BODY) is not None:
             raise SceneError(f"{str(xml)!r} already has a body named {AGENT_BODY!r}")
         self._add_agent(spec)
@@ -175,7 +176,9 @@ class MujocoBackend(Backend):
         try:
             model = spec.compile()
         except Exception as e:
-            raise SceneError(f"cannot compile {str(xml)!r} with the agent added: {e}") from e
+            raise SceneError(
+                f"cannot compile {mujoco_error_line(xml, e)} (with the agent added)"
+            ) from e
 
         # Collision queries only: make sure contacts are on whatever the file says.
         model.opt.disableflags &= ~int(
@@ -537,6 +540,24 @@ class MujocoBackend(Backend):
         self._check_open()
         if self._model is None:
             raise BridgeError("no scene loaded: call load_scene(scene_dir) first")
+
+
+_LINE_RE = re.compile(r"(?:,\s*line|Line number=)\s*(\d+)")
+
+
+def mujoco_error_line(xml: Path, error: BaseException) -> str:
+    """One line for MuJoCo's (multi-line) error about ``xml``: ``FILE: line N: MESSAGE``, with
+    the line where MuJoCo names one and its message's lines joined by ``; ``."""
+    text = str(error)
+    m = _LINE_RE.search(text)
+    message = ""
+    for part in _LINE_RE.sub("", text).splitlines():
+        part = part.strip()
+        if part:
+            sep = "" if not message else " " if message.endswith(":") else "; "
+            message += sep + part
+    where = f"{xml}: line {m.group(1)}" if m else str(xml)
+    return f"{where}: {message or type(error).__name__}"
 
 
 def _scene_bounds(
