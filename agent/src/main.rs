@@ -83,7 +83,8 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
     },
-    /// (internal) One evaluation worker: episode ids on stdin, records on stdout.
+    /// (internal) One evaluation worker: episode ids on stdin, records on the pipe that was its
+    /// stdout (taken over at start; fd 1 then goes to stderr).
     #[command(hide = true)]
     EvalWorker(eval::EvalArgs),
 }

@@ -362,6 +362,113 @@ fn a_missing_scene_is_that_episodes_error_not_a_crash() {
     assert_eq!(summary(&out).episodes, n - 1);
 }
 
+/// Regression (issue 19): a broken `house.xml` put the whole Python traceback into the episode's
+/// `error`, and a deleted one said "expected a scene directory" of a directory that exists.
+/// Now: one line (file, line, MuJoCo's message) with the traceback in the debug log, and "house.xml
+/// is missing from its directory".
+#[test]
+fn a_broken_or_deleted_house_xml_is_one_clear_line_in_the_episodes_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    copy_dir(small_data(), &data);
+    let (p, _) = stbooster_scenes::episodes::split_paths(
+        &stbooster_scenes::generate::episodes_dir(&data),
+        "val_unseen",
+    );
+    let file: serde_json::Value = stbooster_scenes::episodes::read_json(&p).unwrap();
+    let scene = file["episodes"][0]["scene_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let xml = stbooster_scenes::generate::scene_dir(&data, &scene).join("house.xml");
+    let text = std::fs::read_to_string(&xml).unwrap();
+    assert!(text.contains(r#"type="box""#));
+    std::fs::write(&xml, text.replacen(r#"type="box""#, r#"type="boxx""#, 1)).unwrap();
+    let on_scene = |recs: &[EpisodeRecord]| {
+        assert!(
+            recs.iter()
+                .any(|r| r.scene_id != scene && r.error.is_none()),
+            "the other scene's episodes run"
+        );
+        recs.iter()
+            .filter(|r| r.scene_id == scene)
+            .map(|r| r.error.clone().expect("this scene's episodes fail"))
+            .collect::<Vec<String>>()
+    };
+    let args = ["--agent", "teacher", "--candidates", "oracle"];
+    let out = dir.path().join("broken");
+    let res = stbooster()
+        .arg("eval")
+        .args(args)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_LOG", "warn,stbooster_simbridge=debug")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(res.status.success(), "{stderr}");
+    for err in on_scene(&records(&out)) {
+        assert!(
+            err.contains(&format!("{}: line ", xml.display()))
+                && err.contains("invalid keyword: 'boxx'")
+                && !err.contains('\n')
+                && !err.contains("Traceback"),
+            "{err}"
+        );
+    }
+    assert!(
+        stderr.contains("the backend could not load the scene") && stderr.contains("Traceback"),
+        "the traceback is in the debug log: {stderr}"
+    );
+    std::fs::remove_file(&xml).unwrap();
+    let out = dir.path().join("deleted");
+    eval(&args, &data, &out);
+    for err in on_scene(&records(&out)) {
+        assert!(
+            err.contains("house.xml is missing from its directory")
+                && !err.contains("expected a scene directory"),
+            "{err}"
+        );
+    }
+}
+
+/// habitat scenes (Matterport3D) have no viewpoint graph: `--candidates oracle` is refused
+/// before anything starts (habitat-sim is not even imported), naming the file and the way out.
+#[test]
+fn oracle_candidates_on_habitat_scenes_without_viewpoints_fail_early() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    // the small set's episodes, without its scenes
+    copy_dir(
+        &stbooster_scenes::generate::episodes_dir(small_data()),
+        &stbooster_scenes::generate::episodes_dir(&data),
+    );
+    let config = crate::common::repo().join("configs/habitat.toml");
+    let res = try_eval(
+        &[
+            "--config",
+            config.to_str().unwrap(),
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+        ],
+        &data,
+        &dir.path().join("out"),
+    );
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success(), "{err}");
+    assert!(
+        err.contains("--candidates oracle reads each scene's viewpoint graph")
+            && err.contains("viewpoints.json does not exist")
+            && err.contains("use --candidates predictor"),
+        "{err}"
+    );
+    assert!(!err.contains("habitat-sim >= 0.3.4"), "{err}");
+}
+
 #[test]
 fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
     let data = default_data();
@@ -415,6 +522,64 @@ fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
     );
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("restarting the worker"), "{err}");
+    assert_eq!(
+        std::fs::read(single.join("episodes.jsonl")).unwrap(),
+        std::fs::read(par.join("episodes.jsonl")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(single.join("metrics.json")).unwrap(),
+        std::fs::read(par.join("metrics.json")).unwrap()
+    );
+}
+
+/// A backend that prints on stdout when it loads a scene (MuJoCo with `SIMBRIDGE_TEST_STDOUT`,
+/// from Python and straight onto fd 1, as habitat-sim's Magnum does) cannot reach the workers'
+/// protocol: the records equal a single-process run's and the text ends up on stderr.
+#[test]
+fn a_backend_printing_on_stdout_does_not_break_the_workers() {
+    let data = small_data();
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "4",
+    ];
+    let run = |name: &str, workers: &str| {
+        let out = dir.path().join(name);
+        let res = stbooster()
+            .arg("eval")
+            .args(args)
+            .args(["--workers", workers, "--log", "warn"])
+            .arg("--data")
+            .arg(data)
+            .arg("--out")
+            .arg(&out)
+            .env("SIMBRIDGE_TEST_STDOUT", "1")
+            // this checkout's simbridge (the virtualenv's editable install may be another's)
+            .env("PYTHONPATH", crate::common::repo().join("simbridge/python"))
+            .output()
+            .unwrap();
+        assert!(
+            res.status.success(),
+            "{}",
+            String::from_utf8_lossy(&res.stderr)
+        );
+        (out, res)
+    };
+    let (single, _) = run("single", "0");
+    let (par, res) = run("par", "2");
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("Renderer: simbridge") && err.contains("OpenGL version: simbridge"),
+        "the workers' backends printed, onto stderr: {err}"
+    );
+    assert!(!err.contains("restarting the worker"), "{err}");
+    let recs = records(&par);
+    assert_eq!(recs.len(), 4);
+    assert!(recs.iter().all(|r| r.error.is_none()), "{recs:?}");
     assert_eq!(
         std::fs::read(single.join("episodes.jsonl")).unwrap(),
         std::fs::read(par.join("episodes.jsonl")).unwrap()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -73,6 +74,11 @@ MIN_BUFFER_PX = 64
 TOPDOWN_CLEARANCE_M = 1.0
 
 _CAT_ALL = mujoco.mjtCatBit.mjCAT_ALL.value
+
+#: Set (to anything) to make :meth:`MujocoBackend.load_scene` print on stdout, from Python and
+#: straight onto fd 1, as habitat-sim's Magnum does when its GL context starts: the check that
+#: no backend output can reach the `eval --workers` protocol (docs/BRIDGE.md, "Standard output").
+STDOUT_TEST_VAR = "SIMBRIDGE_TEST_STDOUT"
 
 _GL_HINT = (
     "MuJoCo could not create an offscreen OpenGL context. Install an EGL driver (e.g. "
@@ -148,6 +154,9 @@ class MujocoBackend(Backend):
 
     def load_scene(self, path: str) -> None:
         self._check_open()
+        if os.environ.get(STDOUT_TEST_VAR):
+            print(f"Renderer: simbridge ({STDOUT_TEST_VAR}, loading {path})", flush=True)
+            os.write(1, f"OpenGL version: simbridge ({STDOUT_TEST_VAR})\n".encode())
         scene_dir = Path(path)
         if not scene_dir.is_dir():
             raise SceneError(f"scene directory {str(scene_dir)!r} does not exist")
@@ -157,7 +166,7 @@ class MujocoBackend(Backend):
         try:
             spec = mujoco.MjSpec.from_file(str(xml))
         except Exception as e:
-            raise SceneError(f"cannot parse {str(xml)!r}: {e}") from e
+            raise SceneError(f"cannot parse {mujoco_error_line(xml, e)}") from e
         if spec.body(AGENT_BODY) is not None:
             raise SceneError(f"{str(xml)!r} already has a body named {AGENT_BODY!r}")
         self._add_agent(spec)
@@ -167,7 +176,9 @@ class MujocoBackend(Backend):
         try:
             model = spec.compile()
         except Exception as e:
-            raise SceneError(f"cannot compile {str(xml)!r} with the agent added: {e}") from e
+            raise SceneError(
+                f"cannot compile {mujoco_error_line(xml, e)} (with the agent added)"
+            ) from e
 
         # Collision queries only: make sure contacts are on whatever the file says.
         model.opt.disableflags &= ~int(
@@ -529,6 +540,24 @@ class MujocoBackend(Backend):
         self._check_open()
         if self._model is None:
             raise BridgeError("no scene loaded: call load_scene(scene_dir) first")
+
+
+_LINE_RE = re.compile(r"(?:,\s*line|Line number=)\s*(\d+)")
+
+
+def mujoco_error_line(xml: Path, error: BaseException) -> str:
+    """One line for MuJoCo's (multi-line) error about ``xml``: ``FILE: line N: MESSAGE``, with
+    the line where MuJoCo names one and its message's lines joined by ``; ``."""
+    text = str(error)
+    m = _LINE_RE.search(text)
+    message = ""
+    for part in _LINE_RE.sub("", text).splitlines():
+        part = part.strip()
+        if part:
+            sep = "" if not message else " " if message.endswith(":") else "; "
+            message += sep + part
+    where = f"{xml}: line {m.group(1)}" if m else str(xml)
+    return f"{where}: {message or type(error).__name__}"
 
 
 def _scene_bounds(
