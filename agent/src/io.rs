@@ -1,7 +1,11 @@
-//! Files a person or another program reads: PNG images and `.npy` arrays, written atomically.
+//! Files a person or another program reads: PNG images and `.npy` arrays, written atomically,
+//! and what draws them: discs, lines and text in DejaVu Sans (shipped in `assets/fonts/`,
+//! embedded in the binary; no system font is read).
 
 use std::path::Path;
+use std::sync::OnceLock;
 
+use ab_glyph::{point, Font, FontRef, PxScale, ScaleFont};
 use anyhow::{Context, Result};
 use image::{Rgb, RgbImage};
 use stbooster_scenes::episodes::write_atomic;
@@ -182,9 +186,122 @@ pub fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), r: f64, c: Rgb<u8>
     }
 }
 
+/// DejaVu Sans (Bitstream Vera licence, `assets/fonts/LICENSE-DejaVu.txt`), the font of every
+/// label in the pictures and plots.
+pub const DEJAVU_SANS: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+
+/// The font family name plotters' text styles use for [`DEJAVU_SANS`] (see [`plot_font`]).
+pub const PLOT_FONT: &str = "sans-serif";
+
+/// [`DEJAVU_SANS`] parsed once.
+pub fn font() -> Result<&'static FontRef<'static>> {
+    static FONT: OnceLock<std::result::Result<FontRef<'static>, String>> = OnceLock::new();
+    FONT.get_or_init(|| FontRef::try_from_slice(DEJAVU_SANS).map_err(|e| e.to_string()))
+        .as_ref()
+        .map_err(|e| anyhow::anyhow!("assets/fonts/DejaVuSans.ttf (embedded): {e}"))
+}
+
+/// Registers [`DEJAVU_SANS`] with plotters as [`PLOT_FONT`] (once; later calls return the first
+/// call's outcome). Call it before drawing text with plotters.
+pub fn plot_font() -> Result<&'static str> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(PLOT_FONT, plotters::style::FontStyle::Normal, DEJAVU_SANS)
+            .is_ok()
+    });
+    anyhow::ensure!(
+        ok,
+        "assets/fonts/DejaVuSans.ttf (embedded): plotters could not register it as {PLOT_FONT:?}"
+    );
+    Ok(PLOT_FONT)
+}
+
+/// Draws `text` in DejaVu Sans, `px` pixels from the font's ascender to its descender, with
+/// the top of the line at `(x, y)`; glyphs are anti-aliased over what is under them, and
+/// characters the font lacks are drawn as its empty box. Pixels outside the image are
+/// skipped. Returns the x just after the last glyph (`x` itself when the font is unusable).
+pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, px: f32, c: Rgb<u8>) -> u32 {
+    let font = match font() {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::warn!("{e}; text {text:?} not drawn");
+            return x;
+        }
+    };
+    let px = if px.is_finite() {
+        px.clamp(1.0, 1000.0)
+    } else {
+        1.0
+    };
+    let scale = PxScale::from(px);
+    let scaled = font.as_scaled(scale);
+    let baseline = y as f32 + scaled.ascent();
+    let mut caret = x as f32;
+    let mut prev = None;
+    for ch in text.chars() {
+        let id = font.glyph_id(ch);
+        if let Some(p) = prev {
+            caret += scaled.kern(p, id);
+        }
+        prev = Some(id);
+        let glyph = id.with_scale_and_position(scale, point(caret, baseline));
+        caret += scaled.h_advance(id);
+        let Some(outline) = font.outline_glyph(glyph) else {
+            continue; // a space
+        };
+        let b = outline.px_bounds();
+        outline.draw(|gx, gy, coverage| {
+            let (px, py) = (b.min.x as i64 + gx as i64, b.min.y as i64 + gy as i64);
+            if px < 0 || py < 0 || px >= img.width() as i64 || py >= img.height() as i64 {
+                return;
+            }
+            let p = img.get_pixel_mut(px as u32, py as u32);
+            let a = coverage.clamp(0.0, 1.0);
+            let mix = |u: u8, v: u8| (u as f32 * (1.0 - a) + v as f32 * a).round() as u8;
+            *p = Rgb([mix(p[0], c[0]), mix(p[1], c[1]), mix(p[2], c[2])]);
+        });
+    }
+    caret.ceil().max(x as f32) as u32
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn text_is_drawn_in_its_box_and_wider_text_ends_further_right() {
+        let white = Rgb([255, 255, 255]);
+        let black = Rgb([0, 0, 0]);
+        let mut img = RgbImage::from_pixel(200, 40, white);
+        let end = draw_text(&mut img, 10, 5, "Hi", 20.0, black);
+        assert!(end > 10 && end < 60, "{end}");
+        let inked: Vec<(u32, u32)> = img
+            .enumerate_pixels()
+            .filter(|(_, _, p)| **p != white)
+            .map(|(x, y, _)| (x, y))
+            .collect();
+        assert!(inked.len() > 40, "{} inked pixels", inked.len());
+        assert!(inked
+            .iter()
+            .all(|&(x, y)| (10..=end).contains(&x) && (5..25).contains(&y)));
+        // the stems of 'H' are solid black somewhere
+        assert!(img.pixels().any(|p| *p == black));
+        let mut wide = RgbImage::from_pixel(400, 40, white);
+        assert!(draw_text(&mut wide, 10, 5, "Hi there, SPL 0.90", 20.0, black) > end + 50);
+        // off the image, odd sizes and characters the font lacks: nothing panics
+        for px in [f32::NAN, -3.0, 0.0, 1e9] {
+            draw_text(&mut img, 190, 35, "W\u{10FFFF}\u{1F600}é", px, black);
+        }
+        draw_text(
+            &mut img,
+            u32::MAX - 5,
+            u32::MAX - 5,
+            "far away",
+            20.0,
+            black,
+        );
+        assert!(plot_font().is_ok());
+    }
 
     #[test]
     fn npy_header_is_aligned_and_parsable() {

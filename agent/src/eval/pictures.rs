@@ -7,8 +7,8 @@
 //! (blue); the low-level trajectory (orange); the last decision's graph — ghosts as hollow grey
 //! circles, visited nodes as filled dark discs; the chosen waypoints (teal crosses); the start
 //! (green disc with an arrow along the first decision's heading) and the goal (red disc). Below
-//! the map, a legend strip in a built-in 5 × 7 bitmap font: the episode id, SR, NE, SPL and the
-//! colour keys. Pure: data in, image out; [`write_episode_picture`] is the only I/O.
+//! the map, a legend strip in DejaVu Sans (embedded, [`crate::io::draw_text`]): the episode id,
+//! SR, NE, SPL and the colour keys. Pure: data in, image out; [`write_episode_picture`] is the only I/O.
 
 use std::path::{Path, PathBuf};
 
@@ -17,7 +17,7 @@ use image::{Rgb, RgbImage};
 use stbooster_simbridge::TopDown;
 
 use super::record::{DecisionRecord, EpisodeRecord};
-use crate::io::{disc, line, save_png, topdown_image};
+use crate::io::{disc, draw_text, line, save_png, topdown_image};
 use crate::model::grid_map::{world_to_ego, GridConfig};
 
 /// The reference path.
@@ -286,10 +286,14 @@ fn arrow(img: &mut RgbImage, from: (f64, f64), heading: f64, len: f64, r: f64, c
     }
 }
 
+/// Legend text height (ascender to descender), pixels of a 400-pixel-wide picture.
+const LEGEND_TEXT_PX: f32 = 12.0;
+
 /// The map with a legend strip below it: the episode's id and metrics, then the colour keys.
 fn with_legend(map: RgbImage, rec: &EpisodeRecord) -> RgbImage {
     let k = (map.width() / 400).max(1);
-    let line_h = 10 * k;
+    let text_px = LEGEND_TEXT_PX * k as f32;
+    let line_h = 14 * k;
     let pad = 3 * k;
     let strip = 2 * line_h + 2 * pad;
     let mut img = RgbImage::from_pixel(map.width(), map.height() + strip, LEGEND_BG);
@@ -297,199 +301,38 @@ fn with_legend(map: RgbImage, rec: &EpisodeRecord) -> RgbImage {
 
     let y0 = map.height() + pad;
     let mut text = format!(
-        "EPISODE {}  SR {}  NE {:.2} M  SPL {:.2}",
+        "Episode {}   SR {}   NE {:.2} m   SPL {:.2}",
         rec.episode_id, rec.success as u8, rec.NE, rec.SPL
     );
     if rec.error.is_some() {
-        text.push_str("  ERROR");
+        text.push_str("   error");
     }
-    draw_text(&mut img, pad, y0, &text, k, LEGEND_FG);
+    draw_text(&mut img, pad, y0, &text, text_px, LEGEND_FG);
 
     let keys = [
-        (REFERENCE, "REFERENCE"),
-        (TRAJECTORY, "PATH"),
-        (START, "START"),
-        (GOAL, "GOAL"),
-        (VISITED, "NODE"),
-        (GHOST, "GHOST"),
-        (WAYPOINT, "WAYPOINT"),
+        (REFERENCE, "reference"),
+        (TRAJECTORY, "path"),
+        (START, "start"),
+        (GOAL, "goal"),
+        (VISITED, "node"),
+        (GHOST, "ghost"),
+        (WAYPOINT, "waypoint"),
         (GAH_TINT, "GAH"),
     ];
     let y = y0 + line_h;
     let mut x = pad;
     for (c, label) in keys {
-        for dy in 0..7 * k {
-            for dx in 0..7 * k {
+        // a swatch as tall as the capitals, its top level with theirs
+        for dy in 2 * k..10 * k {
+            for dx in 0..8 * k {
                 if x + dx < img.width() && y + dy < img.height() {
                     img.put_pixel(x + dx, y + dy, c);
                 }
             }
         }
-        x = draw_text(&mut img, x + 9 * k, y, label, k, LEGEND_FG) + 6 * k;
+        x = draw_text(&mut img, x + 10 * k, y, label, text_px, LEGEND_FG) + 6 * k;
     }
     img
-}
-
-/// Draws `text` in the 5 × 7 bitmap font, each font pixel `k × k`, top-left at `(x, y)`;
-/// letters are drawn upper-case, unknown characters as `?`. Returns the x after the last glyph.
-/// Pixels outside the image are skipped.
-pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, k: u32, c: Rgb<u8>) -> u32 {
-    let mut cx = x;
-    for ch in text.chars() {
-        for (row, bits) in glyph(ch).iter().enumerate() {
-            for col in 0..5u32 {
-                if bits & (0b10000 >> col) == 0 {
-                    continue;
-                }
-                for dy in 0..k {
-                    for dx in 0..k {
-                        let (px, py) = (cx + col * k + dx, y + row as u32 * k + dy);
-                        if px < img.width() && py < img.height() {
-                            img.put_pixel(px, py, c);
-                        }
-                    }
-                }
-            }
-        }
-        cx += 6 * k;
-    }
-    cx
-}
-
-/// A 5 × 7 glyph: seven rows, top first, bit 4 the leftmost column.
-fn glyph(ch: char) -> [u8; 7] {
-    match ch.to_ascii_uppercase() {
-        '0' => [
-            0b01110, 0b10001, 0b10011, 0b10101, 0b11001, 0b10001, 0b01110,
-        ],
-        '1' => [
-            0b00100, 0b01100, 0b00100, 0b00100, 0b00100, 0b00100, 0b01110,
-        ],
-        '2' => [
-            0b01110, 0b10001, 0b00001, 0b00010, 0b00100, 0b01000, 0b11111,
-        ],
-        '3' => [
-            0b11111, 0b00010, 0b00100, 0b00010, 0b00001, 0b10001, 0b01110,
-        ],
-        '4' => [
-            0b00010, 0b00110, 0b01010, 0b10010, 0b11111, 0b00010, 0b00010,
-        ],
-        '5' => [
-            0b11111, 0b10000, 0b11110, 0b00001, 0b00001, 0b10001, 0b01110,
-        ],
-        '6' => [
-            0b00110, 0b01000, 0b10000, 0b11110, 0b10001, 0b10001, 0b01110,
-        ],
-        '7' => [
-            0b11111, 0b00001, 0b00010, 0b00100, 0b01000, 0b01000, 0b01000,
-        ],
-        '8' => [
-            0b01110, 0b10001, 0b10001, 0b01110, 0b10001, 0b10001, 0b01110,
-        ],
-        '9' => [
-            0b01110, 0b10001, 0b10001, 0b01111, 0b00001, 0b00010, 0b01100,
-        ],
-        'A' => [
-            0b01110, 0b10001, 0b10001, 0b11111, 0b10001, 0b10001, 0b10001,
-        ],
-        'B' => [
-            0b11110, 0b10001, 0b10001, 0b11110, 0b10001, 0b10001, 0b11110,
-        ],
-        'C' => [
-            0b01110, 0b10001, 0b10000, 0b10000, 0b10000, 0b10001, 0b01110,
-        ],
-        'D' => [
-            0b11100, 0b10010, 0b10001, 0b10001, 0b10001, 0b10010, 0b11100,
-        ],
-        'E' => [
-            0b11111, 0b10000, 0b10000, 0b11110, 0b10000, 0b10000, 0b11111,
-        ],
-        'F' => [
-            0b11111, 0b10000, 0b10000, 0b11110, 0b10000, 0b10000, 0b10000,
-        ],
-        'G' => [
-            0b01110, 0b10001, 0b10000, 0b10111, 0b10001, 0b10001, 0b01111,
-        ],
-        'H' => [
-            0b10001, 0b10001, 0b10001, 0b11111, 0b10001, 0b10001, 0b10001,
-        ],
-        'I' => [
-            0b01110, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b01110,
-        ],
-        'J' => [
-            0b00111, 0b00010, 0b00010, 0b00010, 0b00010, 0b10010, 0b01100,
-        ],
-        'K' => [
-            0b10001, 0b10010, 0b10100, 0b11000, 0b10100, 0b10010, 0b10001,
-        ],
-        'L' => [
-            0b10000, 0b10000, 0b10000, 0b10000, 0b10000, 0b10000, 0b11111,
-        ],
-        'M' => [
-            0b10001, 0b11011, 0b10101, 0b10101, 0b10001, 0b10001, 0b10001,
-        ],
-        'N' => [
-            0b10001, 0b10001, 0b11001, 0b10101, 0b10011, 0b10001, 0b10001,
-        ],
-        'O' => [
-            0b01110, 0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b01110,
-        ],
-        'P' => [
-            0b11110, 0b10001, 0b10001, 0b11110, 0b10000, 0b10000, 0b10000,
-        ],
-        'Q' => [
-            0b01110, 0b10001, 0b10001, 0b10001, 0b10101, 0b10010, 0b01101,
-        ],
-        'R' => [
-            0b11110, 0b10001, 0b10001, 0b11110, 0b10100, 0b10010, 0b10001,
-        ],
-        'S' => [
-            0b01111, 0b10000, 0b10000, 0b01110, 0b00001, 0b00001, 0b11110,
-        ],
-        'T' => [
-            0b11111, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100,
-        ],
-        'U' => [
-            0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b01110,
-        ],
-        'V' => [
-            0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b01010, 0b00100,
-        ],
-        'W' => [
-            0b10001, 0b10001, 0b10001, 0b10101, 0b10101, 0b10101, 0b01010,
-        ],
-        'X' => [
-            0b10001, 0b10001, 0b01010, 0b00100, 0b01010, 0b10001, 0b10001,
-        ],
-        'Y' => [
-            0b10001, 0b10001, 0b10001, 0b01010, 0b00100, 0b00100, 0b00100,
-        ],
-        'Z' => [
-            0b11111, 0b00001, 0b00010, 0b00100, 0b01000, 0b10000, 0b11111,
-        ],
-        ' ' => [0; 7],
-        '.' => [0, 0, 0, 0, 0, 0b01100, 0b01100],
-        ',' => [0, 0, 0, 0, 0b01100, 0b00100, 0b01000],
-        ':' => [0, 0b01100, 0b01100, 0, 0b01100, 0b01100, 0],
-        '-' => [0, 0, 0, 0b11111, 0, 0, 0],
-        '_' => [0, 0, 0, 0, 0, 0, 0b11111],
-        '+' => [0, 0b00100, 0b00100, 0b11111, 0b00100, 0b00100, 0],
-        '=' => [0, 0, 0b11111, 0, 0b11111, 0, 0],
-        '/' => [0, 0b00001, 0b00010, 0b00100, 0b01000, 0b10000, 0],
-        '%' => [
-            0b11000, 0b11001, 0b00010, 0b00100, 0b01000, 0b10011, 0b00011,
-        ],
-        '(' => [
-            0b00010, 0b00100, 0b01000, 0b01000, 0b01000, 0b00100, 0b00010,
-        ],
-        ')' => [
-            0b01000, 0b00100, 0b00010, 0b00010, 0b00010, 0b00100, 0b01000,
-        ],
-        '#' => [
-            0b01010, 0b01010, 0b11111, 0b01010, 0b11111, 0b01010, 0b01010,
-        ],
-        _ => [0b01110, 0b10001, 0b00001, 0b00010, 0b00100, 0, 0b00100],
-    }
 }
 
 #[cfg(test)]
@@ -660,18 +503,41 @@ mod tests {
     }
 
     #[test]
-    fn font_draws_the_glyph_bits() {
-        let mut img = RgbImage::from_pixel(12, 7, BG);
-        let end = draw_text(&mut img, 0, 0, "1l", 1, LEGEND_FG);
-        assert_eq!(end, 12);
-        // '1': top row 00100; bottom row 01110.
-        assert_eq!(*img.get_pixel(2, 0), LEGEND_FG);
-        assert_eq!(*img.get_pixel(0, 0), BG);
-        assert_eq!(*img.get_pixel(1, 6), LEGEND_FG);
-        // 'l' is drawn as 'L': left column set, bottom row full.
-        assert_eq!(*img.get_pixel(6, 0), LEGEND_FG);
-        assert_eq!(*img.get_pixel(10, 6), LEGEND_FG);
-        assert_eq!(*img.get_pixel(10, 0), BG);
+    fn the_legend_strip_carries_text_and_every_colour_key() {
+        let td = topdown();
+        let img = draw_episode(&td, &[], [0.5, 0.0, 9.5], 0.1, &record(vec![], vec![]));
+        assert_eq!(img.width(), 200);
+        let strip: Vec<Rgb<u8>> = (200..img.height())
+            .flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+            .map(|(x, y)| *img.get_pixel(x, y))
+            .collect();
+        // anti-aliased text: dark greys, and greys between them and the background
+        assert!(strip.iter().filter(|p| p[0] < 100 && p[0] == p[2]).count() > 100);
+        assert!(strip
+            .iter()
+            .any(|p| *p != LEGEND_FG && *p != LEGEND_BG && p[0] == p[1] && p[1] == p[2]));
+        // the keys that fit in 200 pixels (reference, path, start, …) have their swatch
+        for c in [REFERENCE, TRAJECTORY, START] {
+            assert!(strip.iter().filter(|p| **p == c).count() >= 64, "{c:?}");
+        }
+        // on a 400-pixel map all eight fit
+        let wide = TopDown {
+            rgb: [BG.0; 400 * 100].concat(),
+            height: 100,
+            width: 400,
+            ..topdown()
+        };
+        let img = draw_episode(&wide, &[], [0.5, 0.0, 9.5], 0.1, &record(vec![], vec![]));
+        for c in [
+            REFERENCE, TRAJECTORY, START, GOAL, VISITED, GHOST, WAYPOINT, GAH_TINT,
+        ] {
+            let n = (100..img.height())
+                .flat_map(|y| (0..400).map(move |x| (x, y)))
+                .filter(|&(x, y)| *img.get_pixel(x, y) == c)
+                .count();
+            // (the greys of VISITED and GHOST also occur in the text's anti-aliasing)
+            assert!(n >= 64, "{c:?}: {n}");
+        }
     }
 
     #[test]

@@ -6,13 +6,13 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use image::{Rgb, RgbImage};
+use image::RgbImage;
+use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use stbooster_scenes::episodes::write_atomic;
 
-use super::pictures::draw_text;
 use super::record::Summary;
-use crate::io::{line, save_png};
+use crate::io::{plot_font, save_png};
 
 /// One row of `sweep.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -50,7 +50,7 @@ pub fn write_sweep(dir: &Path, key: &str, rows: &[SweepRow]) -> Result<Vec<Sweep
         &path,
         (serde_json::to_string_pretty(&all)? + "\n").as_bytes(),
     )?;
-    let img = plot(key, &all);
+    let img = plot(key, &all)?;
     save_png(&dir.join("sweep.png"), &img)?;
     Ok(all)
 }
@@ -64,10 +64,16 @@ const COLOURS: [[u8; 3]; 6] = [
     [23, 190, 207],
 ];
 
-/// SR (left) and SPL (right) in percent against the level, one line per label.
-pub fn plot(key: &str, rows: &[SweepRow]) -> RgbImage {
-    let (w, h) = (760u32, 340u32);
-    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+/// Size of `sweep.png`, pixels.
+pub const SIZE: (u32, u32) = (760, 340);
+/// Height of the legend strip along the bottom, pixels.
+const LEGEND_H: u32 = 30;
+
+/// SR (left) and SPL (right) in percent against the level of `key`, one line with its points
+/// per label, the labels' colours in a strip below ([`SIZE`]).
+pub fn plot(key: &str, rows: &[SweepRow]) -> Result<RgbImage> {
+    let font = plot_font()?;
+    let (w, h) = SIZE;
     let rows: Vec<&SweepRow> = rows.iter().filter(|r| r.key == key).collect();
     let mut labels: Vec<&str> = rows.iter().map(|r| r.label.as_str()).collect();
     labels.sort();
@@ -75,77 +81,72 @@ pub fn plot(key: &str, rows: &[SweepRow]) -> RgbImage {
     let max_level = rows
         .iter()
         .map(|r| r.level)
+        .filter(|l| l.is_finite())
         .fold(0.0f64, f64::max)
         .max(1e-9);
-    let black = Rgb([0, 0, 0]);
-    let grey = Rgb([200, 200, 200]);
-    for (panel, (name, get)) in [
-        ("SR %", (|s: &Summary| s.SR) as fn(&Summary) -> f64),
-        ("SPL %", |s: &Summary| s.SPL),
-    ]
-    .iter()
-    .enumerate()
+    let colour = |li: usize| {
+        let [r, g, b] = COLOURS[li % COLOURS.len()];
+        RGBColor(r, g, b)
+    };
+    let mut buf = vec![255u8; (w * h * 3) as usize];
     {
-        let (x0, y0, pw, ph) = (50.0 + panel as f64 * 370.0, 40.0, 300.0, 240.0);
-        let to_px = |level: f64, v: f64| {
-            (
-                x0 + level / max_level * pw,
-                y0 + ph - v.clamp(0.0, 1.0) * ph,
-            )
-        };
-        for k in 0..=4 {
-            let y = y0 + ph * k as f64 / 4.0;
-            line(&mut img, (x0, y), (x0 + pw, y), 0.5, grey);
-            draw_text(
-                &mut img,
-                (x0 - 32.0) as u32,
-                (y - 3.0) as u32,
-                &format!("{}", 100 - 25 * k),
-                1,
-                black,
-            );
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let (charts, legend) = root.split_vertically(h - LEGEND_H);
+        let panels = charts.split_evenly((1, 2));
+        for (area, (name, get)) in panels.iter().zip([
+            ("SR %", (|s: &Summary| s.SR) as fn(&Summary) -> f64),
+            ("SPL %", |s: &Summary| s.SPL),
+        ]) {
+            let mut chart = ChartBuilder::on(area)
+                .caption(name, (font, 18))
+                .margin(10)
+                .x_label_area_size(38)
+                .y_label_area_size(40)
+                .build_cartesian_2d(0.0..max_level, 0.0..100.0)?;
+            chart
+                .configure_mesh()
+                .x_desc(key)
+                .y_labels(5)
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .label_style((font, 12))
+                .axis_desc_style((font, 13))
+                .light_line_style(RGBColor(240, 240, 240))
+                .bold_line_style(RGBColor(215, 215, 215))
+                .draw()?;
+            for (li, label) in labels.iter().enumerate() {
+                let c = colour(li);
+                let pts: Vec<(f64, f64)> = rows
+                    .iter()
+                    .filter(|r| r.label == *label && r.level.is_finite())
+                    .map(|r| (r.level, 100.0 * get(&r.summary).clamp(0.0, 1.0)))
+                    .collect();
+                chart.draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?;
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
+            }
         }
-        line(&mut img, (x0, y0), (x0, y0 + ph), 0.7, black);
-        line(&mut img, (x0, y0 + ph), (x0 + pw, y0 + ph), 0.7, black);
-        draw_text(&mut img, x0 as u32, 20, name, 2, black);
-        draw_text(&mut img, x0 as u32, (y0 + ph + 12.0) as u32, "0", 1, black);
-        draw_text(
-            &mut img,
-            (x0 + pw - 20.0) as u32,
-            (y0 + ph + 12.0) as u32,
-            &format!("{max_level}"),
-            1,
-            black,
-        );
+        let style = (font, 13).into_font().color(&BLACK);
+        let mut x = 50i32;
+        let y = (LEGEND_H / 2) as i32;
         for (li, label) in labels.iter().enumerate() {
-            let c = Rgb(COLOURS[li % COLOURS.len()]);
-            let pts: Vec<(f64, f64)> = rows
-                .iter()
-                .filter(|r| r.label == *label)
-                .map(|r| to_px(r.level, get(&r.summary)))
-                .collect();
-            for seg in pts.windows(2) {
-                line(&mut img, seg[0], seg[1], 1.5, c);
-            }
-            for p in &pts {
-                crate::io::disc(&mut img, p.0, p.1, 3.5, c);
-            }
+            let c = colour(li);
+            legend.draw(&PathElement::new(
+                vec![(x, y), (x + 20, y)],
+                c.stroke_width(3),
+            ))?;
+            legend.draw(&Circle::new((x + 10, y), 4, c.filled()))?;
+            legend.draw(&Text::new(
+                label.to_string(),
+                (x + 26, y - 8),
+                style.clone(),
+            ))?;
+            let (tw, _) = legend.estimate_text_size(label, &style)?;
+            x += 26 + tw as i32 + 24;
         }
+        root.present()?;
     }
-    draw_text(&mut img, 50, h - 22, &key.to_uppercase(), 1, black);
-    for (li, label) in labels.iter().enumerate() {
-        let c = Rgb(COLOURS[li % COLOURS.len()]);
-        let x = 300 + 150 * li as u32;
-        line(
-            &mut img,
-            (x as f64, (h - 19) as f64),
-            (x as f64 + 18.0, (h - 19) as f64),
-            1.5,
-            c,
-        );
-        draw_text(&mut img, x + 24, h - 22, &label.to_uppercase(), 1, black);
-    }
-    img
+    RgbImage::from_raw(w, h, buf)
+        .ok_or_else(|| anyhow::anyhow!("sweep plot of {key}: buffer is not {w} × {h} RGB"))
 }
 
 #[cfg(test)]
@@ -201,16 +202,52 @@ mod tests {
             0.7
         );
         let img = image::open(dir.path().join("sweep.png")).unwrap().to_rgb8();
-        // the teacher's SR point at level 0 (100 %) is at the panel's top-left corner
-        let colours: Vec<Rgb<u8>> = [(50u32, 40u32)]
-            .iter()
-            .map(|&(x, y)| *img.get_pixel(x, y))
-            .collect();
-        assert!(colours.iter().all(|c| c.0 != [255, 255, 255]));
+        assert_eq!(img.dimensions(), SIZE);
+        // labels sort "random" (COLOURS[0]), "teacher" (COLOURS[1]). In the SR panel (left
+        // half) the teacher starts at 100 % (top left) and the random agent's one point is at
+        // 10 % (bottom left).
+        let (w, h) = SIZE;
+        let has = |c: [u8; 3], x0: u32, x1: u32, y0: u32, y1: u32| {
+            (x0..x1).any(|x| (y0..y1).any(|y| img.get_pixel(x, y).0 == c))
+        };
+        assert!(has(COLOURS[1], 0, w / 4, 0, h / 3), "teacher at 100 % SR");
+        assert!(
+            has(COLOURS[0], 0, w / 4, h / 2, h - 40),
+            "random at 10 % SR"
+        );
+        assert!(
+            !has(COLOURS[0], 0, w / 2, 0, h / 2),
+            "nothing random up there"
+        );
         let n_colours = img
             .pixels()
             .filter(|p| p.0 == COLOURS[0] || p.0 == COLOURS[1])
             .count();
         assert!(n_colours > 50);
+        // ticks, titles and the legend's labels: dark text pixels
+        assert!(
+            img.pixels()
+                .filter(|p| p[0] < 80 && p[1] < 80 && p[2] < 80)
+                .count()
+                > 300
+        );
+    }
+
+    #[test]
+    fn a_sweep_of_one_level_or_no_row_still_plots() {
+        let mut r = row("teacher", 0.0, 0.5);
+        assert_eq!(
+            plot("disturb.waypoint_ratio", &[r.clone()])
+                .unwrap()
+                .dimensions(),
+            SIZE
+        );
+        assert_eq!(plot("other.key", &[r.clone()]).unwrap().dimensions(), SIZE);
+        r.level = f64::NAN;
+        r.summary.SR = f64::INFINITY;
+        assert_eq!(
+            plot("disturb.waypoint_ratio", &[r]).unwrap().dimensions(),
+            SIZE
+        );
     }
 }
