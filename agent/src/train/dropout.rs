@@ -69,7 +69,7 @@ impl EnvDrop {
         }
         let (views, gdim) = obs.rgb_global.dims2()?;
         let cells = views * obs.patch_grid * obs.patch_grid;
-        if cells == 0 || obs.rgb_patches.len() % cells != 0 {
+        if cells == 0 || !obs.rgb_patches.len().is_multiple_of(cells) {
             candle_core::bail!(
                 "env_dropout: {} patch values do not split into {views} views of {g}×{g} cells",
                 obs.rgb_patches.len(),
