@@ -311,11 +311,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     record_run_args(&s.dir, "pretrain", &a, s.resume)?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
-    let cache = FeatureCache::with_dtype(
-        &resolve(&s.cfg.train.cache_dir),
-        &key,
-        s.cfg.train.cache_dtype,
-    );
+    let cache = FeatureCache::with_dtype(&s.cfg.train.cache_dir, &key, s.cfg.train.cache_dtype);
     tracing::info!("feature cache {}", cache.root.display());
     let mut rollouts = vec![];
     for name in &pc.splits {
@@ -511,7 +507,7 @@ pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
     let eps = selected(&file, a.episodes);
     let mut sim = BridgeSimulator::new(&cfg.sim, &data)?;
     let cache = FeatureCache::with_dtype(
-        &resolve(&cfg.train.cache_dir),
+        &cfg.train.cache_dir,
         &encoder_key(&agent, &cfg.sim)?,
         cfg.train.cache_dtype,
     );

@@ -91,13 +91,29 @@ type Result<T> = std::result::Result<T, AgentError>;
 /// The seed of the untrained weights (see [`super::init`]).
 pub const INIT_SEED: u64 = 0x57B0_0573;
 
-/// A path from a config: absolute, relative to the working directory when it exists there, else
-/// relative to the repository root (where `models/` is fetched).
+/// An input path from a config or the command line (weights, tokenizer, a checkpoint), by one
+/// rule: absolute as given; else relative to the working directory when it exists there; else
+/// relative to the nearest ancestor directory of the executable that holds it (a binary under
+/// `target/` finds its repository's `models/`, an installed one its prefix's); else relative to
+/// the repository the binary was built from, when it is still there; else as given, so the error
+/// that follows names the path the user wrote. Outputs (`train.cache_dir`, `--out`) are never
+/// resolved: they are relative to the working directory.
 pub fn resolve(p: &Path) -> PathBuf {
     if p.is_absolute() || p.exists() {
         return p.to_path_buf();
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
+    let beside_exe = std::env::current_exe().ok().and_then(|exe| {
+        exe.ancestors()
+            .skip(1)
+            .map(|a| a.join(p))
+            .find(|c| c.exists())
+    });
+    beside_exe
+        .or_else(|| {
+            let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(p);
+            built.exists().then_some(built)
+        })
+        .unwrap_or_else(|| p.to_path_buf())
 }
 
 /// A pretraining node head under `prefix` when `on`.
@@ -431,5 +447,22 @@ impl Agent {
     ) -> Result<(Decision, PassOutput)> {
         let obs = self.observe(pano, pose)?;
         Ok(self.net.decide(mem, text, &obs, use_gah, false)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Inputs resolve by one rule and a missing one stays as the user wrote it.
+    #[test]
+    fn an_input_path_resolves_by_one_rule_and_a_missing_one_is_kept_as_given() {
+        // the repository's models/ from any working directory (the test binary is under target/)
+        let r = resolve(Path::new("configs/cpu.toml"));
+        assert!(r.is_file(), "{}", r.display());
+        let missing = Path::new("no/such/file.safetensors");
+        assert_eq!(resolve(missing), missing);
+        let abs = Path::new("/no/such/abs");
+        assert_eq!(resolve(abs), abs);
     }
 }
