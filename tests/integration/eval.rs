@@ -670,6 +670,29 @@ fn resuming_into_a_directory_of_another_run_is_refused() {
         err.contains("another `agent`") && err.contains("teacher"),
         "{err}"
     );
+    // the same run resumes, and removes what a killed write left (a process that is gone)
+    let stale = [
+        out.join(".metrics.json.tmp99999999"),
+        out.join("pictures").join(".1.png.tmp99999999"),
+    ];
+    for p in &stale {
+        std::fs::write(p, b"half").unwrap();
+    }
+    eval(
+        &[
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+            "--episodes",
+            "2",
+        ],
+        small_data(),
+        &out,
+    );
+    for p in &stale {
+        assert!(!p.exists(), "{}", p.display());
+    }
 }
 
 #[test]

@@ -78,6 +78,14 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
     }
     if resume {
         check_run_args(&dir, stage, a)?;
+        // a checkpoint write that a kill interrupted
+        let n = stbooster_scenes::episodes::remove_stale_temps(&dir)?;
+        if n > 0 {
+            tracing::info!(
+                "removed {n} unfinished temporary files from {}",
+                dir.display()
+            );
+        }
     }
     let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
     if let (Some(init), false) = (&a.init, resume) {

@@ -92,6 +92,16 @@ impl RunIdentity {
                 .map_err(|e| EvalError::serialise("run.json", e))?;
             write_atomic(&id_path, (text + "\n").as_bytes())?;
         }
+        // what a killed run left half-written
+        for d in [dir.to_path_buf(), dir.join("pictures")] {
+            let n = stbooster_scenes::episodes::remove_stale_temps(&d)?;
+            if n > 0 {
+                tracing::info!(
+                    "removed {n} unfinished temporary files from {}",
+                    d.display()
+                );
+            }
+        }
         Ok(())
     }
 }
