@@ -469,6 +469,84 @@ fn oracle_candidates_on_habitat_scenes_without_viewpoints_fail_early() {
     assert!(!err.contains("habitat-sim >= 0.3.4"), "{err}");
 }
 
+/// Workers die with the evaluation: SIGKILL the parent while a worker hangs on an episode, and
+/// no worker is left running.
+#[cfg(target_os = "linux")]
+#[test]
+fn workers_die_when_the_evaluation_is_killed() {
+    let data = default_data();
+    let dir = tempfile::tempdir().unwrap();
+    let hung = dir.path().join("hung");
+    let mut parent = std::process::Command::new(env!("CARGO_BIN_EXE_stbooster"))
+        .args([
+            "eval",
+            "--agent",
+            "teacher",
+            "--candidates",
+            "oracle",
+            "--episodes",
+            "4",
+            "--workers",
+            "2",
+            "--episode-timeout-s",
+            "600",
+            "--log",
+            "warn",
+        ])
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .env("STBOOSTER_TEST_HANG_ONCE", format!("1:{}", hung.display()))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let children = |pid: u32| -> Vec<u32> {
+        std::fs::read_dir("/proc")
+            .unwrap()
+            .flatten()
+            .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+            .filter(|p| {
+                std::fs::read_to_string(format!("/proc/{p}/stat"))
+                    .ok()
+                    .and_then(|st| {
+                        // the ppid is the second field after the parenthesised name
+                        let rest = &st[st.rfind(')')? + 2..];
+                        rest.split(' ').nth(1)?.parse::<u32>().ok()
+                    })
+                    == Some(pid)
+            })
+            .collect()
+    };
+    let t0 = std::time::Instant::now();
+    while !hung.exists() {
+        assert!(t0.elapsed().as_secs() < 120, "no worker reached episode 1");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let workers = children(parent.id());
+    assert!(
+        !workers.is_empty(),
+        "the workers are the evaluation's children"
+    );
+    parent.kill().unwrap();
+    parent.wait().unwrap();
+    let alive = |p: &u32| {
+        std::fs::read_to_string(format!("/proc/{p}/stat"))
+            .map(|st| !st[st.rfind(')').unwrap_or(0)..].starts_with(") Z"))
+            .unwrap_or(false)
+    };
+    let t0 = std::time::Instant::now();
+    while workers.iter().any(alive) {
+        assert!(
+            t0.elapsed().as_secs() < 20,
+            "workers {:?} outlived the evaluation",
+            workers.iter().filter(|p| alive(p)).collect::<Vec<_>>()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
+
 #[test]
 fn workers_survive_a_sigkill_and_a_hang_and_match_a_single_process_run() {
     let data = default_data();

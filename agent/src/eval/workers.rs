@@ -44,6 +44,31 @@ pub fn protocol_output() -> Result<std::fs::File> {
     Ok(std::fs::File::from(proto))
 }
 
+/// A worker dies with the evaluation that started it, however that one ends (SIGKILL, the OOM
+/// killer): on Linux the kernel sends it SIGKILL when its parent thread exits
+/// (`PR_SET_PDEATHSIG`), and a worker whose parent died before that was set exits at once.
+/// Elsewhere a worker notices at its next read of the closed stdin.
+#[cfg(target_os = "linux")]
+fn die_with_parent(command: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: between fork and exec only async-signal-safe calls: prctl, getppid, _exit
+    unsafe {
+        command.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if libc::getppid() != parent {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_parent(_: &mut Command) {}
+
 /// How to start one worker.
 #[derive(Debug, Clone)]
 pub struct WorkerCommand {
@@ -70,11 +95,14 @@ struct Worker {
 
 impl Worker {
     fn spawn(cmd: &WorkerCommand, startup: Duration) -> Result<Worker> {
-        let mut child = Command::new(&cmd.program)
+        let mut command = Command::new(&cmd.program);
+        command
             .args(&cmd.args)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(Stdio::inherit());
+        die_with_parent(&mut command);
+        let mut child = command
             .spawn()
             .with_context(|| format!("starting worker {}", cmd.program.display()))?;
         let stdin = child.stdin.take().context("worker stdin")?;
