@@ -78,3 +78,37 @@ pub fn validate(configs: &[PathBuf]) -> Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+/// An error and its causes on one line, `a: b: c`, each cause left out when the message before it
+/// already ends with it (an error type that prints its source and also returns it from
+/// `source()` would otherwise name the OS error twice).
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut msg = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.ends_with(&c) {
+            msg.push_str(": ");
+            msg.push_str(&c);
+        }
+    }
+    msg
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    #[test]
+    fn a_cause_already_in_the_message_is_not_repeated() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file");
+        let e = anyhow::Error::new(io)
+            .context("x/house.xml: No such file")
+            .context("generating into x");
+        assert_eq!(
+            error_chain(&e),
+            "generating into x: x/house.xml: No such file"
+        );
+        let e = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_chain(&e), "outer: inner");
+    }
+}
