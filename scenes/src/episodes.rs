@@ -256,13 +256,27 @@ pub fn remove_stale_temps(dir: &Path) -> Result<usize> {
     Ok(removed)
 }
 
-/// Paths of a split's files under an episodes directory.
+/// Paths of a split's episodes and ground-truth files under an episodes directory:
+/// `S/S.json.gz` and `S/S_gt.json.gz`; when that does not exist and the split is `BASE_SUFFIX`
+/// with `BASE/S.json.gz` present, that file and `BASE/BASE_gt.json.gz` (the R2R-CE release's
+/// layout: `val_unseen/val_unseen_bertidx.json.gz` beside `val_unseen/val_unseen_gt.json.gz`).
 pub fn split_paths(episodes_dir: &Path, split: &str) -> (PathBuf, PathBuf) {
     let d = episodes_dir.join(split);
-    (
+    let own = (
         d.join(format!("{split}.json.gz")),
         d.join(format!("{split}_gt.json.gz")),
-    )
+    );
+    if own.0.exists() {
+        return own;
+    }
+    if let Some((base, _)) = split.rsplit_once('_') {
+        let b = episodes_dir.join(base);
+        let inside = b.join(format!("{split}.json.gz"));
+        if inside.is_file() {
+            return (inside, b.join(format!("{base}_gt.json.gz")));
+        }
+    }
+    own
 }
 
 /// Loads a split's episodes and checks what serde cannot: finite numbers, non-empty goals and
@@ -382,6 +396,33 @@ fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn the_r2r_ce_release_layout_is_read_where_it_lies() {
+        let d = tempfile::tempdir().unwrap();
+        let v = d.path().join("val_unseen");
+        std::fs::create_dir_all(&v).unwrap();
+        std::fs::write(v.join("val_unseen_bertidx.json.gz"), b"").unwrap();
+        assert_eq!(
+            split_paths(d.path(), "val_unseen_bertidx"),
+            (
+                v.join("val_unseen_bertidx.json.gz"),
+                v.join("val_unseen_gt.json.gz")
+            )
+        );
+        // the split's own directory wins; a split without either names its own path
+        let own = d.path().join("val_unseen_bertidx");
+        std::fs::create_dir_all(&own).unwrap();
+        std::fs::write(own.join("val_unseen_bertidx.json.gz"), b"").unwrap();
+        assert_eq!(
+            split_paths(d.path(), "val_unseen_bertidx").0,
+            own.join("val_unseen_bertidx.json.gz")
+        );
+        assert_eq!(
+            split_paths(d.path(), "test_x").0,
+            d.path().join("test_x").join("test_x.json.gz")
+        );
+    }
 
     #[test]
     fn stale_temporary_files_of_dead_processes_are_removed_and_nothing_else() {
