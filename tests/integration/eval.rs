@@ -469,6 +469,13 @@ fn oracle_candidates_on_habitat_scenes_without_viewpoints_fail_early() {
     assert!(!err.contains("habitat-sim >= 0.3.4"), "{err}");
 }
 
+/// `/proc/PID/stat` after the process's parenthesised name (`STATE PPID …`), if it exists.
+#[cfg(target_os = "linux")]
+fn proc_stat(pid: u32) -> Option<String> {
+    let st = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    Some(st[st.rfind(')')? + 2..].to_string())
+}
+
 /// Workers die with the evaluation: SIGKILL the parent while a worker hangs on an episode, and
 /// no worker is left running.
 #[cfg(target_os = "linux")]
@@ -508,14 +515,8 @@ fn workers_die_when_the_evaluation_is_killed() {
             .flatten()
             .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
             .filter(|p| {
-                std::fs::read_to_string(format!("/proc/{p}/stat"))
-                    .ok()
-                    .and_then(|st| {
-                        // the ppid is the second field after the parenthesised name
-                        let rest = &st[st.rfind(')')? + 2..];
-                        rest.split(' ').nth(1)?.parse::<u32>().ok()
-                    })
-                    == Some(pid)
+                // the ppid is the second field after the name
+                proc_stat(*p).and_then(|st| st.split(' ').nth(1)?.parse::<u32>().ok()) == Some(pid)
             })
             .collect()
     };
@@ -531,11 +532,8 @@ fn workers_die_when_the_evaluation_is_killed() {
     );
     parent.kill().unwrap();
     parent.wait().unwrap();
-    let alive = |p: &u32| {
-        std::fs::read_to_string(format!("/proc/{p}/stat"))
-            .map(|st| !st[st.rfind(')').unwrap_or(0)..].starts_with(") Z"))
-            .unwrap_or(false)
-    };
+    // gone, or a zombie (state Z) waiting for its reaper
+    let alive = |p: &u32| proc_stat(*p).is_some_and(|st| !st.starts_with('Z'));
     let t0 = std::time::Instant::now();
     while workers.iter().any(alive) {
         assert!(
@@ -718,18 +716,15 @@ fn disturbances_degrade_the_teacher_and_a_sweep_writes_its_rows_and_plot() {
 fn resuming_into_a_directory_of_another_run_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    eval(
-        &[
-            "--agent",
-            "teacher",
-            "--candidates",
-            "oracle",
-            "--episodes",
-            "2",
-        ],
-        small_data(),
-        &out,
-    );
+    let teacher = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "2",
+    ];
+    eval(&teacher, small_data(), &out);
     let res = try_eval(
         &[
             "--agent",
@@ -756,18 +751,7 @@ fn resuming_into_a_directory_of_another_run_is_refused() {
     for p in &stale {
         std::fs::write(p, b"half").unwrap();
     }
-    eval(
-        &[
-            "--agent",
-            "teacher",
-            "--candidates",
-            "oracle",
-            "--episodes",
-            "2",
-        ],
-        small_data(),
-        &out,
-    );
+    eval(&teacher, small_data(), &out);
     for p in &stale {
         assert!(!p.exists(), "{}", p.display());
     }
