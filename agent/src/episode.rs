@@ -256,18 +256,18 @@ pub fn add_to_map(
     pose: &Pose,
     cands: &[Candidate],
     step: usize,
-) -> (NodeId, Vec<NodeId>) {
+) -> candle_core::Result<(NodeId, Vec<NodeId>)> {
     let feat = vec![0.0; topo.feat_dim()];
-    let cur = topo.add_visited(pose.position, step, feat.clone());
+    let cur = topo.add_visited(pose.position, step, feat.clone())?;
     let mut current = vec![];
     for c in cands {
         let (f, l) = c.ego();
-        let id = topo.add_candidate(cur, ego_to_world(pose.position, pose.heading, f, l), &feat);
+        let id = topo.add_candidate(cur, ego_to_world(pose.position, pose.heading, f, l), &feat)?;
         if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) && !current.contains(&id) {
             current.push(id);
         }
     }
-    (cur, current)
+    Ok((cur, current))
 }
 
 /// Where candidate waypoints come from.
@@ -469,7 +469,7 @@ mod tests {
             let c = self
                 .graphs
                 .oracle(&self.scene, &at.pose, &WaypointConfig::default())?;
-            add_to_map(&mut self.topo, &at.pose, &c, at.step);
+            add_to_map(&mut self.topo, &at.pose, &c, at.step)?;
             self.seen.push(*at);
             Ok(self.topo.ghosts().first().copied())
         }

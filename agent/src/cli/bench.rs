@@ -256,7 +256,7 @@ pub fn bench_model(
     // the maps alone: Update(G, M, w) with the predictor's candidates
     let (views0, p0) = agent.net.perceive(&obs)?;
     let views_v0: Vec<f32> = views0.flatten_all()?.to_vec1()?;
-    let cands0 = nms(&p0.to_vec1::<f32>()?, &cfg.model.waypoint);
+    let cands0 = nms(&p0.to_vec1::<f32>()?, &cfg.model.waypoint)?;
     let maps_ms = time(iters, || {
         let (mut t, mut g) = (mem.topo.clone(), mem.grid.clone());
         let (cur, _) = agent
@@ -287,7 +287,7 @@ pub fn bench_model(
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
         let logits = agent.net.waypoint.forward(&obs.depth.unsqueeze(0)?)?;
         let p: Vec<f32> = heatmap_probs(&logits)?.flatten_all()?.to_vec1()?;
-        let cands = nms(&p, &cfg.model.waypoint);
+        let cands = nms(&p, &cfg.model.waypoint)?;
         let (mut topo, mut grid) = (mem.topo.clone(), mem.grid.clone());
         let (cur, current) = agent
             .net

@@ -567,13 +567,13 @@ impl Navigator for MapNav<'_> {
                 let s = &mut self.senses;
                 let obs = a.observe(s.pano, pose)?;
                 let (_, p) = a.net.perceive(&obs)?;
-                let mut c = nms(&p.to_vec1::<f32>()?, &a.model_cfg.waypoint);
+                let mut c = nms(&p.to_vec1::<f32>()?, &a.model_cfg.waypoint)?;
                 disturb_waypoints(&mut c, s.disturb.waypoint_ratio, s.wp, &mut s.drng);
                 c
             }
             (None, None) => return Err("no candidate source".into()),
         };
-        let (_, current) = add_to_map(&mut self.topo, &pose, &cands, t);
+        let (_, current) = add_to_map(&mut self.topo, &pose, &cands, t)?;
         let choice = match &mut self.chooser {
             Chooser::Teacher { goal, stop_m } => {
                 teacher_choice(sim, &self.topo, pose.position, *goal, *stop_m)?

@@ -303,13 +303,13 @@ impl StBooster {
                 *m += x / 12.0;
             }
         }
-        let cur = topo.add_visited(obs.pose.position, step, mean);
+        let cur = topo.add_visited(obs.pose.position, step, mean)?;
         let mut current = CurrentGhosts::default();
         for (k, c) in candidates.iter().enumerate() {
             let (fwd, left) = c.ego();
             let pos = ego_to_world(obs.pose.position, obs.pose.heading, fwd, left);
             let view = view_of_angle(c.angle_rad);
-            let id = topo.add_candidate(cur, pos, &views[view * h..(view + 1) * h]);
+            let id = topo.add_candidate(cur, pos, &views[view * h..(view + 1) * h])?;
             if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) {
                 current.push(id, k);
             }
@@ -664,7 +664,7 @@ impl StBooster {
         let p_v: Vec<f32> = p.to_vec1()?;
         let w = match given {
             Some(c) => c.to_vec(),
-            None => nms(&p_v, &self.cfg.waypoint),
+            None => nms(&p_v, &self.cfg.waypoint)?,
         };
         let (use_gah, gah_only) = if given.is_some() {
             (false, false)
@@ -696,7 +696,7 @@ impl StBooster {
             }
             let polar = polar_resample(&h, &self.gah_grid, &self.cfg.waypoint)?;
             let hat = fuse(&polar, &p_v, gah_delta.unwrap_or(self.cfg.gah.delta))?;
-            (nms(&hat, &self.cfg.waypoint), Some(h))
+            (nms(&hat, &self.cfg.waypoint)?, Some(h))
         } else {
             (w.clone(), None)
         };
@@ -1301,7 +1301,7 @@ mod tests {
             .unwrap()
             .to_vec1()
             .unwrap();
-        let w = nms(&p, &cfg.waypoint);
+        let w = nms(&p, &cfg.waypoint).unwrap();
         let (mut topo, mut grid) = (mem.topo.clone(), mem.grid.clone());
         let (cur, cands) = net
             .update(&mut topo, &mut grid, &o, &views_v, &w, 1)

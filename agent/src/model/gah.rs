@@ -393,10 +393,10 @@ mod tests {
         let (th, r) = (wp.bin_angle_rad(60), wp.bin_distance_m(7));
         let polar =
             polar_resample(&gah_target((r * th.cos(), r * th.sin()), &g, &cfg), &g, &wp).unwrap();
-        let base = nms(&p, &wp);
-        assert_eq!(nms(&fuse(&polar, &p, 0.0).unwrap(), &wp), base);
+        let base = nms(&p, &wp).unwrap();
+        assert_eq!(nms(&fuse(&polar, &p, 0.0).unwrap(), &wp).unwrap(), base);
         assert_eq!(fuse(&polar, &p, 0.0).unwrap(), p);
-        let moved = nms(&fuse(&polar, &p, 1.0).unwrap(), &wp);
+        let moved = nms(&fuse(&polar, &p, 1.0).unwrap(), &wp).unwrap();
         assert_eq!((base[0].angle_bin, base[0].distance_bin), (10, 2));
         assert_eq!((moved[0].angle_bin, moved[0].distance_bin), (60, 7));
         // the paper's δ = 1e-5 nudges: the fused score at the bump bin rises by δ·10

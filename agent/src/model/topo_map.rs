@@ -16,6 +16,8 @@
 
 use std::collections::BTreeSet;
 
+use candle_core::{bail, Result};
+
 use stbooster_sim::Pose;
 
 use super::frame::world_to_ego;
@@ -227,22 +229,23 @@ impl TopoMap {
         self.nodes.len() - 1
     }
 
-    fn check_feat(&self, feat: &[f32]) {
-        assert_eq!(
-            feat.len(),
-            self.feat_dim,
-            "topological map: a feature of {} values, the map holds {}",
-            feat.len(),
-            self.feat_dim
-        );
+    fn check_feat(&self, feat: &[f32]) -> Result<()> {
+        if feat.len() != self.feat_dim {
+            bail!(
+                "topological map: a feature of {} values, the map holds {}",
+                feat.len(),
+                self.feat_dim
+            );
+        }
+        Ok(())
     }
 
     /// Records the agent's decision at `pos`: localises onto an existing visited node (which then
     /// takes the new feature and keeps its creation step) or creates a new one, links it to the
     /// previous current node, and makes it current. Ghosts near `pos` are left alone: the caller
     /// removes the ghost it walked to with [`TopoMap::remove_ghost`], as ETPNav does.
-    pub fn add_visited(&mut self, pos: [f64; 3], step: usize, feat: Vec<f32>) -> NodeId {
-        self.check_feat(&feat);
+    pub fn add_visited(&mut self, pos: [f64; 3], step: usize, feat: Vec<f32>) -> Result<NodeId> {
+        self.check_feat(&feat)?;
         self.step = step;
         let id = match self.localize(pos) {
             Some(id) => {
@@ -264,22 +267,21 @@ impl TopoMap {
             self.add_edge(prev, id);
         }
         self.current = Some(id);
-        id
+        Ok(id)
     }
 
     /// Adds a candidate waypoint seen from visited node `from`: within [`LOCALIZE_RADIUS_M`] of a
     /// visited node → only an edge to it; else within [`GHOST_MERGE_RADIUS_M`] of a ghost's mean
     /// position → merged into the nearest such ghost (position appended, mean position, running
     /// mean of the features, edge to `from`); else a new ghost. Returns the node it ended up as.
-    pub fn add_candidate(&mut self, from: NodeId, pos: [f64; 3], feat: &[f32]) -> NodeId {
-        assert!(
-            self.node(from).is_some_and(|n| n.kind == NodeKind::Visited),
-            "topological map: candidate added from node {from}, which is not a visited node"
-        );
-        self.check_feat(feat);
+    pub fn add_candidate(&mut self, from: NodeId, pos: [f64; 3], feat: &[f32]) -> Result<NodeId> {
+        if !self.node(from).is_some_and(|n| n.kind == NodeKind::Visited) {
+            bail!("topological map: candidate added from node {from}, which is not a visited node");
+        }
+        self.check_feat(feat)?;
         if let Some(v) = self.localize(pos) {
             self.add_edge(from, v);
-            return v;
+            return Ok(v);
         }
         if let Some(g) = self.nearest(NodeKind::Ghost, pos, GHOST_MERGE_RADIUS_M) {
             if let Some(n) = self.nodes[g].as_mut() {
@@ -297,7 +299,7 @@ impl TopoMap {
                 }
             }
             self.add_edge(from, g);
-            return g;
+            return Ok(g);
         }
         let g = self.push(Node {
             kind: NodeKind::Ghost,
@@ -308,7 +310,7 @@ impl TopoMap {
             fronts: vec![from],
         });
         self.add_edge(from, g);
-        g
+        Ok(g)
     }
 
     /// Removes an earlier visited node and its edges (the robustness study's memory decay, SPEC
@@ -468,6 +470,23 @@ impl TopoMap {
 mod tests {
     use super::*;
 
+    /// What used to assert is an error naming the fault.
+    #[test]
+    fn a_wrong_feature_size_or_a_candidate_from_a_ghost_is_an_error() {
+        let mut t = TopoMap::new(2);
+        let e = t.add_visited([0.0; 3], 0, vec![0.0; 3]).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("a feature of 3 values, the map holds 2"),
+            "{e}"
+        );
+        let v = t.add_visited([0.0; 3], 0, vec![0.0; 2]).unwrap();
+        let g = t.add_candidate(v, [3.0, 0.0, 0.0], &[0.0; 2]).unwrap();
+        let e = t.add_candidate(g, [6.0, 0.0, 0.0], &[0.0; 2]).unwrap_err();
+        assert!(e.to_string().contains("which is not a visited node"), "{e}");
+        assert!(t.add_candidate(v, [0.0, 0.0, 3.0], &[0.0; 1]).is_err());
+    }
+
     fn p(x: f64, z: f64) -> [f64; 3] {
         [x, 0.0, z]
     }
@@ -475,8 +494,8 @@ mod tests {
     #[test]
     fn memory_decay_removes_earlier_visited_nodes_only() {
         let mut m = TopoMap::new(1);
-        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]);
-        let b = m.add_visited(p(2.0, 0.0), 1, vec![0.0]);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]).unwrap();
+        let b = m.add_visited(p(2.0, 0.0), 1, vec![0.0]).unwrap();
         assert!(!m.remove_visited(b), "the current node stays");
         assert!(m.remove_visited(a));
         assert_eq!(m.visited(), vec![b]);
@@ -486,16 +505,16 @@ mod tests {
     #[test]
     fn localisation_threshold_is_half_a_metre() {
         let mut m = TopoMap::new(2);
-        let a = m.add_visited(p(0.0, 0.0), 0, vec![1.0, 1.0]);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![1.0, 1.0]).unwrap();
         assert_eq!(m.localize(p(0.49, 0.0)), Some(a));
         assert_eq!(m.localize(p(0.0, -0.51)), None);
         // a decision 0.49 m away reuses the node (new feature, creation step kept) ...
-        assert_eq!(m.add_visited(p(0.0, 0.49), 3, vec![2.0, 2.0]), a);
+        assert_eq!(m.add_visited(p(0.0, 0.49), 3, vec![2.0, 2.0]).unwrap(), a);
         assert_eq!(m.node(a).unwrap().feature, vec![2.0, 2.0]);
         assert_eq!(m.node(a).unwrap().step, 0);
         assert_eq!(m.visited(), vec![a]);
         // ... one 0.51 m away is a new node linked to the previous one
-        let b = m.add_visited(p(0.51, 0.0), 4, vec![0.0, 0.0]);
+        let b = m.add_visited(p(0.51, 0.0), 4, vec![0.0, 0.0]).unwrap();
         assert_ne!(a, b);
         assert!((m.edge_length(a, b).unwrap() - 0.51).abs() < 1e-12);
         assert_eq!(m.current(), Some(b));
@@ -504,22 +523,22 @@ mod tests {
     #[test]
     fn ghosts_merge_within_half_a_metre_of_their_mean() {
         let mut m = TopoMap::new(2);
-        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0, 0.0]);
-        let g = m.add_candidate(a, p(2.0, 0.0), &[1.0, 0.0]);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0, 0.0]).unwrap();
+        let g = m.add_candidate(a, p(2.0, 0.0), &[1.0, 0.0]).unwrap();
         assert_eq!(m.node(g).unwrap().kind, NodeKind::Ghost);
-        let g2 = m.add_candidate(a, p(2.49, 0.0), &[0.0, 1.0]);
+        let g2 = m.add_candidate(a, p(2.49, 0.0), &[0.0, 1.0]).unwrap();
         assert_eq!(g2, g, "0.49 m from the mean merges");
         let n = m.node(g).unwrap();
         assert_eq!(n.positions.len(), 2);
         assert!((n.position[0] - 2.245).abs() < 1e-12);
         assert_eq!(n.feature, vec![0.5, 0.5]);
         // 0.51 m from the mean (2.245) does not merge
-        let g3 = m.add_candidate(a, p(2.755, 0.0), &[0.0, 0.0]);
+        let g3 = m.add_candidate(a, p(2.755, 0.0), &[0.0, 0.0]).unwrap();
         assert_ne!(g3, g);
         assert_eq!(m.ghosts(), vec![g, g3]);
         // a third observation: running mean of three, mean of three positions
-        let b = m.add_visited(p(0.0, -1.0), 1, vec![0.0, 0.0]);
-        assert_eq!(m.add_candidate(b, p(2.0, 0.3), &[4.0, 4.0]), g);
+        let b = m.add_visited(p(0.0, -1.0), 1, vec![0.0, 0.0]).unwrap();
+        assert_eq!(m.add_candidate(b, p(2.0, 0.3), &[4.0, 4.0]).unwrap(), g);
         let n = m.node(g).unwrap();
         assert!((n.position[0] - (2.0 + 2.49 + 2.0) / 3.0).abs() < 1e-12);
         assert!((n.position[2] - 0.1).abs() < 1e-12);
@@ -533,15 +552,15 @@ mod tests {
     #[test]
     fn candidates_on_visited_nodes_become_edges() {
         let mut m = TopoMap::new(1);
-        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]);
-        let b = m.add_visited(p(3.0, 0.0), 1, vec![0.0]);
-        let c = m.add_visited(p(3.0, 3.0), 2, vec![0.0]);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]).unwrap();
+        let b = m.add_visited(p(3.0, 0.0), 1, vec![0.0]).unwrap();
+        let c = m.add_visited(p(3.0, 3.0), 2, vec![0.0]).unwrap();
         assert_eq!(m.edge_length(a, c), None);
-        assert_eq!(m.add_candidate(c, p(0.4, 0.0), &[5.0]), a);
+        assert_eq!(m.add_candidate(c, p(0.4, 0.0), &[5.0]).unwrap(), a);
         assert!(m.ghosts().is_empty());
         assert_eq!(m.edge_length(c, a), Some(18f64.sqrt()));
         // a candidate on the current node itself changes nothing
-        assert_eq!(m.add_candidate(c, p(3.1, 3.0), &[5.0]), c);
+        assert_eq!(m.add_candidate(c, p(3.1, 3.0), &[5.0]).unwrap(), c);
         assert_eq!(m.neighbours(c), vec![a, b]);
     }
 
@@ -549,13 +568,13 @@ mod tests {
     /// b; ghost h at (0,8) seen from d.
     fn hand_graph() -> (TopoMap, [NodeId; 6]) {
         let mut m = TopoMap::new(1);
-        let a = m.add_visited(p(0.0, 0.0), 0, vec![1.0]);
-        let b = m.add_visited(p(3.0, 0.0), 1, vec![2.0]);
-        let c = m.add_visited(p(3.0, 4.0), 2, vec![3.0]);
-        let d = m.add_visited(p(0.0, 4.0), 3, vec![4.0]);
-        m.add_candidate(d, p(0.0, 0.2), &[0.0]); // closes the loop d – a
-        let g = m.add_candidate(b, p(6.0, 0.0), &[7.0]);
-        let h = m.add_candidate(d, p(0.0, 8.0), &[8.0]);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![1.0]).unwrap();
+        let b = m.add_visited(p(3.0, 0.0), 1, vec![2.0]).unwrap();
+        let c = m.add_visited(p(3.0, 4.0), 2, vec![3.0]).unwrap();
+        let d = m.add_visited(p(0.0, 4.0), 3, vec![4.0]).unwrap();
+        m.add_candidate(d, p(0.0, 0.2), &[0.0]).unwrap(); // closes the loop d – a
+        let g = m.add_candidate(b, p(6.0, 0.0), &[7.0]).unwrap();
+        let h = m.add_candidate(d, p(0.0, 8.0), &[8.0]).unwrap();
         (m, [a, b, c, d, g, h])
     }
 
@@ -576,8 +595,8 @@ mod tests {
         // the rest and joined to it only through ghost g (an edge e – g), stays unreachable
         let mut m2 = m.clone();
         m2.current = None;
-        let e = m2.add_visited(p(9.0, 0.0), 4, vec![0.0]);
-        assert_eq!(m2.add_candidate(e, p(6.0, 0.0), &[0.0]), g);
+        let e = m2.add_visited(p(9.0, 0.0), 4, vec![0.0]).unwrap();
+        assert_eq!(m2.add_candidate(e, p(6.0, 0.0), &[0.0]).unwrap(), g);
         let sp2 = m2.shortest_paths();
         assert_eq!(sp2.distance(a, e), UNREACHABLE_M);
         assert_eq!(sp2.path(a, e), None);
@@ -600,9 +619,9 @@ mod tests {
     #[test]
     fn no_visited_node_shares_the_ghost_and_stop_step_id() {
         let mut m = TopoMap::new(1);
-        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]);
-        m.add_candidate(a, p(2.0, 0.0), &[0.0]);
-        let b = m.add_visited(p(0.0, 3.0), 1, vec![0.0]);
+        let a = m.add_visited(p(0.0, 0.0), 0, vec![0.0]).unwrap();
+        m.add_candidate(a, p(2.0, 0.0), &[0.0]).unwrap();
+        let b = m.add_visited(p(0.0, 3.0), 1, vec![0.0]).unwrap();
         let order = m.token_order();
         let ids = m.step_ids(1);
         let id_of = |n: NodeId| ids[order.iter().position(|&o| o == n).unwrap()];
@@ -643,8 +662,8 @@ mod tests {
         assert_eq!(m.token_features(), vec![0.0, 1.0, 2.0, 3.0, 4.0, 7.0, 8.0]);
         // elevation: a node 1 m up and 1 m ahead is at 45°
         let mut m2 = TopoMap::new(1);
-        let o = m2.add_visited(p(0.0, 0.0), 0, vec![0.0]);
-        let up = m2.add_candidate(o, [0.0, 1.0, -1.0], &[0.0]);
+        let o = m2.add_visited(p(0.0, 0.0), 0, vec![0.0]).unwrap();
+        let up = m2.add_candidate(o, [0.0, 1.0, -1.0], &[0.0]).unwrap();
         let pose = Pose {
             position: p(0.0, 0.0),
             heading: 0.0,

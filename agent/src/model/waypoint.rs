@@ -272,14 +272,14 @@ impl Candidate {
 /// never candidates (ETPNav keeps the non-zero entries of the suppressed map; P_t and Ĥ_t are
 /// positive). Peaks are returned by descending score, ties by ascending flat index, at most
 /// `max_candidates`.
-pub fn nms(heat: &[f32], cfg: &WaypointConfig) -> Vec<Candidate> {
+pub fn nms(heat: &[f32], cfg: &WaypointConfig) -> Result<Vec<Candidate>> {
     let (na, nd) = (cfg.angle_bins, cfg.distance_bins);
-    assert_eq!(
-        heat.len(),
-        na * nd,
-        "nms: heatmap has {} values, expected {na} × {nd}",
-        heat.len()
-    );
+    if heat.len() != na * nd {
+        bail!(
+            "nms: heatmap has {} values, expected {na} × {nd}",
+            heat.len()
+        );
+    }
     let wa = cfg.nms_angle_window as isize;
     let wd = cfg.nms_distance_window;
     let mut peaks: Vec<(usize, f32)> = Vec::new();
@@ -309,7 +309,7 @@ pub fn nms(heat: &[f32], cfg: &WaypointConfig) -> Vec<Candidate> {
     }
     peaks.sort_by(|x, y| y.1.total_cmp(&x.1).then(x.0.cmp(&y.0)));
     peaks.truncate(cfg.max_candidates);
-    peaks
+    Ok(peaks
         .into_iter()
         .map(|(i, score)| {
             let (a, d) = (i / nd, i % nd);
@@ -321,7 +321,7 @@ pub fn nms(heat: &[f32], cfg: &WaypointConfig) -> Vec<Candidate> {
                 score,
             }
         })
-        .collect()
+        .collect())
 }
 
 /// The training target of one viewpoint: `neighbours_ego` are its graph neighbours as
@@ -366,6 +366,13 @@ pub fn waypoint_targets(neighbours_ego: &[(f64, f64)], cfg: &WaypointConfig) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nms_of_a_heatmap_of_the_wrong_size_is_an_error() {
+        let cfg = WaypointConfig::default();
+        let e = nms(&[1.0; 7], &cfg).unwrap_err();
+        assert!(e.to_string().contains("heatmap has 7 values"), "{e}");
+    }
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
@@ -396,9 +403,9 @@ mod tests {
         let cfg = WaypointConfig::default();
         // 119 and 2 are 3 bins apart across the seam; 117 and 0 too; 10 is 11 bins from 119.
         let h = heat_with(&[(119, 6, 1.0), (2, 6, 0.8), (10, 6, 0.5)]);
-        assert_eq!(bins(&nms(&h, &cfg)), vec![(119, 6), (10, 6)]);
+        assert_eq!(bins(&nms(&h, &cfg).unwrap()), vec![(119, 6), (10, 6)]);
         let h = heat_with(&[(0, 3, 0.9), (117, 3, 0.7), (60, 3, 0.2)]);
-        let c = nms(&h, &cfg);
+        let c = nms(&h, &cfg).unwrap();
         assert_eq!(bins(&c), vec![(0, 3), (60, 3)]);
         assert_eq!(c[0].score, 0.9);
         assert_eq!(c[1].angle_rad, 180f64.to_radians());
@@ -424,7 +431,11 @@ mod tests {
             } else {
                 vec![(50, 0)]
             };
-            assert_eq!(bins(&nms(&h, &cfg)), want, "second peak at ({a}, {d})");
+            assert_eq!(
+                bins(&nms(&h, &cfg).unwrap()),
+                want,
+                "second peak at ({a}, {d})"
+            );
         }
     }
 
@@ -434,24 +445,25 @@ mod tests {
         let peaks: Vec<_> = (0..8)
             .map(|k| (k * 15, k % 12, 0.1 + 0.1 * k as f32))
             .collect();
-        let c = nms(&heat_with(&peaks), &cfg);
+        let c = nms(&heat_with(&peaks), &cfg).unwrap();
         assert_eq!(bins(&c), vec![(105, 7), (90, 6), (75, 5), (60, 4), (45, 3)]);
         assert!(c.windows(2).all(|w| w[0].score >= w[1].score));
         // a plateau (two equal neighbouring bins) gives one peak, the first bin
         let c = nms(
             &heat_with(&[(30, 4, 0.5), (31, 4, 0.5), (90, 0, 0.5)]),
             &cfg,
-        );
+        )
+        .unwrap();
         assert_eq!(bins(&c), vec![(30, 4), (90, 0)]);
     }
 
     #[test]
     fn candidate_ego_coordinates() {
         let cfg = WaypointConfig::default();
-        let c = nms(&heat_with(&[(30, 7, 1.0)]), &cfg)[0];
+        let c = nms(&heat_with(&[(30, 7, 1.0)]), &cfg).unwrap()[0];
         let (f, l) = c.ego();
         assert!(f.abs() < 1e-12 && (l - 2.0).abs() < 1e-12, "{f} {l}");
-        let c = nms(&heat_with(&[(60, 3, 1.0)]), &cfg)[0];
+        let c = nms(&heat_with(&[(60, 3, 1.0)]), &cfg).unwrap()[0];
         let (f, l) = c.ego();
         assert!((f + 1.0).abs() < 1e-12 && l.abs() < 1e-12, "{f} {l}");
     }

@@ -172,10 +172,10 @@ mod tests {
         // the tokens of a map: stop, a visited node in the kitchen, ghosts in the bedroom, the
         // kitchen and outside the house
         let mut topo = TopoMap::new(2);
-        let v = topo.add_visited([1.0, 0.0, 1.0], 0, vec![0.0; 2]);
-        let g_bed = topo.add_candidate(v, [6.0, 0.0, 1.0], &[0.0; 2]);
-        let g_kit = topo.add_candidate(v, [3.0, 0.0, 3.0], &[0.0; 2]);
-        let g_out = topo.add_candidate(v, [1.0, 0.0, 6.0], &[0.0; 2]);
+        let v = topo.add_visited([1.0, 0.0, 1.0], 0, vec![0.0; 2]).unwrap();
+        let g_bed = topo.add_candidate(v, [6.0, 0.0, 1.0], &[0.0; 2]).unwrap();
+        let g_kit = topo.add_candidate(v, [3.0, 0.0, 3.0], &[0.0; 2]).unwrap();
+        let g_out = topo.add_candidate(v, [1.0, 0.0, 6.0], &[0.0; 2]).unwrap();
         let tokens = [crate::model::topo_map::STOP, v, g_bed, g_kit, g_out];
         assert_eq!(
             labels(&house, RoomKind::Bedroom, &topo, &tokens),

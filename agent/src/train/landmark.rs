@@ -142,9 +142,9 @@ mod tests {
         let mut topo = TopoMap::new(2);
         // habitat frame [x, y, z]: the red sofa's footprint is 1 m from v, the blue one 1.5 m
         // from g_blue, and g_far is 2.5 m from both
-        let v = topo.add_visited([2.5, 0.0, 1.0], 0, vec![0.0; 2]);
-        let g_blue = topo.add_candidate(v, [5.0, 0.0, 1.0], &[0.0; 2]);
-        let g_far = topo.add_candidate(v, [4.0, 0.0, 1.0], &[0.0; 2]);
+        let v = topo.add_visited([2.5, 0.0, 1.0], 0, vec![0.0; 2]).unwrap();
+        let g_blue = topo.add_candidate(v, [5.0, 0.0, 1.0], &[0.0; 2]).unwrap();
+        let g_far = topo.add_candidate(v, [4.0, 0.0, 1.0], &[0.0; 2]).unwrap();
         let tokens = [crate::model::topo_map::STOP, v, g_blue, g_far];
         let red = mentions("walk past the red sofa");
         assert_eq!(

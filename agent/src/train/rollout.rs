@@ -313,7 +313,7 @@ impl FeatureCache {
 pub fn predict_candidates(agent: &Agent, obs: &Observation) -> Result<Vec<Candidate>> {
     let logits = agent.net.waypoint.forward(&obs.depth.unsqueeze(0)?)?;
     let p: Vec<f32> = heatmap_probs(&logits)?.flatten_all()?.to_vec1()?;
-    Ok(nms(&p, &agent.model_cfg.waypoint))
+    Ok(nms(&p, &agent.model_cfg.waypoint)?)
 }
 
 /// What rollouts to record.
@@ -449,7 +449,7 @@ impl Navigator for TeacherRecorder<'_> {
             Some(g) => g.oracle(scene, &pose, &self.agent.model_cfg.waypoint)?,
             None => predict_candidates(self.agent, &obs).map_err(EpisodeError::other)?,
         };
-        add_to_map(&mut self.topo, &pose, &cands, at.step);
+        add_to_map(&mut self.topo, &pose, &cands, at.step)?;
         // the label at the decision cap too: the driver makes the agent stop there anyway
         let teacher = teacher_choice(sim, &self.topo, pose.position, self.goal, self.stop_m)?;
         let next_reference =

@@ -110,7 +110,7 @@ pub fn evaluate(
             let obs = agent.observe_depth(&pano)?;
             let logits = agent.net.waypoint.forward(&obs.unsqueeze(0)?)?;
             let p: Vec<f32> = heatmap_probs(&logits)?.flatten_all()?.to_vec1()?;
-            let cands: Vec<[f64; 3]> = nms(&p, &agent.model_cfg.waypoint)
+            let cands: Vec<[f64; 3]> = nms(&p, &agent.model_cfg.waypoint)?
                 .iter()
                 .map(|c| {
                     let (f, l) = c.ego();
