@@ -256,6 +256,26 @@ pub fn remove_stale_temps(dir: &Path) -> Result<usize> {
     Ok(removed)
 }
 
+/// Reorders `selected` (indices into `episodes`) so that each scene's episodes run together,
+/// scenes in the order of their first episode and episodes in their own order within a scene:
+/// a simulator that loads a scene per change (habitat-sim's `.glb`) loads each once, as
+/// habitat-lab's episode iterator groups by scene.
+pub fn group_by_scene(selected: &mut [usize], episodes: &[Episode]) {
+    let mut first: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+    for (k, &i) in selected.iter().enumerate() {
+        if let Some(e) = episodes.get(i) {
+            first.entry(e.scene_id.as_str()).or_insert(k);
+        }
+    }
+    selected.sort_by_key(|&i| {
+        episodes
+            .get(i)
+            .and_then(|e| first.get(e.scene_id.as_str()))
+            .copied()
+            .unwrap_or(usize::MAX)
+    });
+}
+
 /// Paths of a split's episodes and ground-truth files under an episodes directory:
 /// `S/S.json.gz` and `S/S_gt.json.gz`; when that does not exist and the split is `BASE_SUFFIX`
 /// with `BASE/S.json.gz` present, that file and `BASE/BASE_gt.json.gz` (the R2R-CE release's
@@ -396,6 +416,29 @@ fn validate(path: &Path, file: &EpisodeFile) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn episodes_group_by_scene_in_first_appearance_order() {
+        let ep = |id: u64, scene: &str| -> Episode {
+            serde_json::from_value(serde_json::json!({
+                "episode_id": id, "trajectory_id": id, "scene_id": scene,
+                "start_position": [0.0, 0.0, 0.0], "start_rotation": [0.0, 0.0, 0.0, 1.0],
+                "info": {"geodesic_distance": 1.0},
+                "goals": [{"position": [1.0, 0.0, 0.0], "radius": 3.0}],
+                "instruction": {"instruction_text": "go", "instruction_tokens": [1]},
+                "reference_path": [[0.0, 0.0, 0.0]]
+            }))
+            .unwrap()
+        };
+        let eps = vec![ep(0, "b"), ep(1, "a"), ep(2, "b"), ep(3, "c"), ep(4, "a")];
+        let mut sel = vec![0, 1, 2, 3, 4];
+        group_by_scene(&mut sel, &eps);
+        assert_eq!(sel, vec![0, 2, 1, 4, 3]);
+        // a selection's own order decides: the first selected episode's scene leads
+        let mut sel = vec![4, 3, 0, 1];
+        group_by_scene(&mut sel, &eps);
+        assert_eq!(sel, vec![4, 1, 3, 0]);
+    }
 
     #[test]
     fn the_r2r_ce_release_layout_is_read_where_it_lies() {

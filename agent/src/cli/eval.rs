@@ -131,7 +131,8 @@ struct Prepared {
     data: PathBuf,
     file: EpisodeFile,
     gt: Option<std::collections::BTreeMap<String, stbooster_scenes::episodes::GroundTruth>>,
-    /// Indices into `file.episodes` of the selected episodes, in split order.
+    /// Indices into `file.episodes` of the selected episodes, in split order (grouped by scene
+    /// for the habitat backend).
     selected: Vec<usize>,
     agent: Option<stbooster::model::agent::Agent>,
     /// FNV-1a of the checkpoint file when the run uses it.
@@ -259,6 +260,10 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             a.split,
             data.display()
         );
+    }
+    if cfg.sim.backend == stbooster_simbridge::BackendKind::Habitat {
+        // habitat-sim loads a scene's .glb on every scene change: each scene's episodes together
+        stbooster_scenes::episodes::group_by_scene(&mut selected, &file.episodes);
     }
     if cfg.sim.backend == stbooster_simbridge::BackendKind::Habitat
         && cfg.eval.candidates == CandidateSource::Oracle
