@@ -89,6 +89,12 @@ impl Config {
         };
         cfg.model.validate().map_err(invalid)?;
         cfg.encoders.validate().map_err(invalid)?;
+        if cfg.model.depth_dim != cfg.encoders.depth.out_dim {
+            return Err(invalid(format!(
+                "`model.depth_dim` = {} must equal `encoders.depth.out_dim` = {} (the depth encoder's output is the model's depth feature)",
+                cfg.model.depth_dim, cfg.encoders.depth.out_dim
+            )));
+        }
         cfg.train.check().map_err(invalid)?;
         Ok(cfg)
     }
@@ -293,6 +299,11 @@ mod tests {
             ("delta = 1e-5", "delta = -1.0", "`model.gah.delta` = -1"),
             ("rows = 11", "rows = 0", "`model.grid.rows` = 0"),
             ("out_dim = 128", "out_dim = 0", "`encoders.depth`"),
+            (
+                "out_dim = 128",
+                "out_dim = 64",
+                "`model.depth_dim` = 128 must equal `encoders.depth.out_dim` = 64",
+            ),
             ("max_tokens = 80", "max_tokens = 0", "`encoders.text`"),
             (
                 "layers = 2\n",
