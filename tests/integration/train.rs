@@ -162,8 +162,22 @@ gahp = 1.0
 fn a_killed_and_resumed_pretraining_run_equals_an_uninterrupted_one() {
     let d = tempfile::tempdir().unwrap();
     let cfg = tiny_config(d.path(), SHORT);
+    // from a trained predictor, as the pipeline runs: the resumed run must read the cache (and
+    // the rollouts) of the weights it resumes, not those of a fresh build's seeded predictor
+    let wp = d.path().join("wp");
+    ok(&run(
+        "train-waypoints",
+        &cfg,
+        &["--out", wp.to_str().unwrap(), "--iterations", "2"],
+    ));
+    let init = wp.join("model.safetensors");
+    let init = init.to_str().unwrap();
     let whole = d.path().join("whole");
-    ok(&run("pretrain", &cfg, &["--out", whole.to_str().unwrap()]));
+    ok(&run(
+        "pretrain",
+        &cfg,
+        &["--out", whole.to_str().unwrap(), "--init", init],
+    ));
     let cut = d.path().join("cut");
     let mut child = stbooster()
         .arg("pretrain")
@@ -173,6 +187,7 @@ fn a_killed_and_resumed_pretraining_run_equals_an_uninterrupted_one() {
         .arg(small_data())
         .arg("--out")
         .arg(&cut)
+        .args(["--init", init])
         .args(["--log", "warn"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -194,6 +209,12 @@ fn a_killed_and_resumed_pretraining_run_equals_an_uninterrupted_one() {
     let at = read_meta(&cut.join(CHECKPOINT)).unwrap().iteration;
     assert!(at < 12, "the run finished before it was killed ({at})");
     ok(&run("pretrain", &cfg, &["--resume", cut.to_str().unwrap()]));
+    // one feature cache: the resumed run's key is that of the predictor it resumes
+    let keys: Vec<_> = std::fs::read_dir(d.path().join("cache"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(keys.len(), 1, "feature caches {keys:?}");
     let (a, b) = (
         weights(&whole.join("model.safetensors")),
         weights(&cut.join("model.safetensors")),

@@ -88,6 +88,16 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
         }
     }
     let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
+    if resume {
+        // the run's own weights before anything reads them: the feature cache's key and the
+        // teacher rollouts' candidates come from the frozen predictor, which a fresh build
+        // would have at its seeded initialisation (a resumed run then built a new cache with
+        // random candidates)
+        let ckpt = dir.join(CHECKPOINT);
+        agent
+            .init_from(&ckpt, &[])
+            .with_context(|| format!("--resume {}", ckpt.display()))?;
+    }
     if let (Some(init), false) = (&a.init, resume) {
         let init = resolve(init);
         agent
