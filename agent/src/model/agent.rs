@@ -338,7 +338,8 @@ impl Agent {
     /// may `model.dropout`, and `model.step_ids` (a legacy-id checkpoint can start a run under
     /// the fixed ids: its step embeddings then learn them); so may `encoders.text.max_tokens`
     /// (no weight depends on it: MiniLM has 512 positions); so may `model.text_layers`, whose
-    /// layers (`booster.text_layers.*`) start fresh when the file has none. With `only` non-empty, only the
+    /// layers (`booster.text_layers.*`) start fresh when the file has none; so may
+    /// `model.semantic_rooms`, whose room head and NE input start fresh the same way. With `only` non-empty, only the
     /// variables under those prefixes are read (`--init-only booster.waypoint.`: a fresh policy
     /// over a trained waypoint predictor); the rest keep their built values.
     pub fn init_from(&self, path: &Path, only: &[String]) -> Result<()> {
@@ -356,6 +357,7 @@ impl Agent {
                 "model.step_ids",
                 "encoders.text_max_tokens",
                 "model.text_layers",
+                "model.semantic_rooms",
             ],
             &[
                 "mlm.graph.",
@@ -364,6 +366,8 @@ impl Agent {
                 "goal_room.",
                 "landmark.",
                 "booster.text_layers.",
+                "booster.semantic_room.",
+                "booster.mgaf.node_embedding.semantic.",
             ],
             only,
         )?)
@@ -378,6 +382,7 @@ impl Agent {
         Ok(EncodedText {
             tokens,
             mask: batch.mask,
+            rooms: super::semantic::room_mentions(instruction),
         })
     }
 
@@ -406,6 +411,7 @@ impl Agent {
             patch_grid: p,
             depth: d.global,
             pooled_depth: avg_pool_depth(&depth_v, dh, dw, p)?,
+            rooms: None,
         })
     }
 

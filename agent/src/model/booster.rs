@@ -23,6 +23,7 @@ use super::node2cell::node_to_cell_weights;
 use super::pano::PanoEncoder;
 use super::policy::{ActionLayout, ActionLogits, NodeKind as TokenKind, Policy};
 use super::policy::{Expert, TrainedExpert};
+use super::semantic::{self, RoomHead, RoomMention};
 use super::topo_map::{NodeId, NodeKind, TopoMap, STOP};
 use super::waypoint::{heatmap_probs, nms, Candidate, WaypointPredictor};
 use super::ModelConfig;
@@ -78,6 +79,10 @@ pub struct Observation {
     pub depth: Tensor,
     /// Depth average-pooled to the patch grid `[12, P, P]`, metres.
     pub pooled_depth: Vec<f32>,
+    /// The room channel's view probabilities (`12 × semantic::KINDS`) when they were computed
+    /// before training's feature dropout ([`StBooster::with_room_probs`]); `None`: from
+    /// `rgb_global` at the update.
+    pub rooms: Option<Vec<f32>>,
 }
 
 /// The instruction, encoded: `[1, L, text_dim]` and its 0/1 mask `[1, L]`.
@@ -85,6 +90,8 @@ pub struct Observation {
 pub struct EncodedText {
     pub tokens: Tensor,
     pub mask: Tensor,
+    /// The rooms the instruction names (the room channel, [`semantic`]).
+    pub rooms: Vec<RoomMention>,
 }
 
 /// An episode's memory: the maps of Algorithm 1.
@@ -190,6 +197,9 @@ pub struct PassInputs {
     pub layout: ActionLayout,
     /// The graph's tokens in order (stop, visited, ghosts).
     pub tokens: Vec<NodeId>,
+    /// The room channel's probabilities per token, `n × semantic::KINDS` row-major (stop:
+    /// zeros); empty without `model.semantic_rooms`.
+    pub room_probs: Vec<f32>,
 }
 
 /// The ST-Booster network.
@@ -201,6 +211,8 @@ pub struct StBooster {
     text_proj: Option<Linear>,
     /// `model.text_layers` trainable layers over the text encoder's tokens.
     text_layers: Vec<BertLayer>,
+    /// The room channel's view head (`model.semantic_rooms`).
+    pub semantic_room: Option<RoomHead>,
     pub mgaf: Mgaf,
     pub hffn: Hffn,
     pub policy: Policy,
@@ -244,6 +256,11 @@ impl StBooster {
                     )
                 })
                 .collect::<Result<_>>()?,
+            semantic_room: if cfg.semantic_rooms {
+                Some(RoomHead::new(vb.pp("semantic_room"), cfg.rgb_global_dim)?)
+            } else {
+                None
+            },
             mgaf: Mgaf::new(vb.pp("mgaf"), cfg, &dropout)?,
             hffn: Hffn::new(vb.pp("hffn"), h, &cfg.grid, &cfg.gah)?,
             policy: Policy::new(vb.pp("policy"), cfg)?,
@@ -266,11 +283,32 @@ impl StBooster {
     /// A fresh episode memory.
     pub fn memory(&self) -> Memory {
         Memory {
-            topo: TopoMap::new(self.cfg.hidden),
+            topo: TopoMap::new(self.cfg.hidden + self.room_kinds()),
             grid: GridMap::new(self.cfg.grid.clone(), self.cfg.rgb_patch_dim),
             step: 0,
             cell_features: HashMap::new(),
         }
+    }
+
+    /// The room channel's width in the map's node features: [`semantic::KINDS`] with
+    /// `model.semantic_rooms`, else 0.
+    fn room_kinds(&self) -> usize {
+        if self.semantic_room.is_some() {
+            semantic::KINDS
+        } else {
+            0
+        }
+    }
+
+    /// `obs` with the room channel's view probabilities computed from its features as they
+    /// are, so that training's feature dropout afterwards leaves them as evaluation sees them
+    /// (the head names rooms from the undropped features, as a detector reads the image); `obs`
+    /// unchanged without the channel.
+    pub fn with_room_probs(&self, mut obs: Observation) -> Result<Observation> {
+        if let Some(head) = &self.semantic_room {
+            obs.rooms = Some(head.probs(&obs.rgb_global)?);
+        }
+        Ok(obs)
     }
 
     /// Stage 0 of a decision: view embeddings `[12, h]` and the predictor's heatmap `P` (1440).
@@ -297,19 +335,37 @@ impl StBooster {
         step: usize,
     ) -> Result<(NodeId, CurrentGhosts)> {
         let h = self.cfg.hidden;
-        let mut mean = vec![0f32; h];
+        // the room channel's probabilities ride in the node features after the embedding
+        let (s, probs) = match &self.semantic_room {
+            Some(head) => (
+                semantic::KINDS,
+                match &obs.rooms {
+                    Some(p) => p.clone(),
+                    None => head.probs(&obs.rgb_global)?,
+                },
+            ),
+            None => (0, vec![]),
+        };
+        let mut mean = vec![0f32; h + s];
         for v in 0..12 {
-            for (m, x) in mean.iter_mut().zip(&views[v * h..(v + 1) * h]) {
+            let row = views[v * h..(v + 1) * h]
+                .iter()
+                .chain(&probs[v * s..(v + 1) * s]);
+            for (m, x) in mean.iter_mut().zip(row) {
                 *m += x / 12.0;
             }
         }
         let cur = topo.add_visited(obs.pose.position, step, mean)?;
         let mut current = CurrentGhosts::default();
+        let mut feat = Vec::with_capacity(h + s);
         for (k, c) in candidates.iter().enumerate() {
             let (fwd, left) = c.ego();
             let pos = ego_to_world(obs.pose.position, obs.pose.heading, fwd, left);
             let view = view_of_angle(c.angle_rad);
-            let id = topo.add_candidate(cur, pos, &views[view * h..(view + 1) * h])?;
+            feat.clear();
+            feat.extend_from_slice(&views[view * h..(view + 1) * h]);
+            feat.extend_from_slice(&probs[view * s..(view + 1) * s]);
+            let id = topo.add_candidate(cur, pos, &feat)?;
             if topo.node(id).is_some_and(|n| n.kind == NodeKind::Ghost) {
                 current.push(id, k);
             }
@@ -341,7 +397,23 @@ impl StBooster {
     /// One ST-Booster call on the inputs [`StBooster::pass_inputs`] built from the maps.
     pub fn pass(&self, inp: PassInputs, text: &EncodedText) -> Result<PassOutput> {
         let (text_t, text_mask) = self.encode_text(text)?;
+        let semantic = if self.semantic_room.is_some() {
+            let n = inp.tokens.len();
+            let z: Vec<f32> = inp
+                .room_probs
+                .chunks(semantic::KINDS)
+                .flat_map(|p| semantic::node_features(p, &text.rooms))
+                .collect();
+            Some(Tensor::from_vec(
+                z,
+                (1, n, semantic::FEATURES),
+                inp.nodes.device(),
+            )?)
+        } else {
+            None
+        };
         let mgaf = self.mgaf.forward(&MgafInputs {
+            semantic,
             nodes: inp.nodes,
             sources: &inp.sources,
             steps: &inp.steps,
@@ -392,7 +464,20 @@ impl StBooster {
         let tokens = topo.token_order();
         let n = tokens.len();
         // node features: stored values; this step's nodes carry the live embeddings' gradient
-        let stored = Tensor::from_vec(topo.token_features(), (n, h), dev)?;
+        let s = self.room_kinds();
+        let (stored, room_probs) = if s == 0 {
+            (topo.token_features(), vec![])
+        } else {
+            let all = topo.token_features();
+            let mut emb = Vec::with_capacity(n * h);
+            let mut probs = Vec::with_capacity(n * s);
+            for row in all.chunks(h + s) {
+                emb.extend_from_slice(&row[..h]);
+                probs.extend_from_slice(&row[h..]);
+            }
+            (emb, probs)
+        };
+        let stored = Tensor::from_vec(stored, (n, h), dev)?;
         let mut rows = Vec::with_capacity(n);
         let live_mean = live.mean(0)?;
         for (i, &id) in tokens.iter().enumerate() {
@@ -511,6 +596,7 @@ impl StBooster {
             node_to_cell,
             layout,
             tokens,
+            room_probs,
         })
     }
 
@@ -794,6 +880,7 @@ mod tests {
             patch_grid: p,
             depth: Tensor::from_vec(r(12 * cfg.depth_dim, 3), (12, cfg.depth_dim), &dev).unwrap(),
             pooled_depth: pooled,
+            rooms: None,
         }
     }
 
@@ -802,6 +889,7 @@ mod tests {
         EncodedText {
             tokens: Tensor::randn(0f32, 1.0, (1, 5, cfg.text_dim), &dev).unwrap(),
             mask: Tensor::new(&[[1f32, 1., 1., 1., 0.]], &dev).unwrap(),
+            rooms: vec![],
         }
     }
 
@@ -891,6 +979,54 @@ mod tests {
         assert!(!gf && !mf, "without MGAF neither GF nor MF takes part");
     }
 
+    /// The room channel: the named rooms change the pass (another instruction's rooms give
+    /// other logits, the same tokens otherwise), the head's probabilities ride in the map's node
+    /// features, and no navigation gradient reaches the head (it learns from its labels only).
+    #[test]
+    fn the_room_channel_reads_the_named_rooms_and_keeps_the_head_out_of_the_policy_loss() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.semantic_rooms = true;
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        let net = StBooster::new(vb, &cfg).unwrap();
+        let base = text(&cfg);
+        let with = |words: &str| EncodedText {
+            rooms: semantic::room_mentions(words),
+            ..base.clone()
+        };
+        let (kitchen, bedroom) = (with("wait in the kitchen"), with("wait in the bedroom"));
+        let mut mem = net.memory();
+        let o = obs(0.0, 0.0, 0.0, 1, &cfg);
+        let outs = net
+            .decide_each(&mut mem, &[&kitchen, &bedroom, &kitchen], &o, &[])
+            .unwrap();
+        let logits = |i: usize| outs[i].logits.fused.to_vec1::<f32>().unwrap();
+        assert_eq!(logits(0), logits(2));
+        assert_ne!(
+            logits(0),
+            logits(1),
+            "the named room changes the decision's logits"
+        );
+        // the visited node keeps the mean of its views' probabilities after its embedding
+        let cur = mem.topo.current().unwrap();
+        let f = &mem.topo.node(cur).unwrap().feature;
+        assert_eq!(f.len(), cfg.hidden + semantic::KINDS);
+        let p: f32 = f[cfg.hidden..].iter().sum();
+        assert!((p - 1.0).abs() < 1e-5, "probabilities sum to {p}");
+        let grads = outs[0].logits.fused.sum_all().unwrap().backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let reached = |part: &str| {
+            data.iter()
+                .filter(|(n, _)| n.starts_with(part))
+                .any(|(_, v)| grads.get(v.as_tensor()).is_some())
+        };
+        assert!(reached("mgaf.node_embedding.semantic."));
+        assert!(
+            !reached("semantic_room."),
+            "the policy's loss must not train the head"
+        );
+    }
+
     #[test]
     fn decisions_are_deterministic() {
         let cfg = ModelConfig::tiny();
@@ -911,6 +1047,7 @@ mod tests {
             let t = EncodedText {
                 tokens: Tensor::ones((1, 5, cfg.text_dim), DType::F32, &Device::Cpu).unwrap(),
                 mask: Tensor::ones((1, 5), DType::F32, &Device::Cpu).unwrap(),
+                rooms: vec![],
             };
             let mut mem = net.memory();
             let (d, out) = net
@@ -1083,6 +1220,7 @@ mod tests {
         let text = |tokens: &Tensor, mask: &[u32]| EncodedText {
             tokens: tokens.clone(),
             mask: Tensor::new(mask, &dev).unwrap().unsqueeze(0).unwrap(),
+            rooms: vec![],
         };
         let (plain, _) = net(&cfg);
         let (t0, _) = plain.encode_text(&text(&tokens, &[1, 1, 1, 0])).unwrap();
@@ -1143,6 +1281,7 @@ mod tests {
             EncodedText {
                 tokens: Tensor::from_vec(v, (1, 5, cfg.text_dim), &Device::Cpu).unwrap(),
                 mask: Tensor::ones((1, 5), DType::F32, &Device::Cpu).unwrap(),
+                rooms: vec![],
             }
         };
         let far = |cfg: &ModelConfig| -> Vec<Candidate> {

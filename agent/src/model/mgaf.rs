@@ -47,6 +47,9 @@ pub struct MgafInputs<'a> {
     /// Instruction `[1, L, h]` and its additive mask `[1, 1, 1, L]`.
     pub text: Tensor,
     pub text_mask: Option<Tensor>,
+    /// The room channel's node features `[1, N, semantic::FEATURES]` (`model.semantic_rooms`),
+    /// added by NE.
+    pub semantic: Option<Tensor>,
 }
 
 /// What it gives back.
@@ -124,7 +127,8 @@ impl Mgaf {
             };
             // 3. TCMT
             let gf = if pass == 0 {
-                self.ne.forward(&gf, x.steps, &x.positions)?
+                self.ne
+                    .forward(&gf, x.steps, &x.positions, x.semantic.as_ref())?
             } else {
                 gf
             };

@@ -10,6 +10,7 @@ pub mod mgaf;
 pub mod nn;
 pub mod pano;
 pub mod policy;
+pub mod semantic;
 pub mod tcmt;
 
 use serde::{Deserialize, Serialize};
@@ -99,6 +100,12 @@ pub struct ModelConfig {
     /// config, so checkpoints from before it read the same.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub text_layers: usize,
+    /// The room channel ([`semantic`]; not in the paper): a view head naming room kinds,
+    /// trained on the simulator's labels, whose probabilities meet the rooms the instruction
+    /// names in each node's embedding. Left out of a checkpoint's config at `false`, so
+    /// checkpoints from before it read the same.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub semantic_rooms: bool,
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -306,6 +313,7 @@ impl ModelConfig {
             landmark: false,
             step_ids: StepIds::FromOne,
             text_layers: 0,
+            semantic_rooms: false,
         }
     }
 }

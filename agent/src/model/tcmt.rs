@@ -14,6 +14,8 @@ use super::ModelConfig;
 pub struct NodeEmbedding {
     step: Embedding,
     pos: LinearLn,
+    /// `LN(Linear(room channel → h))` (`model.semantic_rooms`).
+    semantic: Option<LinearLn>,
     max_step: usize,
 }
 
@@ -22,12 +24,29 @@ impl NodeEmbedding {
         Ok(NodeEmbedding {
             step: bert_embedding(cfg.max_step_embeddings, cfg.hidden, vb.pp("step"))?,
             pos: LinearLn::new(vb.pp("position"), 7, cfg.hidden, cfg.layer_norm_eps)?,
+            semantic: if cfg.semantic_rooms {
+                Some(LinearLn::new(
+                    vb.pp("semantic"),
+                    super::semantic::FEATURES,
+                    cfg.hidden,
+                    cfg.layer_norm_eps,
+                )?)
+            } else {
+                None
+            },
             max_step: cfg.max_step_embeddings,
         })
     }
 
-    /// `x: [b, N, h]`, `steps: [N]` (clamped to the table), `pos: [b, N, 7]`.
-    pub fn forward(&self, x: &Tensor, steps: &[u32], pos: &Tensor) -> Result<Tensor> {
+    /// `x: [b, N, h]`, `steps: [N]` (clamped to the table), `pos: [b, N, 7]`, `semantic`:
+    /// the room channel's `[b, N, FEATURES]` (added when the model has the channel).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        steps: &[u32],
+        pos: &Tensor,
+        semantic: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let ids: Vec<u32> = steps
             .iter()
             .map(|&s| s.min(self.max_step as u32 - 1))
@@ -37,7 +56,11 @@ impl NodeEmbedding {
             .step
             .forward(&Tensor::from_vec(ids, n, x.device())?)?
             .unsqueeze(0)?;
-        (x.broadcast_add(&s)? + self.pos.forward(pos)?)?.contiguous()
+        let mut e = (x.broadcast_add(&s)? + self.pos.forward(pos)?)?;
+        if let (Some(l), Some(z)) = (&self.semantic, semantic) {
+            e = (e + l.forward(z)?)?;
+        }
+        e.contiguous()
     }
 }
 

@@ -118,6 +118,7 @@ impl TrainConfig {
             ("train.pretrain.contrast", p.contrast),
             ("train.pretrain.goal_room", p.goal_room),
             ("train.pretrain.landmark", p.landmark),
+            ("train.pretrain.semantic_rooms", p.semantic_rooms),
             ("train.finetune.goal_room", f.goal_room),
             ("train.finetune.landmark", f.landmark),
         ];
@@ -213,6 +214,17 @@ pub struct PretrainConfig {
     /// furniture the instruction names (kind and colour) stands within 1.5 m of it (needs
     /// `model.landmark = true`); not in the paper (docs/DESIGN.md "Training"). 0 by default.
     pub landmark: f64,
+    /// The room channel's view head (`model.semantic_rooms`): the weight of its cross-entropy
+    /// on the kind of room each view of every HSAP decision looks into (the simulator's labels,
+    /// from the house layouts); not in the paper (docs/DESIGN.md "The room channel"). 0 by
+    /// default.
+    #[serde(default)]
+    pub semantic_rooms: f64,
+    /// Full-batch Adam iterations fitting the room channel's head on the rollouts' labelled
+    /// views before a fresh run's first iteration ([`super::room_head`]); 0 (the default) fits
+    /// none.
+    #[serde(default)]
+    pub semantic_rooms_fit: u64,
     /// Train the text encoder (else it is frozen, and MLM needs `model.mlm_context = "maps"`).
     pub train_text: bool,
     /// Variable-name prefixes: when given, only the trainable variables under them train (e.g.
@@ -247,6 +259,8 @@ impl Default for PretrainConfig {
             contrast: 0.0,
             goal_room: 0.0,
             landmark: 0.0,
+            semantic_rooms: 0.0,
+            semantic_rooms_fit: 0,
             train_text: true,
             train_only: vec![],
             batch: 1,

@@ -124,6 +124,7 @@ mod tests {
             patch_grid: 4,
             depth: Tensor::ones((12, 8), candle_core::DType::F32, &dev).unwrap(),
             pooled_depth: vec![1.0; 12 * 16],
+            rooms: None,
         }
     }
 

@@ -113,7 +113,10 @@ impl Navigator for Student<'_> {
         sim.panorama(self.pano)?;
         self.sim_s += t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let obs = detached(self.agent.observe(self.pano, pose)?);
+        let obs = self
+            .agent
+            .net
+            .with_room_probs(detached(self.agent.observe(self.pano, pose)?))?;
         let obs = feature_dropout(&obs, self.tcfg.feat_dropout, self.rng)?;
         let obs = self.env.apply(obs, self.rng)?;
         self.encode_s += t.elapsed().as_secs_f64();
@@ -253,9 +256,9 @@ fn run_episode(
     let success = outcome.stopped && sim.geodesic_distance(end, goal)? < 3.0;
     let sim_s = nav.sim_s + t.elapsed().as_secs_f64();
     let mut loss = losses::mean(&nav.terms)?;
-    let (goal_room, landmark) = match nav.aux {
+    let (goal_room, landmark, _) = match nav.aux {
         Some(a) => a.finish(&mut loss).map_err(EpisodeError::other)?,
-        None => (None, None),
+        None => (None, None, None),
     };
     Ok(EpisodeOut {
         loss,
@@ -328,7 +331,7 @@ pub fn finetune(
             }
             let aux = houses
                 .get(&ep.scene_id)
-                .and_then(|h| NodeAux::of(agent, h, fc.goal_room, fc.landmark));
+                .and_then(|h| NodeAux::of(agent, h, fc.goal_room, fc.landmark, 0.0));
             let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
             let mut out = run_episode(
                 agent,

@@ -16,6 +16,7 @@ use stbooster_scenes::layout::House;
 use stbooster_scenes::P2;
 
 use super::goal_room::node_labels;
+use crate::model::semantic::{name_hits, words};
 use crate::model::topo_map::{NodeId, TopoMap};
 
 /// How near a node a named piece must stand (metres, from the node to the piece's footprint):
@@ -37,46 +38,31 @@ impl Mention {
     }
 }
 
-fn words(text: &str) -> Vec<String> {
-    text.split(|c: char| !c.is_alphanumeric())
-        .filter(|w| !w.is_empty())
-        .map(|w| w.to_lowercase())
-        .collect()
-}
-
 /// The landmarks `text` names, in order: every furniture name (whole words, the longest name at
 /// a position first, so `coffee table` is one mention, not a `table`), with the palette colour
 /// of the word before it.
 pub fn mentions(text: &str) -> Vec<Mention> {
-    let mut names: Vec<(Vec<String>, FurnitureKind)> = FurnitureKind::ALL
+    let names: Vec<(Vec<String>, FurnitureKind)> = FurnitureKind::ALL
         .iter()
         .flat_map(|&k| k.names().iter().map(move |n| (words(n), k)))
         .collect();
-    names.sort_by_key(|(w, _)| std::cmp::Reverse(w.len()));
     let w = words(text);
-    let mut out = vec![];
-    let mut i = 0;
-    while i < w.len() {
-        let hit = names
-            .iter()
-            .find(|(n, _)| w.get(i..i + n.len()) == Some(n.as_slice()));
-        let Some((name, _)) = hit else {
-            i += 1;
-            continue;
-        };
-        let kinds: Vec<FurnitureKind> = names
-            .iter()
-            .filter(|(n, _)| n == name)
-            .map(|(_, k)| *k)
-            .collect();
-        let colour = i
-            .checked_sub(1)
-            .and_then(|j| PALETTE.iter().find(|(c, _)| *c == w[j]))
-            .map(|(c, _)| *c);
-        out.push(Mention { kinds, colour });
-        i += name.len();
-    }
-    out
+    name_hits(&w, &names)
+        .into_iter()
+        .map(|(i, k)| {
+            let name = &names[k].0;
+            let kinds: Vec<FurnitureKind> = names
+                .iter()
+                .filter(|(n, _)| n == name)
+                .map(|(_, k)| *k)
+                .collect();
+            let colour = i
+                .checked_sub(1)
+                .and_then(|j| PALETTE.iter().find(|(c, _)| *c == w[j]))
+                .map(|(c, _)| *c);
+            Mention { kinds, colour }
+        })
+        .collect()
 }
 
 /// Per token of a pass (`PassOutput::tokens`): `Some(true)` for a visited or ghost node with a

@@ -15,5 +15,6 @@ pub mod optim;
 pub mod plot;
 pub mod pretrain;
 pub mod rollout;
+pub mod room_head;
 pub mod state;
 pub mod waypoints;

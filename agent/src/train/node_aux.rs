@@ -16,7 +16,8 @@ use super::landmark::{self, Mention};
 use super::losses;
 use super::state::{Result, TrainError};
 use crate::model::agent::Agent;
-use crate::model::booster::PassOutput;
+use crate::model::booster::{Observation, PassOutput};
+use crate::model::semantic::{self, RoomHead};
 use crate::model::topo_map::TopoMap;
 
 /// The tasks of one episode: its house, and each task's head and weight (`None`: off).
@@ -25,20 +26,30 @@ pub struct NodeAux<'a> {
     pub house: &'a House,
     pub goal_room: Option<(&'a NodeHead, f64)>,
     pub landmark: Option<(&'a NodeHead, f64)>,
+    /// The room channel's view head ([`crate::model::semantic`]) on the simulator's labels.
+    pub rooms: Option<(&'a RoomHead, f64)>,
 }
 
 impl<'a> NodeAux<'a> {
     /// The tasks with a positive weight (and their head: [`check_heads`]); `None` when neither.
-    pub fn of(agent: &'a Agent, house: &'a House, goal_room: f64, landmark: f64) -> Option<Self> {
-        fn on(head: &Option<NodeHead>, w: f64) -> Option<(&NodeHead, f64)> {
-            head.as_ref().filter(|_| w > 0.0).map(|h| (h, w))
+    /// `rooms`: the room channel's head weight (`train.pretrain.semantic_rooms`).
+    pub fn of(
+        agent: &'a Agent,
+        house: &'a House,
+        goal_room: f64,
+        landmark: f64,
+        rooms: f64,
+    ) -> Option<Self> {
+        fn on<H>(head: Option<&H>, w: f64) -> Option<(&H, f64)> {
+            head.filter(|_| w > 0.0).map(|h| (h, w))
         }
         let a = NodeAux {
             house,
-            goal_room: on(&agent.goal_room, goal_room),
-            landmark: on(&agent.landmark, landmark),
+            goal_room: on(agent.goal_room.as_ref(), goal_room),
+            landmark: on(agent.landmark.as_ref(), landmark),
+            rooms: on(agent.net.semantic_room.as_ref(), rooms),
         };
-        (a.goal_room.is_some() || a.landmark.is_some()).then_some(a)
+        (a.goal_room.is_some() || a.landmark.is_some() || a.rooms.is_some()).then_some(a)
     }
 }
 
@@ -145,6 +156,7 @@ pub struct NodeAuxRun<'a> {
     mentions: Vec<Mention>,
     goal_room: Terms,
     landmark: Terms,
+    rooms: Terms,
 }
 
 impl<'a> NodeAuxRun<'a> {
@@ -156,7 +168,28 @@ impl<'a> NodeAuxRun<'a> {
             aux,
             goal_room: Terms::default(),
             landmark: Terms::default(),
+            rooms: Terms::default(),
         }
+    }
+
+    /// One panorama's views for the room channel's head: its cross-entropy against the kind of
+    /// room each view looks into.
+    pub fn add_views(&mut self, obs: &Observation) -> Result<()> {
+        let Some((head, _)) = self.aux.rooms else {
+            return Ok(());
+        };
+        let house = self.aux.house;
+        let labels = semantic::view_labels(obs.pose.position, obs.pose.heading, |p| {
+            goal_room::kind_at(house, p)
+        });
+        if let Some((loss, correct, labelled)) =
+            semantic::head_loss(head, &obs.rgb_global, &labels)?
+        {
+            self.rooms.terms.push(loss);
+            self.rooms.correct += correct;
+            self.rooms.labelled += labelled;
+        }
+        Ok(())
     }
 
     /// One decision's pass on the map `topo`.
@@ -173,11 +206,11 @@ impl<'a> NodeAuxRun<'a> {
         Ok(())
     }
 
-    /// Adds each task's weighted mean term to `loss`; returns (goal room, landmark).
+    /// Adds each task's weighted mean term to `loss`; returns (goal room, landmark, room head).
     pub fn finish(
         self,
         loss: &mut Option<candle_core::Tensor>,
-    ) -> Result<(Option<AuxRecord>, Option<AuxRecord>)> {
+    ) -> Result<(Option<AuxRecord>, Option<AuxRecord>, Option<AuxRecord>)> {
         let gr = match self.aux.goal_room {
             Some((_, w)) => self.goal_room.finish(w, loss)?,
             None => None,
@@ -186,6 +219,10 @@ impl<'a> NodeAuxRun<'a> {
             Some((_, w)) => self.landmark.finish(w, loss)?,
             None => None,
         };
-        Ok((gr, lm))
+        let rm = match self.aux.rooms {
+            Some((_, w)) => self.rooms.finish(w, loss)?,
+            None => None,
+        };
+        Ok((gr, lm, rm))
     }
 }

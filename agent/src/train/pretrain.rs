@@ -118,6 +118,7 @@ pub fn encode_text(agent: &Agent, instruction: &str, train_text: bool) -> Result
         EncodedText {
             tokens: t.tokens.detach(),
             mask: t.mask,
+            rooms: t.rooms,
         }
     })
 }
@@ -135,6 +136,9 @@ pub struct RolloutLoss {
     pub goal_room: Option<AuxRecord>,
     /// Landmark grounding (HSAP with [`NodeAux::landmark`]): the same.
     pub landmark: Option<AuxRecord>,
+    /// The room channel's view head (HSAP with [`NodeAux::rooms`]): its cross-entropy (in
+    /// `bce`) and accuracy over the rollout's views.
+    pub rooms: Option<AuxRecord>,
     /// GAHP from the HSAP pass (`train.pretrain.gahp_with_hsap`): its mean MSE over the
     /// decisions (already in `loss`, weighted).
     pub gahp: Option<f64>,
@@ -167,11 +171,11 @@ pub fn rollout_loss(
         .map(|(a, g)| NodeAuxRun::new(a, g, &r.instruction));
     let mut env = EnvDrop::new(tcfg.env_dropout)?;
     for (k, s) in r.steps.iter().enumerate() {
-        let obs = feature_dropout(
-            &cache.get(&r.scene_id, s.pose(), &agent.device)?,
-            tcfg.feat_dropout,
-            rng,
-        )?;
+        let clean = net.with_room_probs(cache.get(&r.scene_id, s.pose(), &agent.device)?)?;
+        if let Some(a) = aux.as_mut() {
+            a.add_views(&clean)?;
+        }
+        let obs = feature_dropout(&clean, tcfg.feat_dropout, rng)?;
         let obs = env.apply(obs, rng)?;
         if task == Task::Mlm && k + 1 < r.steps.len() {
             // MLM reads the last step's maps only: the earlier steps just build them
@@ -231,9 +235,9 @@ pub fn rollout_loss(
             None => w,
         });
     }
-    let (goal_room, landmark) = match aux {
+    let (goal_room, landmark, rooms) = match aux {
         Some(a) => a.finish(&mut loss)?,
-        None => (None, None),
+        None => (None, None, None),
     };
     Ok(RolloutLoss {
         loss,
@@ -242,6 +246,7 @@ pub fn rollout_loss(
         last,
         goal_room,
         landmark,
+        rooms,
         gahp,
     })
 }
@@ -287,7 +292,7 @@ pub fn contrast_loss(
     let mut env = EnvDrop::new(tcfg.env_dropout)?;
     for s in &r.steps {
         let obs = feature_dropout(
-            &cache.get(&r.scene_id, s.pose(), &agent.device)?,
+            &net.with_room_probs(cache.get(&r.scene_id, s.pose(), &agent.device)?)?,
             tcfg.feat_dropout,
             rng,
         )?;
@@ -390,6 +395,7 @@ pub fn mlm_maps_loss(
     let text = EncodedText {
         tokens: if train_text { tokens } else { tokens.detach() },
         mask: m.mask.clone(),
+        rooms: crate::model::semantic::room_mentions(&r.instruction),
     };
     let rl = rollout_loss(agent, cache, r, &text, Task::Mlm, tcfg, None, rng)?;
     let Some(last) = rl.last else {
@@ -480,15 +486,50 @@ pub fn pretrain(
         vec![]
     };
     let mut houses = Default::default();
-    if pc.goal_room > 0.0 || pc.landmark > 0.0 {
+    if pc.semantic_rooms > 0.0 && agent.net.semantic_room.is_none() {
+        return Err(TrainError::Invalid(format!(
+            "train.pretrain.semantic_rooms = {} needs the room channel: set model.semantic_rooms = true",
+            pc.semantic_rooms
+        )));
+    }
+    let fit_head = pc.semantic_rooms_fit > 0 && tr.iteration == 0;
+    if pc.goal_room > 0.0 || pc.landmark > 0.0 || pc.semantic_rooms > 0.0 || fit_head {
         node_aux::load_houses(
             &mut houses,
             &run.data,
             rollouts.iter().map(|r| r.scene_id.as_str()),
         )?;
     }
+    if fit_head {
+        let t = Instant::now();
+        let rep = super::room_head::fit_room_head(
+            agent,
+            cache,
+            rollouts,
+            &houses,
+            pc.semantic_rooms_fit,
+        )?;
+        tracing::info!(
+            "room head fitted on {} views of {} panoramas in {:.0} s: accuracy {:.1}%, cross-entropy {:.3}",
+            rep.views,
+            rep.panoramas,
+            t.elapsed().as_secs_f64(),
+            100.0 * rep.accuracy,
+            rep.cross_entropy
+        );
+        let json = serde_json::to_vec_pretty(&rep)
+            .map_err(|e| TrainError::Invalid(format!("room head report: {e}")))?;
+        stbooster_scenes::episodes::write_atomic(&run.dir.join("room_head.json"), &json)
+            .map_err(|e| TrainError::Invalid(e.to_string()))?;
+    }
     let aux_of = |r: &Rollout| -> Option<NodeAux> {
-        NodeAux::of(agent, houses.get(&r.scene_id)?, pc.goal_room, pc.landmark)
+        NodeAux::of(
+            agent,
+            houses.get(&r.scene_id)?,
+            pc.goal_room,
+            pc.landmark,
+            pc.semantic_rooms,
+        )
     };
     let mut texts: std::collections::HashMap<String, EncodedText> = Default::default();
     // a frozen text encoder gives the same tokens every time: encode each once
@@ -525,6 +566,7 @@ pub fn pretrain(
                 ratio: None,
                 goal_room: None,
                 landmark: None,
+                rooms: None,
                 gahp: None,
             };
             let loss = match task {
@@ -559,6 +601,7 @@ pub fn pretrain(
                         .then(|| rl.correct as f64 / rl.decisions as f64);
                     item.goal_room = rl.goal_room;
                     item.landmark = rl.landmark;
+                    item.rooms = rl.rooms;
                     item.gahp = rl.gahp;
                     rl.loss
                 }
@@ -604,6 +647,7 @@ struct Item {
     ratio: Option<f64>,
     goal_room: Option<AuxRecord>,
     landmark: Option<AuxRecord>,
+    rooms: Option<AuxRecord>,
     gahp: Option<f64>,
 }
 
@@ -670,6 +714,11 @@ fn step_record(
         }
         if let Some(g) = mean_of(items.iter().map(|i| i.gahp)) {
             o.insert("gahp_with_hsap".into(), g.into());
+        }
+        // the room channel's head (only in runs that train it, so other logs read as before)
+        if let Some(ce) = gr(|a| a.bce, |i| i.rooms) {
+            o.insert("room_ce".into(), ce.into());
+            o.insert("room_acc".into(), gr(|a| a.accuracy(), |i| i.rooms).into());
         }
     }
     rec

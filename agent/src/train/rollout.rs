@@ -258,6 +258,7 @@ impl FeatureCache {
             patch_grid: ps.get(1).copied().unwrap_or(1),
             depth: Tensor::from_vec(d, ds, device)?,
             pooled_depth: pooled,
+            rooms: None,
         })
     }
 
@@ -501,6 +502,7 @@ mod tests {
             patch_grid: 2,
             depth: Tensor::from_vec(vals.clone(), (12, 20), &dev).unwrap(),
             pooled_depth: (0..12 * 4).map(|i| i as f32 / 3.0).collect(),
+            rooms: None,
         };
         let (a, b) = (
             FeatureCache::new(dir.path(), "k"),
