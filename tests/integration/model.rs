@@ -132,6 +132,7 @@ fn mlm_over_the_maps_reads_the_graph_and_the_grid() {
     let text = stbooster::model::booster::EncodedText {
         tokens: agent.text.forward(&m.ids, None, &m.mask).unwrap(),
         mask: m.mask.clone(),
+        rooms: vec![],
     };
     let mut mem = agent.net.memory();
     let (_, out) = agent.decide(&mut mem, &text, &pano, pose, false).unwrap();

@@ -955,3 +955,63 @@ fn pretraining_steps_on_batches_of_rollouts_with_gahp_from_the_hsap_pass() {
         .iter()
         .all(|r| r["task"] == "hsap" && r.get("batch").is_none()));
 }
+
+/// The room channel end to end: a pretraining run fits the view head on the rollouts' labelled
+/// views before its first iteration (`room_head.json`), trains it by its own term (`room_ce` in
+/// the log), and the checkpoint is read back by a command given the same switch; without it
+/// the checkpoint is refused, naming the switch.
+#[test]
+fn the_room_channel_fits_its_head_trains_it_and_needs_its_switch_to_be_read() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(
+        d.path(),
+        "[train.pretrain]\niterations = 2\nbatch = 2\nmlm = 0.0\ngahp = 0.0\ntrain_text = false\nsemantic_rooms = 1.0\nsemantic_rooms_fit = 100\n",
+    );
+    let out = d.path().join("pt");
+    let on = ["--set", "model.semantic_rooms=true"];
+    let mut args = vec!["--out", out.to_str().unwrap()];
+    args.extend(on);
+    ok(&run("pretrain", &cfg, &args));
+    let fit: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("room_head.json")).unwrap())
+            .unwrap();
+    assert!(fit["views"].as_u64().is_some_and(|v| v > 0), "{fit}");
+    assert!(
+        fit["accuracy"].as_f64().is_some_and(|a| a > 1.0 / 7.0),
+        "the fitted head beats chance on its own views: {fit}"
+    );
+    let log = read_log(&out.join(LOG)).unwrap();
+    assert!(
+        log.iter().all(|r| r["room_ce"]
+            .as_f64()
+            .is_some_and(|c| c.is_finite() && c > 0.0)),
+        "{log:?}"
+    );
+    let model = out.join("model.safetensors");
+    let rep = d.path().join("probe.json");
+    let mut args = vec![
+        "--checkpoint",
+        model.to_str().unwrap(),
+        "--split",
+        "train",
+        "--episodes",
+        "2",
+        "--out",
+        rep.to_str().unwrap(),
+    ];
+    let without = run("probe-instruction", &cfg, &args);
+    assert!(!without.status.success());
+    let err = String::from_utf8_lossy(&without.stderr);
+    assert!(err.contains("semantic_rooms"), "{err}");
+    args.extend(on);
+    ok(&run("probe-instruction", &cfg, &args));
+    // the term without the channel is refused
+    let o = run(
+        "pretrain",
+        &cfg,
+        &["--out", d.path().join("no-channel").to_str().unwrap()],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("model.semantic_rooms = true"), "{err}");
+}

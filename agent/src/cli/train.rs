@@ -326,6 +326,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         anyhow::bail!("{file}: {e}");
     }
     stbooster::train::node_aux::check_heads(&s.agent, "pretrain", pc.goal_room, pc.landmark)?;
+    stbooster::train::node_aux::check_room_channel(&s.agent, &pc)?;
     record_run_args(&s.dir, "pretrain", &a, s.resume)?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
@@ -508,13 +509,17 @@ pub struct ProbeArgs {
     /// The report (JSON), written atomically.
     #[arg(long)]
     pub out: PathBuf,
+    /// Override a config value (repeatable), as for `eval`: the checkpoint's model settings,
+    /// e.g. `--set encoders.text.max_tokens=112`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
 /// `stbooster probe-instruction`: the grounding probe ([`stbooster::train::grounding`]).
 pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
     use stbooster::train::grounding::probe;
     use stbooster::train::rollout::{build_rollouts, encoder_key, FeatureCache, RolloutSpec};
-    let cfg = Config::load_with(a.config.as_deref(), &[])?;
+    let cfg = Config::load_with(a.config.as_deref(), &a.set)?;
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let agent = Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
     let ck = resolve(&a.checkpoint);

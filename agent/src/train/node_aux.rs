@@ -74,6 +74,18 @@ pub fn check_heads(agent: &Agent, stage: &str, goal_room: f64, landmark: f64) ->
     Ok(())
 }
 
+/// Refuses the room channel's training settings (`train.pretrain.semantic_rooms`,
+/// `semantic_rooms_fit`) on a model without the channel, naming the switch.
+pub fn check_room_channel(agent: &Agent, pc: &super::config::PretrainConfig) -> Result<()> {
+    if agent.net.semantic_room.is_none() && (pc.semantic_rooms > 0.0 || pc.semantic_rooms_fit > 0) {
+        return Err(TrainError::Invalid(format!(
+            "train.pretrain.semantic_rooms = {}, semantic_rooms_fit = {} need the room channel: set model.semantic_rooms = true",
+            pc.semantic_rooms, pc.semantic_rooms_fit
+        )));
+    }
+    Ok(())
+}
+
 /// The houses of `scenes`, read once each from `data/scenes/<id>/house.json` into `houses`.
 pub fn load_houses<'s>(
     houses: &mut HashMap<String, House>,

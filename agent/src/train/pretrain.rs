@@ -453,6 +453,7 @@ pub fn pretrain(
     }
     // refused before the run directory is opened
     node_aux::check_heads(agent, "pretrain", pc.goal_room, pc.landmark)?;
+    node_aux::check_room_channel(agent, pc)?;
     let cfg_json = agent.config_json();
     let mut tr = Trainer::open(
         RunSpec {
@@ -486,12 +487,6 @@ pub fn pretrain(
         vec![]
     };
     let mut houses = Default::default();
-    if pc.semantic_rooms > 0.0 && agent.net.semantic_room.is_none() {
-        return Err(TrainError::Invalid(format!(
-            "train.pretrain.semantic_rooms = {} needs the room channel: set model.semantic_rooms = true",
-            pc.semantic_rooms
-        )));
-    }
     let fit_head = pc.semantic_rooms_fit > 0 && tr.iteration == 0;
     if pc.goal_room > 0.0 || pc.landmark > 0.0 || pc.semantic_rooms > 0.0 || fit_head {
         node_aux::load_houses(
