@@ -12,7 +12,7 @@ use stbooster::config::{default_data_dir, Config};
 use stbooster::model::agent::{resolve, Agent};
 use stbooster::train::plot::write_plots;
 use stbooster::train::pretrain::{export_weights, take_episodes};
-use stbooster::train::state::CHECKPOINT;
+use stbooster::train::state::{Session, CHECKPOINT};
 use stbooster_scenes::episodes::{load_ground_truth, load_split, Episode, EpisodeFile};
 use stbooster_scenes::generate::episodes_dir;
 use stbooster_simbridge::BridgeSimulator;
@@ -44,6 +44,10 @@ pub struct TrainArgs {
     /// Iterations (overrides the config's).
     #[arg(long)]
     pub iterations: Option<u64>,
+    /// End this session after iteration N (checkpointed) on the learning-rate schedule of the
+    /// whole run; `--resume` continues it exactly, e.g. a long run over several sittings.
+    #[arg(long, value_name = "N")]
+    pub stop_at: Option<u64>,
     /// Use N train episodes spread over the split, 0 for all (overrides the config's; pretrain and finetune).
     #[arg(long)]
     pub episodes: Option<usize>,
@@ -57,7 +61,7 @@ struct Setup {
     cfg: Config,
     data: PathBuf,
     dir: PathBuf,
-    resume: bool,
+    session: Session,
     agent: Agent,
 }
 
@@ -109,9 +113,22 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
         cfg,
         data,
         dir,
-        resume,
+        session: Session {
+            resume,
+            stop_at: a.stop_at,
+        },
         agent,
     })
+}
+
+/// The closing line of a session that `--stop-at` ended before the run's end.
+fn say_stopped(s: &Setup, iteration: u64, total: u64) {
+    if iteration < total {
+        println!(
+            "stopped at iteration {iteration} of {total} (--stop-at); continue with --resume {}",
+            s.dir.display()
+        );
+    }
 }
 
 fn split(data: &Path, name: &str) -> Result<EpisodeFile> {
@@ -174,7 +191,7 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
         s.cfg.train.waypoints.iterations = n;
     }
     let wc = s.cfg.train.waypoints.clone();
-    record_run_args(&s.dir, "waypoints", &a, s.resume)?;
+    record_run_args(&s.dir, "waypoints", &a, s.session.resume)?;
     let train = load_graphs(&s.data, &scenes_of(&split(&s.data, "train")?))?;
     let val = load_graphs(&s.data, &scenes_of(&split(&s.data, "val_unseen")?))?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
@@ -193,7 +210,7 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
         &mut sim,
         &train,
         &s.dir,
-        s.resume,
+        s.session,
         reporter(&pb, wc.log_every, &keys),
     )?;
     pb.finish_and_clear();
@@ -221,6 +238,7 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
         100.0 * after.precision,
         after.candidates_per_viewpoint
     );
+    say_stopped(&s, tr.iteration, s.cfg.train.waypoints.iterations);
     finish(&s.agent, &s.dir)?;
     Ok(ExitCode::SUCCESS)
 }
@@ -314,7 +332,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     let mut s = setup(&a, "pretrain")?;
     let t = &mut s.cfg.train.pretrain;
     overrides(&a, &mut t.iterations, &mut t.episodes);
-    if a.init.is_none() && !s.resume {
+    if a.init.is_none() && !s.session.resume {
         tracing::warn!("no --init: the waypoint predictor is untrained (run train-waypoints first and pass its model.safetensors)");
     }
     let pc = s.cfg.train.pretrain.clone();
@@ -327,7 +345,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     }
     stbooster::train::node_aux::check_heads(&s.agent, "pretrain", pc.goal_room, pc.landmark)?;
     stbooster::train::node_aux::check_room_channel(&s.agent, &pc)?;
-    record_run_args(&s.dir, "pretrain", &a, s.resume)?;
+    record_run_args(&s.dir, "pretrain", &a, s.session.resume)?;
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
     let cache = FeatureCache::with_dtype(&s.cfg.train.cache_dir, &key, s.cfg.train.cache_dtype);
@@ -389,7 +407,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         &rollouts,
         &PretrainRun {
             dir: s.dir.clone(),
-            resume: s.resume,
+            session: s.session,
             data: s.data.clone(),
         },
         reporter(&pb, pc.log_every, &keys),
@@ -400,6 +418,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         tr.iteration,
         tr.elapsed_s()
     );
+    say_stopped(&s, tr.iteration, s.cfg.train.pretrain.iterations);
     finish(&s.agent, &s.dir)?;
     Ok(ExitCode::SUCCESS)
 }
@@ -411,11 +430,11 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     let t = &mut s.cfg.train.finetune;
     overrides(&a, &mut t.iterations, &mut t.episodes);
     let fc = s.cfg.train.finetune.clone();
-    if a.init.is_none() && !s.resume {
+    if a.init.is_none() && !s.session.resume {
         tracing::warn!("no --init: fine-tuning from the untrained model");
     }
     stbooster::train::node_aux::check_heads(&s.agent, "finetune", fc.goal_room, fc.landmark)?;
-    record_run_args(&s.dir, "finetune", &a, s.resume)?;
+    record_run_args(&s.dir, "finetune", &a, s.session.resume)?;
     let file = split(&s.data, "train")?;
     let eps = selected(&file, fc.episodes);
     let val_file;
@@ -461,7 +480,7 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
         &eps,
         &s.data,
         &s.dir,
-        s.resume,
+        s.session,
         val,
         reporter(&pb, fc.log_every, &keys),
     )?;
@@ -474,6 +493,7 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
             .get("best_SR")
             .map_or("—".to_string(), |v| v.to_string())
     );
+    say_stopped(&s, tr.iteration, s.cfg.train.finetune.iterations);
     finish(&s.agent, &s.dir)?;
     if tr.iteration == 0 {
         bail!("finetune: no iteration ran");

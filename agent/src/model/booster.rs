@@ -1319,7 +1319,7 @@ mod tests {
             let spec = RunSpec {
                 stage: "test",
                 dir: dir.path(),
-                resume: false,
+                session: Default::default(),
                 schedule: LrSchedule {
                     peak: 1e-2,
                     warmup: 0,

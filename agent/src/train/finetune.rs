@@ -25,7 +25,7 @@ use super::losses;
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::{teacher_ratio, LrSchedule};
 use super::pretrain::{encode_text, policy_vars};
-use super::state::{poison_for_test, GradBatch, Result, RunSpec, TrainError, Trainer};
+use super::state::{poison_for_test, GradBatch, Result, RunSpec, Session, TrainError, Trainer};
 use crate::episode::{
     drive, teacher_choice, CandidateSource, DecisionPoint, EpisodeError, Limits, Navigator,
     ViewpointGraphs,
@@ -282,7 +282,7 @@ pub fn finetune(
     episodes: &[&Episode],
     data: &std::path::Path,
     dir: &std::path::Path,
-    resume: bool,
+    session: Session,
     mut val: Option<Validation>,
     mut progress: impl FnMut(u64, &serde_json::Value),
 ) -> Result<Trainer> {
@@ -298,7 +298,7 @@ pub fn finetune(
         RunSpec {
             stage: "finetune",
             dir,
-            resume,
+            session,
             schedule: LrSchedule {
                 peak: fc.lr,
                 warmup: fc.warmup,
@@ -316,7 +316,7 @@ pub fn finetune(
     let mut pano = Panorama::new(sim.config());
     let mut graphs = ViewpointGraphs::new(data);
     let mut houses = std::collections::HashMap::new();
-    while tr.iteration < fc.iterations {
+    while tr.running(fc.iterations) {
         let t0 = Instant::now();
         let ratio = teacher_ratio(tr.iteration, fc.teacher_interval);
         // the transformer layers' dropout, for this step's episodes only (not its validation)
@@ -413,7 +413,7 @@ pub fn finetune(
             }
         }
         tr.log(rec.clone())?;
-        if tr.iteration % fc.checkpoint_every.max(1) == 0 || tr.iteration == fc.iterations {
+        if tr.checkpoint_due(fc.checkpoint_every, fc.iterations) {
             tr.checkpoint(&agent.vars)?;
         }
         progress(tr.iteration, &rec);

@@ -22,7 +22,9 @@ use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::LrSchedule;
 use super::rollout::{FeatureCache, Rollout};
-use super::state::{poison_for_test, select_vars, GradBatch, Result, RunSpec, TrainError, Trainer};
+use super::state::{
+    poison_for_test, select_vars, GradBatch, Result, RunSpec, Session, TrainError, Trainer,
+};
 use crate::model::agent::Agent;
 use crate::model::booster::{DecideOptions, EncodedText, PassOutput};
 use crate::model::MlmContext;
@@ -417,7 +419,8 @@ pub fn mlm_maps_loss(
 #[derive(Debug, Clone)]
 pub struct PretrainRun {
     pub dir: PathBuf,
-    pub resume: bool,
+    /// New or resumed, and where this session stops.
+    pub session: Session,
     /// The data directory (goal-room prediction reads the houses' layouts from it).
     pub data: PathBuf,
 }
@@ -459,7 +462,7 @@ pub fn pretrain(
         RunSpec {
             stage: "pretrain",
             dir: &run.dir,
-            resume: run.resume,
+            session: run.session,
             schedule: LrSchedule {
                 peak: pc.lr,
                 warmup: pc.warmup,
@@ -538,7 +541,7 @@ pub fn pretrain(
         }
         Ok(t)
     };
-    while tr.iteration < pc.iterations {
+    while tr.running(pc.iterations) {
         let t0 = Instant::now();
         // the transformer layers' dropout, for this step's passes only (one seeded stream
         // over its B rollouts)
@@ -623,7 +626,7 @@ pub fn pretrain(
         let s = tr.apply(gb, &what)?;
         let rec = step_record(&items, &s, forward_s, t0);
         tr.log(rec.clone())?;
-        if tr.iteration % pc.checkpoint_every.max(1) == 0 || tr.iteration == pc.iterations {
+        if tr.checkpoint_due(pc.checkpoint_every, pc.iterations) {
             tr.checkpoint(&agent.vars)?;
         }
         progress(tr.iteration, &rec);

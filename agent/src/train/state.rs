@@ -210,8 +210,20 @@ pub struct Trainer {
     seed: u64,
     /// The config JSON recorded in checkpoints (the agent's).
     config_json: String,
+    /// Where this session ends ([`Session::stop_at`]).
+    stop_at: Option<u64>,
     log: std::fs::File,
     pub started: Instant,
+}
+
+/// One session of a run: new or resumed, and where it stops.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Session {
+    /// Continue the run in its directory (else the directory must not hold a run yet).
+    pub resume: bool,
+    /// End this session after this iteration, with a checkpoint, on the schedule of the run's
+    /// whole length (`--stop-at`); a later `--resume` continues exactly from there.
+    pub stop_at: Option<u64>,
 }
 
 /// How to open a run.
@@ -219,8 +231,9 @@ pub struct Trainer {
 pub struct RunSpec<'a> {
     pub stage: &'a str,
     pub dir: &'a Path,
-    /// Continue the run in `dir` (else `dir` must not hold a run yet).
-    pub resume: bool,
+    /// Continue the run in `dir` (else `dir` must not hold a run yet), and where this session
+    /// stops.
+    pub session: Session,
     pub schedule: LrSchedule,
     pub clip: f64,
     pub weight_decay: f64,
@@ -247,7 +260,7 @@ impl Trainer {
         let mut iteration = 0;
         let mut extra = serde_json::Value::Null;
         let log_path = dir.join(LOG);
-        if spec.resume {
+        if spec.session.resume {
             if !ck.is_file() {
                 return Err(TrainError::Invalid(format!(
                     "--resume {}: no {CHECKPOINT} there (a run writes it every `checkpoint_every` iterations)",
@@ -283,6 +296,14 @@ impl Trainer {
             // a run that died before its first checkpoint: start over
             std::fs::remove_file(&log_path).map_err(io_err(&log_path))?;
         }
+        if let Some(stop) = spec.session.stop_at {
+            if stop <= iteration {
+                return Err(TrainError::Invalid(format!(
+                    "--stop-at {stop}: the run in {} is already at iteration {iteration}",
+                    dir.display()
+                )));
+            }
+        }
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -300,9 +321,24 @@ impl Trainer {
             extra,
             seed: spec.seed,
             config_json: spec.config_json.to_string(),
+            stop_at: spec.session.stop_at,
             log,
             started: Instant::now(),
         })
+    }
+
+    /// Whether a loop over a run of `total` iterations goes on: neither at its end nor where
+    /// this session stops.
+    pub fn running(&self, total: u64) -> bool {
+        self.iteration < total && self.stop_at.is_none_or(|s| self.iteration < s)
+    }
+
+    /// Whether the iteration just done ends with a checkpoint: every `every`, at the run's end,
+    /// and where this session stops.
+    pub fn checkpoint_due(&self, every: u64, total: u64) -> bool {
+        self.iteration.is_multiple_of(every.max(1))
+            || self.iteration == total
+            || Some(self.iteration) == self.stop_at
     }
 
     /// The seed of this iteration's dropout masks (`net.dropout().train(tr.dropout_seed())` around
@@ -483,7 +519,7 @@ mod tests {
         RunSpec {
             stage: "test",
             dir,
-            resume: false,
+            session: Session::default(),
             schedule: LrSchedule {
                 peak: 0.1,
                 warmup: 0,
@@ -497,6 +533,7 @@ mod tests {
         }
     }
 
+    /// A 10-iteration run checkpointed every 2 iterations, this session stopping after `iters`.
     fn run(dir: &Path, iters: u64, resume: bool) -> Vec<f32> {
         let vm = VarMap::new();
         let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
@@ -505,7 +542,10 @@ mod tests {
         let spec = RunSpec {
             stage: "test",
             dir,
-            resume,
+            session: Session {
+                resume,
+                stop_at: (iters < 10).then_some(iters),
+            },
             schedule: LrSchedule {
                 peak: 0.05,
                 warmup: 2,
@@ -518,7 +558,7 @@ mod tests {
             config_json: "{}",
         };
         let mut tr = Trainer::open(spec, &vm, vars).unwrap();
-        while tr.iteration < iters {
+        while tr.running(10) {
             let x: Vec<f32> = (0..6).map(|_| tr.rng.gen_range(-1.0..1.0)).collect();
             let x = Tensor::from_vec(x, (2, 3), &Device::Cpu).unwrap();
             let y = lin.forward(&x).unwrap();
@@ -526,7 +566,7 @@ mod tests {
             let loss = poison_for_test(loss, tr.iteration).unwrap();
             let s = tr.step(&loss, "b").unwrap();
             tr.log(serde_json::json!({ "loss": s.loss })).unwrap();
-            if tr.iteration.is_multiple_of(2) {
+            if tr.checkpoint_due(2, 10) {
                 tr.checkpoint(&vm).unwrap();
             }
         }
@@ -609,6 +649,38 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("no loss to step on"), "{e}");
+    }
+
+    #[test]
+    fn a_session_stopped_between_checkpoints_resumes_into_the_uninterrupted_run() {
+        let d = tempfile::tempdir().unwrap();
+        let whole = run(&d.path().join("a"), 10, false);
+        // 3 is not a multiple of the checkpoint interval: the stop writes its own checkpoint
+        run(&d.path().join("b"), 3, false);
+        let meta = read_meta(&d.path().join("b").join(CHECKPOINT)).unwrap();
+        assert_eq!(meta.iteration, 3);
+        run(&d.path().join("b"), 7, true);
+        let resumed = run(&d.path().join("b"), 10, true);
+        assert_eq!(whole, resumed);
+        let la = read_log(&d.path().join("a").join(LOG)).unwrap();
+        let lb = read_log(&d.path().join("b").join(LOG)).unwrap();
+        assert_eq!(la, lb);
+        // a stop the run has already passed is refused, naming both
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        linear(3, 1, vb.pp("head")).unwrap();
+        let vars = select_vars(&vm, &["head"], &[]);
+        let b = d.path().join("b");
+        let mut spec = plain_spec(&b, 10);
+        spec.session = Session {
+            resume: true,
+            stop_at: Some(5),
+        };
+        let e = Trainer::open(spec, &vm, vars).unwrap_err().to_string();
+        assert!(
+            e.contains("--stop-at 5") && e.contains("iteration 10"),
+            "{e}"
+        );
     }
 
     #[test]

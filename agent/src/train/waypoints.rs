@@ -20,7 +20,7 @@ use stbooster_simbridge::{BridgeSimulator, Panorama, Pose, Simulator};
 
 use super::config::TrainConfig;
 use super::optim::LrSchedule;
-use super::state::{poison_for_test, select_vars, Result, RunSpec, TrainError, Trainer};
+use super::state::{poison_for_test, select_vars, Result, RunSpec, Session, TrainError, Trainer};
 use crate::model::agent::Agent;
 use crate::model::frame::{ego_to_world, world_to_ego};
 use crate::model::waypoint::{heatmap_probs, nms, waypoint_loss, waypoint_targets};
@@ -152,7 +152,7 @@ pub fn train_waypoints(
     sim: &mut BridgeSimulator,
     train: &BTreeMap<String, ViewpointGraph>,
     dir: &Path,
-    resume: bool,
+    session: Session,
     mut progress: impl FnMut(u64, &serde_json::Value),
 ) -> Result<Trainer> {
     let wc = &tcfg.waypoints;
@@ -166,7 +166,7 @@ pub fn train_waypoints(
         RunSpec {
             stage: "waypoints",
             dir,
-            resume,
+            session,
             schedule: LrSchedule {
                 peak: wc.lr,
                 warmup: wc.warmup,
@@ -184,7 +184,7 @@ pub fn train_waypoints(
     let scenes: Vec<&String> = train.keys().collect();
     let mut pano = Panorama::new(sim.config());
     let wp = agent.model_cfg.waypoint.clone();
-    while tr.iteration < wc.iterations {
+    while tr.running(wc.iterations) {
         let t0 = Instant::now();
         let scene = scenes[tr.rng.gen_range(0..scenes.len())];
         let g = &train[scene];
@@ -243,7 +243,7 @@ pub fn train_waypoints(
             "optim_s": s.optim_s, "it_s": 1.0 / t0.elapsed().as_secs_f64().max(1e-9),
         });
         tr.log(rec.clone())?;
-        if tr.iteration % wc.checkpoint_every.max(1) == 0 || tr.iteration == wc.iterations {
+        if tr.checkpoint_due(wc.checkpoint_every, wc.iterations) {
             tr.checkpoint(&agent.vars)?;
         }
         progress(tr.iteration, &rec);
