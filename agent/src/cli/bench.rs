@@ -173,6 +173,7 @@ pub fn bench_models(a: BenchModelArgs) -> Result<ExitCode> {
         let cfg = Config::load(c)?;
         bench_model(&cfg, &c.display().to_string(), &data, a.untrained, a.iters)?;
     }
+    bench_kernels(4 * a.iters.max(1), 5, 8_000_000)?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -184,6 +185,99 @@ fn time<T>(iters: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
         f()?;
     }
     Ok(t.elapsed().as_secs_f64() * 1e3 / iters.max(1) as f64)
+}
+
+/// The fused kernels against the forms they replace, in this process, interleaved over
+/// `rounds` rounds of `iters` runs each (medians, and the median of the rounds' ratios): GELU
+/// and the softmax forward + backward at the transformer layers' sizes, and one AdamW step over
+/// `params` parameters in BERT-sized matrices.
+fn bench_kernels(iters: usize, rounds: usize, params: usize) -> Result<()> {
+    use candle_core::Var;
+    use stbooster::model::kernels::{gelu_erf, softmax_last_dim, softmax_last_dim_ops};
+    use stbooster::train::optim::{AdamW, AdamWConfig};
+    let dev = Device::Cpu;
+    let ramp = |n: usize, s: f32| -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 7919 % 1009) as f32 / 504.5 - 1.0) * s)
+            .collect()
+    };
+    let gx = Var::from_vec(ramp(121 * 1536, 3.0), (121, 1536), &dev)?;
+    let sx = Var::from_vec(ramp(12 * 121 * 121, 8.0), (12, 121, 121), &dev)?;
+    let fwd_bwd = |y: Tensor| -> Result<()> {
+        let _ = y.sum_all()?.backward()?;
+        Ok(())
+    };
+    let shapes = (params / (384 * 1536)).max(1);
+    let make = || -> Result<Vec<(String, Var)>> {
+        (0..shapes)
+            .map(|k| {
+                Ok((
+                    format!("w{k:03}.weight"),
+                    Var::from_vec(ramp(384 * 1536, 0.1), (384, 1536), &dev)?,
+                ))
+            })
+            .collect()
+    };
+    let (va, vb) = (make()?, make()?);
+    let mut fused = AdamW::new(va.clone(), AdamWConfig::default())?;
+    let mut ops = AdamW::new(vb.clone(), AdamWConfig::default())?;
+    let grads = |vars: &[(String, Var)]| -> Result<candle_core::backprop::GradStore> {
+        let mut total = vars[0].1.as_tensor().sum_all()?;
+        for (_, v) in &vars[1..] {
+            total = (total + v.as_tensor().sum_all()?)?;
+        }
+        Ok(total.backward()?)
+    };
+    let (ga, gb) = (grads(&va)?, grads(&vb)?);
+    type Case<'a> = (
+        String,
+        Box<dyn FnMut() -> Result<()> + 'a>,
+        Box<dyn FnMut() -> Result<()> + 'a>,
+    );
+    let mut cases: Vec<Case> = vec![
+        (
+            "GELU (erf) forward + backward, 121×1536".into(),
+            Box::new(|| fwd_bwd(gelu_erf(gx.as_tensor())?)),
+            Box::new(|| fwd_bwd(gx.as_tensor().gelu_erf()?)),
+        ),
+        (
+            "softmax forward + backward, 12×121×121".into(),
+            Box::new(|| fwd_bwd(softmax_last_dim(sx.as_tensor())?.context("not fused")?)),
+            Box::new(|| fwd_bwd(softmax_last_dim_ops(sx.as_tensor())?)),
+        ),
+        (
+            format!(
+                "AdamW step, {:.1} M parameters",
+                (shapes * 384 * 1536) as f64 / 1e6
+            ),
+            Box::new(|| Ok(fused.step(&ga, 1e-4)?)),
+            Box::new(|| Ok(ops.step_ops(&gb, 1e-4)?)),
+        ),
+    ];
+    println!("\n| kernel (ms; {rounds} interleaved rounds of {iters}) | fused | replaced form | fused ÷ replaced |");
+    println!("| --- | ---: | ---: | ---: |");
+    for (name, a, b) in &mut cases {
+        let (mut ta, mut tb, mut r) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..rounds {
+            let x = time(iters, &mut *a)?;
+            let y = time(iters, &mut *b)?;
+            ta.push(x);
+            tb.push(y);
+            r.push(x / y);
+        }
+        println!(
+            "| {name} | {:.3} | {:.3} | {:.2} |",
+            median(&mut ta),
+            median(&mut tb),
+            median(&mut r)
+        );
+    }
+    Ok(())
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 /// Measures `cfg` (its encoders untrained when `untrained`, for weights that are not here) and

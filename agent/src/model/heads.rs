@@ -102,7 +102,9 @@ impl MlmHead {
     /// `hidden: [n, h]` → word scores `[n, vocab]`.
     pub fn forward(&self, hidden: &Tensor, words: &Tensor) -> candle_core::Result<Tensor> {
         use candle_core::Module;
-        let x = self.ln.forward(&self.dense.forward(hidden)?.gelu_erf()?)?;
+        let x = self
+            .ln
+            .forward(&super::kernels::gelu_erf(&self.dense.forward(hidden)?)?)?;
         x.matmul(&words.t()?)?.broadcast_add(&self.bias)
     }
 

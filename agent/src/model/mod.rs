@@ -6,6 +6,7 @@ pub mod cell2node;
 pub mod checkpoint;
 pub mod gcmt;
 pub mod init;
+pub mod kernels;
 pub mod mgaf;
 pub mod nn;
 pub mod pano;

@@ -148,8 +148,17 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
     xn.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
-/// Softmax over `dim`, from primitive ops (the max is a constant shift, detached).
+/// Softmax over `dim`: the fused kernel over the last dimension on the CPU
+/// ([`super::kernels::softmax_last_dim`]), else from primitive ops (the max is a constant
+/// shift, detached).
 pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
+    if x.rank() > 0
+        && candle_core::shape::Dim::to_index(&dim, x.shape(), "softmax")? + 1 == x.rank()
+    {
+        if let Some(y) = super::kernels::softmax_last_dim(x)? {
+            return Ok(y);
+        }
+    }
     let m = x.max_keepdim(dim)?.detach();
     let e = x.broadcast_sub(&m)?.exp()?;
     e.broadcast_div(&e.sum_keepdim(dim)?)
@@ -328,7 +337,9 @@ impl FeedForward {
 
 impl Module for FeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.down.forward(&self.up.forward(x)?.gelu_erf()?)?;
+        let h = self
+            .down
+            .forward(&super::kernels::gelu_erf(&self.up.forward(x)?)?)?;
         self.ln.forward(&(self.dropout.apply(&h)? + x)?)
     }
 }

@@ -94,6 +94,10 @@ impl AdamW {
     }
 
     /// One update with learning rate `lr`; variables without a gradient are left alone.
+    ///
+    /// On the CPU in `f32` each variable is updated in one pass over its weights, gradient and
+    /// moments ([`fused_update`]), with the same `f32` operations in the same order as the
+    /// tensor-op form ([`AdamW::step_ops`], kept for other devices), so both give the same bits.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
@@ -112,19 +116,131 @@ impl AdamW {
                 .v
                 .get(name)
                 .ok_or_else(|| candle_core::Error::Msg(format!("no moment for {name}")))?;
-            // detached: a stored moment must not keep this step's graph (and through it every
-            // earlier step's) alive
-            let g = g.detach();
-            let m = ((m * b1)? + (&g * (1.0 - b1))?)?.detach();
-            let v = ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
-            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.cfg.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * wd))?;
-            var.set(&(decayed - (update * lr)?)?)?;
+            let k = Coefficients {
+                b1: b1 as f32,
+                one_minus_b1: (1.0 - b1) as f32,
+                b2: b2 as f32,
+                one_minus_b2: (1.0 - b2) as f32,
+                inv_c1: (1.0 / c1) as f32,
+                inv_c2: (1.0 / c2) as f32,
+                eps: self.cfg.eps as f32,
+                decay: (1.0 - lr * wd) as f32,
+                lr: lr as f32,
+            };
+            let (m, v) = match fused_update(var, g, m, v, &k)? {
+                Some(mv) => mv,
+                None => step_ops(var, g, m, v, (b1, b2), (c1, c2), self.cfg.eps, lr, *wd)?,
+            };
             self.m.insert(name.clone(), m);
             self.v.insert(name.clone(), v);
         }
         Ok(())
     }
+
+    /// [`AdamW::step`] in tensor ops for every variable (the fused pass's reference).
+    pub fn step_ops(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step += 1;
+        let t = self.step as i32;
+        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+        let c = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        for ((name, var), wd) in self.vars.iter().zip(&self.decay) {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let (Some(m), Some(v)) = (self.m.get(name), self.v.get(name)) else {
+                candle_core::bail!("no moment for {name}")
+            };
+            let (m, v) = step_ops(var, g, m, v, (b1, b2), c, self.cfg.eps, lr, *wd)?;
+            self.m.insert(name.clone(), m);
+            self.v.insert(name.clone(), v);
+        }
+        Ok(())
+    }
+}
+
+/// One variable's AdamW update in tensor ops; returns the new moments.
+#[allow(clippy::too_many_arguments)] // the update's scalars
+fn step_ops(
+    var: &Var,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    (b1, b2): (f64, f64),
+    (c1, c2): (f64, f64),
+    eps: f64,
+    lr: f64,
+    wd: f64,
+) -> Result<(Tensor, Tensor)> {
+    // detached: a stored moment must not keep this step's graph (and through it every
+    // earlier step's) alive
+    let g = g.detach();
+    let m = ((m * b1)? + (&g * (1.0 - b1))?)?.detach();
+    let v = ((v * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
+    let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + eps)?)?;
+    let decayed = (var.as_tensor() * (1.0 - lr * wd))?;
+    var.set(&(decayed - (update * lr)?)?)?;
+    Ok((m, v))
+}
+
+/// A step's scalars in `f32`, as candle's `tensor * f64` (`x · (s as f32) + 0`) rounds them.
+struct Coefficients {
+    b1: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    inv_c1: f32,
+    inv_c2: f32,
+    eps: f32,
+    decay: f32,
+    lr: f32,
+}
+
+/// The contiguous `f32` data of a CPU tensor, or `None`.
+fn cpu_f32(t: &Tensor) -> Option<Vec<f32>> {
+    let (s, l) = t.storage_and_layout();
+    match (&*s, l.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(d)), Some((a, b))) => {
+            Some(d[a..b].to_vec())
+        }
+        _ => None,
+    }
+}
+
+/// One variable's update in one pass (`None`: not contiguous `f32` on the CPU, for
+/// [`step_ops`]). Each element goes through the tensor-op form's operations in its order:
+/// `m' = m·β₁ + g·(1−β₁)`, `v' = v·β₂ + g²·(1−β₂)`, `w' = w·(1−lr·wd) − lr · (m'/c₁) / (√(v'/c₂) + ε)`,
+/// every scalar product followed by candle's `+ 0`.
+fn fused_update(
+    var: &Var,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    k: &Coefficients,
+) -> Result<Option<(Tensor, Tensor)>> {
+    let shape = var.as_tensor().shape().clone();
+    let (Some(mut w), Some(g), Some(mut m), Some(mut v)) =
+        (cpu_f32(var.as_tensor()), cpu_f32(g), cpu_f32(m), cpu_f32(v))
+    else {
+        return Ok(None);
+    };
+    if g.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
+        return Ok(None);
+    }
+    for i in 0..w.len() {
+        let gi = g[i];
+        let mi = (m[i] * k.b1 + 0.0) + (gi * k.one_minus_b1 + 0.0);
+        let vi = (v[i] * k.b2 + 0.0) + ((gi * gi) * k.one_minus_b2 + 0.0);
+        let u = (mi * k.inv_c1 + 0.0) / ((vi * k.inv_c2 + 0.0).sqrt() * 1.0 + k.eps);
+        w[i] = (w[i] * k.decay + 0.0) - (u * k.lr + 0.0);
+        m[i] = mi;
+        v[i] = vi;
+    }
+    let dev = var.as_tensor().device();
+    var.set(&Tensor::from_vec(w, &shape, dev)?)?;
+    Ok(Some((
+        Tensor::from_vec(m, &shape, dev)?,
+        Tensor::from_vec(v, &shape, dev)?,
+    )))
 }
 
 impl AdamW {
@@ -247,6 +363,60 @@ mod tests {
             .unwrap()
             .backward()
             .unwrap()
+    }
+
+    #[test]
+    fn the_fused_step_gives_the_tensor_ops_bits() {
+        let dev = Device::Cpu;
+        let vals = |n: usize, s: f32| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * 37 % 101) as f32 / 50.0 - 1.0) * s)
+                .collect()
+        };
+        let make = || {
+            vec![
+                (
+                    "a.weight".to_string(),
+                    Var::from_vec(vals(24, 1.0), (4, 6), &dev).unwrap(),
+                ),
+                (
+                    "a.bias".to_string(),
+                    Var::from_vec(vals(6, 0.3), 6, &dev).unwrap(),
+                ),
+            ]
+        };
+        let (va, vb) = (make(), make());
+        let mut fused = AdamW::new(va.clone(), AdamWConfig::default()).unwrap();
+        let mut ops = AdamW::new(vb.clone(), AdamWConfig::default()).unwrap();
+        for (step, lr) in [3e-4, 1e-2, 0.3].into_iter().enumerate() {
+            let loss = |vars: &[(String, Var)]| {
+                let w = vars[0].1.as_tensor();
+                let b = vars[1].1.as_tensor();
+                let k = (step + 1) as f64;
+                ((w.sqr().unwrap() * k).unwrap().sum_all().unwrap()
+                    + b.exp().unwrap().sum_all().unwrap())
+                .unwrap()
+            };
+            fused.step(&loss(&va).backward().unwrap(), lr).unwrap();
+            ops.step_ops(&loss(&vb).backward().unwrap(), lr).unwrap();
+            for ((_, a), (_, b)) in va.iter().zip(&vb) {
+                let a: Vec<f32> = a.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                let b: Vec<f32> = b.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+                let (a, b): (Vec<u32>, Vec<u32>) = (
+                    a.iter().map(|x| x.to_bits()).collect(),
+                    b.iter().map(|x| x.to_bits()).collect(),
+                );
+                assert_eq!(a, b, "weights after step {step}");
+            }
+            for (name, m) in &fused.m {
+                let a: Vec<f32> = m.flatten_all().unwrap().to_vec1().unwrap();
+                let b: Vec<f32> = ops.m[name].flatten_all().unwrap().to_vec1().unwrap();
+                assert_eq!(a, b, "first moment of {name} after step {step}");
+                let a: Vec<f32> = fused.v[name].flatten_all().unwrap().to_vec1().unwrap();
+                let b: Vec<f32> = ops.v[name].flatten_all().unwrap().to_vec1().unwrap();
+                assert_eq!(a, b, "second moment of {name} after step {step}");
+            }
+        }
     }
 
     #[test]

@@ -1,0 +1,616 @@
+//! Fused CPU kernels for the transformer layers' elementwise work (issue 17): GELU in its erf
+//! form and the softmax over the last dimension, each forward and backward as one pass over
+//! contiguous `f32` memory.
+//!
+//! candle computes `gelu_erf` one element at a time through a scalar `erf`, and its backward
+//! from eight tensor ops; the softmax the model needs gradients through was built from five ops
+//! (candle's fused `softmax_last_dim` has no backward). Here each is a [`CustomOp1`] whose loops
+//! have no call per element (`exp` and `erf` are polynomials written with adds, multiplies,
+//! divides and bit operations), so the compiler vectorises them; an AVX2 copy of each loop is
+//! chosen at run time where the CPU has it, and both copies use the same operations in the same
+//! order (no FMA contraction), so they give the same bits. Large tensors are split over rayon's
+//! threads by whole rows or fixed chunks: every element's value is independent of the split.
+//!
+//! Other dtypes and devices fall back to candle's own ops.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Elements per rayon task for the elementwise kernels (below two of these: one thread).
+const CHUNK: usize = 16 * 1024;
+
+/// `e^x` for `f32`, within 2 ulp of the exact value (Cephes' `expf`): `x = n·ln 2 + r` with
+/// `n` rounded to nearest, a degree-6 polynomial in `r`, and `2^n` built in the exponent bits.
+/// Below −87.3 (where `e^x` leaves the normal range) it is 0, above 88.3 it saturates at
+/// `e^88.3`; NaN stays NaN.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    // adding 1.5·2^23 rounds to the nearest integer in f32 arithmetic (no `floor` call)
+    const ROUND: f32 = 12_582_912.0;
+    let under = x < -87.3;
+    let xc = x.clamp(-87.3, 88.3);
+    let n = (xc * LOG2E + ROUND) - ROUND;
+    let r = (xc - n * C1) - n * C2;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_2e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 0.5;
+    let y = (p * r * r + r) + 1.0;
+    // wrapping: no overflow check in the loop (n + 127 lies in 1..=254 after the clamp)
+    let scale = f32::from_bits(((n as i32).wrapping_add(127) as u32).wrapping_shl(23));
+    let v = y * scale;
+    if under {
+        0.0
+    } else if x.is_nan() {
+        x
+    } else {
+        v
+    }
+}
+
+/// `(erf(x), e^(−x²))` for `f32`, the first within 2·10⁻⁷ (Abramowitz & Stegun 7.1.26 with the
+/// polynomial `exp` above); the second is what GELU's gradient needs as well.
+#[inline(always)]
+fn erf_f32(x: f32) -> (f32, f32) {
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let p = 1.061_405_4;
+    let p = p * t - 1.453_152;
+    let p = p * t + 1.421_413_8;
+    let p = p * t - 0.284_496_74;
+    let p = p * t + 0.254_829_6;
+    let e = exp_f32(-(a * a));
+    let y = 1.0 - p * t * e;
+    (y.copysign(x), e)
+}
+
+const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// 1/√(2π)
+const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
+
+#[inline(always)]
+fn gelu_one(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf_f32(x * FRAC_1_SQRT_2).0)
+}
+
+/// d GELU / dx = Φ(x) + x·φ(x), with φ(x) = e^(−x²/2)/√(2π) from the erf's own exponential.
+#[inline(always)]
+fn gelu_grad_one(x: f32) -> f32 {
+    let (erf, e) = erf_f32(x * FRAC_1_SQRT_2);
+    0.5 * (1.0 + erf) + x * FRAC_1_SQRT_2PI * e
+}
+
+/// Defines a slice kernel with an AVX2 copy chosen at run time and a portable one.
+macro_rules! dispatched {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $body:block) => {
+        $(#[$m])*
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+/// A reduction over eight interleaved lanes (element `i` into lane `i mod 8`, then the lanes
+/// in order): a fixed order the compiler can keep in one vector register, unlike a serial fold.
+#[inline(always)]
+fn lanes(xs: &[f32], init: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
+    let mut acc = [init; 8];
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        for k in 0..8 {
+            acc[k] = f(acc[k], c[k]);
+        }
+    }
+    for (k, &x) in chunks.remainder().iter().enumerate() {
+        acc[k] = f(acc[k], x);
+    }
+    acc.iter().fold(init, |a, &x| f(a, x))
+}
+
+dispatched! {
+    /// `dst[i] = gelu(src[i])`.
+    fn gelu_slice(src: &[f32], dst: &mut [f32]) {
+        for (d, &x) in dst.iter_mut().zip(src) {
+            *d = gelu_one(x);
+        }
+    }
+}
+
+dispatched! {
+    /// `dst[i] = g[i] · gelu'(x[i])`.
+    fn gelu_bwd_slice(x: &[f32], g: &[f32], dst: &mut [f32]) {
+        for ((d, &x), &g) in dst.iter_mut().zip(x).zip(g) {
+            *d = g * gelu_grad_one(x);
+        }
+    }
+}
+
+dispatched! {
+    /// The softmax of one row: `dst = e^(src − max) / Σ e^(src − max)`.
+    fn softmax_row(src: &[f32], dst: &mut [f32]) {
+        let max = lanes(src, f32::NEG_INFINITY, |m, x| m.max(x));
+        // a row of −∞ only (every entry masked): e^(−∞ − −∞) is NaN, as in the op-built softmax
+        for (d, &x) in dst.iter_mut().zip(src) {
+            *d = exp_f32(x - max);
+        }
+        let sum = lanes(dst, 0.0, |s, x| s + x);
+        for d in dst.iter_mut() {
+            *d /= sum;
+        }
+    }
+}
+
+dispatched! {
+    /// The softmax's backward for one row: `dst = y ⊙ (g − Σ g ⊙ y)`.
+    fn softmax_bwd_row(y: &[f32], g: &[f32], dst: &mut [f32]) {
+        for ((d, &y), &g) in dst.iter_mut().zip(y).zip(g) {
+            *d = y * g;
+        }
+        let dot = lanes(dst, 0.0, |s, x| s + x);
+        for ((d, &y), &g) in dst.iter_mut().zip(y).zip(g) {
+            *d = y * (g - dot);
+        }
+    }
+}
+
+/// The contiguous `f32` data of a CPU storage under `layout`.
+fn f32_data<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 only, got {:?}", storage.dtype())
+    };
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{op}: the input must be contiguous"),
+    }
+}
+
+/// Runs `f` over aligned pieces of one or more inputs and an output of `n` elements, in
+/// parallel pieces of `piece` elements when there are at least two.
+fn map_pieces<F>(inputs: &[&[f32]], n: usize, piece: usize, f: F) -> Vec<f32>
+where
+    F: Fn(&[&[f32]], &mut [f32]) + Sync,
+{
+    let mut dst = vec![0f32; n];
+    let piece = piece.max(1);
+    if n < 2 * piece {
+        f(inputs, &mut dst);
+    } else {
+        dst.par_chunks_mut(piece).enumerate().for_each(|(k, d)| {
+            let lo = k * piece;
+            let parts: Vec<&[f32]> = inputs.iter().map(|x| &x[lo..lo + d.len()]).collect();
+            f(&parts, d);
+        });
+    }
+    dst
+}
+
+/// Rows per rayon task so that a task holds about [`CHUNK`] elements.
+fn row_piece(row: usize) -> usize {
+    (CHUNK / row.max(1)).max(1) * row.max(1)
+}
+
+/// Runs `f` row by row (rows of `row` elements), in parallel groups of whole rows.
+fn map_rows<F>(inputs: &[&[f32]], n: usize, row: usize, f: F) -> Vec<f32>
+where
+    F: Fn(&[&[f32]], &mut [f32]) + Sync,
+{
+    let row = row.max(1);
+    map_pieces(inputs, n, row_piece(row), |parts, d| {
+        for (k, dr) in d.chunks_mut(row).enumerate() {
+            let lo = k * row;
+            let rows: Vec<&[f32]> = parts.iter().map(|x| &x[lo..lo + row]).collect();
+            f(&rows, dr);
+        }
+    })
+}
+
+fn fused(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
+}
+
+/// How a kernel walks its tensors: in fixed chunks of elements, or by rows of the last
+/// dimension.
+#[derive(Clone, Copy)]
+enum Walk {
+    Elements,
+    Rows,
+}
+
+/// Runs `f` over `inputs` (equal lengths) the way `walk` says, into a new buffer.
+fn walk(walk: Walk, inputs: &[&[f32]], layout: &Layout, f: fn(&[&[f32]], &mut [f32])) -> Vec<f32> {
+    let n = inputs[0].len();
+    match walk {
+        Walk::Elements => map_pieces(inputs, n, CHUNK, f),
+        Walk::Rows => {
+            let row = layout.shape().dims().last().copied().unwrap_or(1);
+            map_rows(inputs, n, row, f)
+        }
+    }
+}
+
+/// A fused op's backward, `dx = f(saved, dy)`, where `saved` is the forward's input or output.
+struct Backward {
+    name: &'static str,
+    walk: Walk,
+    f: fn(&[&[f32]], &mut [f32]),
+}
+
+impl CustomOp2 for Backward {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let a = f32_data(s1, l1, self.name)?;
+        let g = f32_data(s2, l2, self.name)?;
+        if a.len() != g.len() {
+            candle_core::bail!("{}: {} values, {} gradients", self.name, a.len(), g.len());
+        }
+        let d = walk(self.walk, &[a, g], l1, self.f);
+        Ok((CpuStorage::F32(d), l1.shape().clone()))
+    }
+}
+
+/// A fused op: `y = f(x)`, its backward from `x` (`from_input`) or from `y`.
+struct Fused {
+    name: &'static str,
+    walk: Walk,
+    f: fn(&[&[f32]], &mut [f32]),
+    backward: Backward,
+    from_input: bool,
+}
+
+impl CustomOp1 for Fused {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(s, l, self.name)?;
+        let y = walk(self.walk, &[x], l, self.f);
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let saved = if self.from_input { arg } else { res };
+        Ok(Some(
+            saved
+                .contiguous()?
+                .apply_op2_no_bwd(&grad.contiguous()?, &self.backward)?,
+        ))
+    }
+}
+
+const GELU: Fused = Fused {
+    name: "fused-gelu-erf",
+    walk: Walk::Elements,
+    f: |x, d| gelu_slice(x[0], d),
+    backward: Backward {
+        name: "fused-gelu-erf-bwd",
+        walk: Walk::Elements,
+        f: |xg, d| gelu_bwd_slice(xg[0], xg[1], d),
+    },
+    from_input: true,
+};
+
+const SOFTMAX: Fused = Fused {
+    name: "fused-softmax-last-dim",
+    walk: Walk::Rows,
+    f: |x, d| softmax_row(x[0], d),
+    backward: Backward {
+        name: "fused-softmax-last-dim-bwd",
+        walk: Walk::Rows,
+        f: |yg, d| softmax_bwd_row(yg[0], yg[1], d),
+    },
+    from_input: false,
+};
+
+/// GELU in its erf form, `x·Φ(x)`, with its gradient; fused on the CPU for `f32` (within 10⁻⁶ of
+/// the exact function), candle's `gelu_erf` elsewhere.
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(GELU)
+    } else {
+        x.gelu_erf()
+    }
+}
+
+/// The softmax over the last dimension with its gradient, fused on the CPU for `f32`; `None`
+/// where it does not apply (another dtype or device), for the caller's own ops.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Option<Tensor>> {
+    if fused(x) && x.rank() > 0 {
+        Ok(Some(x.contiguous()?.apply_op1(SOFTMAX)?))
+    } else {
+        Ok(None)
+    }
+}
+
+/// The softmax over the last dimension from primitive ops (the fused kernel's reference, and
+/// the form for other dtypes and devices).
+pub fn softmax_last_dim_ops(x: &Tensor) -> Result<Tensor> {
+    let m = x.max_keepdim(candle_core::D::Minus1)?.detach();
+    let e = x.broadcast_sub(&m)?.exp()?;
+    e.broadcast_div(&e.sum_keepdim(candle_core::D::Minus1)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    /// erf in f64 (Abramowitz & Stegun 7.1.28 is too coarse; this is the series / continued
+    /// fraction pair, exact to ~1e-15 over the range tested).
+    fn erf64(x: f64) -> f64 {
+        if x.abs() < 3.0 {
+            // Maclaurin series
+            let mut sum = 0.0;
+            let mut term = x;
+            let mut n = 0.0;
+            while term.abs() > 1e-18 {
+                sum += term / (2.0 * n + 1.0);
+                n += 1.0;
+                term *= -x * x / n;
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            // continued fraction for erfc
+            let a = x.abs();
+            let mut f = 0.0;
+            for k in (1..60).rev() {
+                f = (k as f64 / 2.0) / (a + f);
+            }
+            let erfc = (-a * a).exp() / std::f64::consts::PI.sqrt() / (a + f);
+            (1.0 - erfc).copysign(x)
+        }
+    }
+
+    fn grid() -> Vec<f32> {
+        (-4000..=4000).map(|i| i as f32 * 0.0025).collect()
+    }
+
+    #[test]
+    fn exp_is_within_two_ulp_and_handles_the_ends() {
+        for i in -8730..=8830 {
+            let x = i as f32 * 0.01;
+            let want = (x as f64).exp();
+            let got = exp_f32(x) as f64;
+            let ulp = (want as f32).abs() as f64 * f32::EPSILON as f64;
+            assert!(
+                (got - want).abs() <= 2.0 * ulp,
+                "exp({x}) = {got}, want {want}"
+            );
+        }
+        assert_eq!(exp_f32(-100.0), 0.0);
+        assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert!(exp_f32(1000.0).is_finite());
+    }
+
+    #[test]
+    fn gelu_is_within_1e6_of_the_exact_function_and_of_candles() {
+        let xs: Vec<f32> = grid().into_iter().chain([-30.0, -9.0, 9.0, 30.0]).collect();
+        let t = Tensor::new(xs.as_slice(), &Device::Cpu).unwrap();
+        let ours: Vec<f32> = gelu_erf(&t).unwrap().to_vec1().unwrap();
+        let candle: Vec<f32> = t.gelu_erf().unwrap().to_vec1().unwrap();
+        for ((&x, &a), &c) in xs.iter().zip(&ours).zip(&candle) {
+            let x64 = x as f64;
+            let exact = 0.5 * x64 * (1.0 + erf64(x64 / 2f64.sqrt()));
+            assert!(
+                (a as f64 - exact).abs() < 1e-6,
+                "gelu({x}) = {a}, exact {exact}"
+            );
+            assert!((a - c).abs() < 1e-6, "gelu({x}) = {a}, candle {c}");
+        }
+    }
+
+    #[test]
+    fn gelu_gradient_matches_finite_differences_and_candles_backward() {
+        let xs: Vec<f32> = grid().into_iter().step_by(7).collect();
+        let v = Var::new(xs.as_slice(), &Device::Cpu).unwrap();
+        let w = Tensor::new(
+            (0..xs.len())
+                .map(|i| ((i % 5) as f32 - 2.0) * 0.3)
+                .collect::<Vec<_>>(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let ours = gelu_erf(v.as_tensor())
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let g: Vec<f32> = ours.backward().unwrap().get(&v).unwrap().to_vec1().unwrap();
+        let theirs = v
+            .as_tensor()
+            .gelu_erf()
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let gc: Vec<f32> = theirs
+            .backward()
+            .unwrap()
+            .get(&v)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let wv: Vec<f32> = w.to_vec1().unwrap();
+        let f = |x: f64| 0.5 * x * (1.0 + erf64(x / 2f64.sqrt()));
+        for (i, &x) in xs.iter().enumerate() {
+            let h = 1e-4;
+            let fd = (f(x as f64 + h) - f(x as f64 - h)) / (2.0 * h) * wv[i] as f64;
+            assert!(
+                (g[i] as f64 - fd).abs() < 2e-6,
+                "d gelu({x}): {} vs {fd}",
+                g[i]
+            );
+            // candle's backward uses 1/√(2π) ≈ 0.398942 (6 digits)
+            assert!(
+                (g[i] - gc[i]).abs() < 1e-5,
+                "d gelu({x}): {} vs candle {}",
+                g[i],
+                gc[i]
+            );
+        }
+    }
+
+    fn op_softmax(x: &Tensor) -> Tensor {
+        softmax_last_dim_ops(x).unwrap()
+    }
+
+    fn logits(rows: usize, cols: usize) -> Vec<f32> {
+        (0..rows * cols)
+            .map(|i| ((i * 7919) % 1000) as f32 / 50.0 - 10.0)
+            .collect()
+    }
+
+    #[test]
+    fn softmax_equals_the_op_built_one_in_value_and_gradient() {
+        // big enough for the parallel path (rows split over threads) and a small one
+        for (rows, cols) in [(3, 5), (12 * 121, 121)] {
+            let x = logits(rows, cols);
+            let v = Var::new(x.as_slice(), &Device::Cpu)
+                .unwrap()
+                .as_tensor()
+                .reshape((rows, cols))
+                .unwrap();
+            let v = Var::from_tensor(&v).unwrap();
+            let w = Tensor::new(logits(rows, cols).as_slice(), &Device::Cpu)
+                .unwrap()
+                .reshape((rows, cols))
+                .unwrap();
+            let ours = softmax_last_dim(v.as_tensor()).unwrap().unwrap();
+            let theirs = op_softmax(v.as_tensor());
+            let a: Vec<f32> = ours.flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = theirs.flatten_all().unwrap().to_vec1().unwrap();
+            for (p, q) in a.iter().zip(&b) {
+                assert!(
+                    (p - q).abs() <= 1e-6 * q.abs().max(1e-30) + 1e-9,
+                    "{p} vs {q}"
+                );
+            }
+            let ga = ours.mul(&w).unwrap().sum_all().unwrap().backward().unwrap();
+            let gb = theirs
+                .mul(&w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let ga: Vec<f32> = ga
+                .get(&v)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let gb: Vec<f32> = gb
+                .get(&v)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            for (p, q) in ga.iter().zip(&gb) {
+                assert!((p - q).abs() < 1e-5, "grad {p} vs {q}");
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_gradient_matches_finite_differences() {
+        let x = [0.3f32, -1.2, 2.0, 0.0, 0.7];
+        let w = [1.0f32, -0.5, 0.25, 2.0, -1.0];
+        let f = |x: &[f64]| {
+            let m = x.iter().cloned().fold(f64::MIN, f64::max);
+            let s: f64 = x.iter().map(|v| (v - m).exp()).sum();
+            x.iter()
+                .zip(&w)
+                .map(|(v, &w)| (v - m).exp() / s * w as f64)
+                .sum::<f64>()
+        };
+        let v = Var::new(&x[..], &Device::Cpu).unwrap();
+        let wt = Tensor::new(&w[..], &Device::Cpu).unwrap();
+        let y = softmax_last_dim(v.as_tensor()).unwrap().unwrap();
+        let g: Vec<f32> = y
+            .mul(&wt)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+            .get(&v)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for i in 0..x.len() {
+            let mut a: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+            let mut b = a.clone();
+            a[i] += 1e-5;
+            b[i] -= 1e-5;
+            let fd = (f(&a) - f(&b)) / 2e-5;
+            assert!((g[i] as f64 - fd).abs() < 1e-5, "{i}: {} vs {fd}", g[i]);
+        }
+    }
+
+    #[test]
+    fn masked_entries_get_zero_and_the_split_does_not_change_a_bit() {
+        let mut x = logits(200, 121);
+        for i in (0..x.len()).step_by(3) {
+            x[i] = f32::NEG_INFINITY;
+        }
+        let t = Tensor::new(x.as_slice(), &Device::Cpu)
+            .unwrap()
+            .reshape((200, 121))
+            .unwrap();
+        let all: Vec<f32> = softmax_last_dim(&t)
+            .unwrap()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for i in (0..x.len()).step_by(3) {
+            assert_eq!(all[i], 0.0);
+        }
+        // row by row, one thread: the same bits as the parallel whole
+        for r in 0..200 {
+            let mut d = vec![0f32; 121];
+            softmax_row(&x[r * 121..(r + 1) * 121], &mut d);
+            assert_eq!(&d[..], &all[r * 121..(r + 1) * 121]);
+        }
+        // the portable loop and the dispatched one agree bit for bit
+        let xs = grid();
+        let mut a = vec![0f32; xs.len()];
+        gelu_slice(&xs, &mut a);
+        let b: Vec<f32> = xs.iter().map(|&x| gelu_one(x)).collect();
+        assert_eq!(a, b);
+    }
+}
