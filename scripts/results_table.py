@@ -39,8 +39,12 @@ def pct(t):
 
 
 def load(d):
-    with open(f"{d}/episodes.jsonl") as f:
-        recs = [json.loads(line) for line in f if line.strip()]
+    path = f"{d}/episodes.jsonl"
+    try:
+        with open(path) as f:
+            recs = [json.loads(line) for line in f if line.strip()]
+    except (OSError, json.JSONDecodeError) as e:
+        sys.exit(f"{path}: {e}")
     return [r for r in recs if r.get("error") is None]
 
 
@@ -57,9 +61,17 @@ def paired(recs, base):
 
 
 def main(args):
+    usage = __doc__.split("usage: ")[1].split("\n")[0]
+    if not args or args[0] in ("-h", "--help"):
+        sys.exit(f"usage: {usage}\n\n{__doc__.split(chr(10) * 2, 1)[0]}")
     vs = None
     if args[:1] == ["--vs"]:
+        if len(args) < 2:
+            sys.exit(f"--vs needs a LABEL\nusage: {usage}")
         vs, args = args[1], args[2:]
+    bad = [a for a in args if "=" not in a]
+    if bad or not args:
+        sys.exit(f"expected LABEL=DIR, got {bad[0] if bad else 'nothing'}\nusage: {usage}")
     runs = [(a.split("=", 1)[0], load(a.split("=", 1)[1])) for a in args]
     base = dict(runs).get(vs) if vs else None
     if vs and base is None:

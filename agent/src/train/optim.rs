@@ -11,6 +11,7 @@ use std::collections::BTreeMap;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// AdamW's settings.
@@ -226,15 +227,23 @@ fn fused_update(
     if g.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
         return Ok(None);
     }
-    for i in 0..w.len() {
-        let gi = g[i];
-        let mi = (m[i] * k.b1 + 0.0) + (gi * k.one_minus_b1 + 0.0);
-        let vi = (v[i] * k.b2 + 0.0) + ((gi * gi) * k.one_minus_b2 + 0.0);
-        let u = (mi * k.inv_c1 + 0.0) / ((vi * k.inv_c2 + 0.0).sqrt() * 1.0 + k.eps);
-        w[i] = (w[i] * k.decay + 0.0) - (u * k.lr + 0.0);
-        m[i] = mi;
-        v[i] = vi;
-    }
+    // in pieces over rayon's threads: each element's update is independent of the split
+    const PIECE: usize = 1 << 15;
+    w.par_chunks_mut(PIECE)
+        .zip(m.par_chunks_mut(PIECE))
+        .zip(v.par_chunks_mut(PIECE))
+        .zip(g.par_chunks(PIECE))
+        .for_each(|(((w, m), v), g)| {
+            for i in 0..w.len() {
+                let gi = g[i];
+                let mi = (m[i] * k.b1 + 0.0) + (gi * k.one_minus_b1 + 0.0);
+                let vi = (v[i] * k.b2 + 0.0) + ((gi * gi) * k.one_minus_b2 + 0.0);
+                let u = (mi * k.inv_c1 + 0.0) / ((vi * k.inv_c2 + 0.0).sqrt() * 1.0 + k.eps);
+                w[i] = (w[i] * k.decay + 0.0) - (u * k.lr + 0.0);
+                m[i] = mi;
+                v[i] = vi;
+            }
+        });
     let dev = var.as_tensor().device();
     var.set(&Tensor::from_vec(w, &shape, dev)?)?;
     Ok(Some((
