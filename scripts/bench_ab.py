@@ -48,7 +48,9 @@ def main():
         ra.append(run(o.a, args))
         rb.append(run(o.b, args))
         print(f"round {k + 1}/{o.rounds} done", file=sys.stderr)
-    print(f"A = {o.a}, B = {o.b}; `bench-model {' '.join(args)}`, {o.rounds} interleaved rounds\n")
+    print(
+        f"A = {o.a}, B = {o.b}; `bench-model {' '.join(args)}`, {o.rounds} interleaved rounds\n"
+    )
     print("| measurement (ms) | A (median) | B (median) | B ÷ A (median of rounds) |")
     print("| --- | ---: | ---: | ---: |")
     for name in ra[0]:
@@ -58,7 +60,9 @@ def main():
         b = [r[name] for r in rb]
         ratios = [y / x for x, y in zip(a, b) if x > 0]
         ratio = f"{statistics.median(ratios):.2f}" if ratios else "—"
-        print(f"| {name} | {statistics.median(a):.1f} | {statistics.median(b):.1f} | {ratio} |")
+        print(
+            f"| {name} | {statistics.median(a):.1f} | {statistics.median(b):.1f} | {ratio} |"
+        )
 
 
 if __name__ == "__main__":

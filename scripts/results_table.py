@@ -71,7 +71,9 @@ def main(args):
         vs, args = args[1], args[2:]
     bad = [a for a in args if "=" not in a]
     if bad or not args:
-        sys.exit(f"expected LABEL=DIR, got {bad[0] if bad else 'nothing'}\nusage: {usage}")
+        sys.exit(
+            f"expected LABEL=DIR, got {bad[0] if bad else 'nothing'}\nusage: {usage}"
+        )
     runs = [(a.split("=", 1)[0], load(a.split("=", 1)[1])) for a in args]
     base = dict(runs).get(vs) if vs else None
     if vs and base is None:
