@@ -96,6 +96,7 @@ impl Config {
             )));
         }
         cfg.train.check().map_err(invalid)?;
+        cfg.disturb.check().map_err(|e| invalid(e.to_string()))?;
         Ok(cfg)
     }
 }

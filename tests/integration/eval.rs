@@ -783,6 +783,17 @@ fn the_stbooster_agent_runs_the_whole_loop_deterministically() {
         std::fs::read(a.join("episodes.jsonl")).unwrap(),
         std::fs::read(b.join("episodes.jsonl")).unwrap()
     );
+    // the GAH-weight analysis sets the model's δ (no weight depends on it, so the checkpoint
+    // still loads), and the run records it
+    let c = dir.path().join("c");
+    let mut with_delta = args.to_vec();
+    with_delta.extend(["--set", "model.gah.delta=0.5", "--gah", "on"]);
+    with_delta[7] = "1";
+    eval(&with_delta, small_data(), &c);
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(c.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["config"]["model"]["gah"]["delta"], 0.5, "{run}");
+    assert!(run["config"]["eval"].get("gah_delta").is_none(), "{run}");
     // other weights at the same path (here the F16 export): a rerun into `a` is refused, not
     // resumed with the old weights' episodes
     let f16 = dir.path().join("tiny-f16.safetensors");

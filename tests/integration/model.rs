@@ -4,7 +4,7 @@
 use candle_core::Device;
 use stbooster::config::Config;
 use stbooster::model::agent::Agent;
-use stbooster::model::booster::Choice;
+use stbooster::model::booster::{Choice, GahMode};
 use stbooster_scenes::episodes::load_split;
 use stbooster_scenes::generate::episodes_dir;
 use stbooster_scenes::Action;
@@ -44,7 +44,9 @@ fn the_agent_decides_on_rendered_panoramas() {
     let (ep, mut sim, mut pano, pose) = start_of(&cfg, 0);
     let ep = &ep;
     let (mut mem, text) = agent.start(&ep.instruction.instruction_text).unwrap();
-    let (d1, out) = agent.decide(&mut mem, &text, &pano, pose, true).unwrap();
+    let (d1, out) = agent
+        .decide(&mut mem, &text, &pano, pose, GahMode::Fused)
+        .unwrap();
     assert!(d1.candidates.len() <= 5 && d1.fused_candidates.len() <= 5);
     assert!(
         !d1.candidates.is_empty(),
@@ -68,7 +70,7 @@ fn the_agent_decides_on_rendered_panoramas() {
     }
     sim.panorama(&mut pano).unwrap();
     let (d2, _) = agent
-        .decide(&mut mem, &text, &pano, sim.pose().unwrap(), true)
+        .decide(&mut mem, &text, &pano, sim.pose().unwrap(), GahMode::Fused)
         .unwrap();
     assert_eq!(d2.step, 1);
     assert!(!mem.topo.visited().is_empty());
@@ -86,7 +88,9 @@ fn checkpoints_round_trip_bit_identically_and_refuse_other_configs() {
     let ep = &ep;
     let run = |agent: &Agent| {
         let (mut mem, text) = agent.start(&ep.instruction.instruction_text).unwrap();
-        let (_, out) = agent.decide(&mut mem, &text, &pano, pose, true).unwrap();
+        let (_, out) = agent
+            .decide(&mut mem, &text, &pano, pose, GahMode::Fused)
+            .unwrap();
         out.logits.fused.to_vec1::<f32>().unwrap()
     };
     let a = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
@@ -135,7 +139,9 @@ fn mlm_over_the_maps_reads_the_graph_and_the_grid() {
         rooms: vec![],
     };
     let mut mem = agent.net.memory();
-    let (_, out) = agent.decide(&mut mem, &text, &pano, pose, false).unwrap();
+    let (_, out) = agent
+        .decide(&mut mem, &text, &pano, pose, GahMode::Off)
+        .unwrap();
     let (t, t_mask) = agent.net.encode_text(&text).unwrap();
     let hidden = |graph: &candle_core::Tensor, grid: &candle_core::Tensor| {
         agent

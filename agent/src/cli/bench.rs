@@ -335,17 +335,28 @@ pub fn bench_model(
     // a decision after three earlier ones, so the maps are not empty
     let mut mem = agent.net.memory();
     for _ in 0..3 {
-        agent.net.decide(&mut mem, &text, &obs, true, false)?;
+        agent.net.decide(
+            &mut mem,
+            &text,
+            &obs,
+            stbooster::model::booster::GahMode::Fused,
+        )?;
     }
     let both_ms = time(iters, || {
-        Ok(agent
-            .net
-            .decide(&mut mem.clone(), &text, &obs, true, false)?)
+        Ok(agent.net.decide(
+            &mut mem.clone(),
+            &text,
+            &obs,
+            stbooster::model::booster::GahMode::Fused,
+        )?)
     })?;
     let one_ms = time(iters, || {
-        Ok(agent
-            .net
-            .decide(&mut mem.clone(), &text, &obs, false, false)?)
+        Ok(agent.net.decide(
+            &mut mem.clone(),
+            &text,
+            &obs,
+            stbooster::model::booster::GahMode::Off,
+        )?)
     })?;
     // the maps alone: Update(G, M, w) with the predictor's candidates
     let (views0, p0) = agent.net.perceive(&obs)?;

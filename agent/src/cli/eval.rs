@@ -57,7 +57,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 900)]
     pub episode_timeout_s: u64,
     /// Override a config value (repeatable): `--set disturb.noise_level=0.3`,
-    /// `--set eval.gah_delta=1e-4`, `--set model.ablation.expert=graph` (an ablation variant).
+    /// `--set model.gah.delta=1e-4` (the GAH-weight analysis), `--set model.ablation.expert=graph`
+    /// (an ablation variant): any key of the config.
     #[arg(long = "set")]
     pub set: Vec<String>,
     /// Sweep a disturbance: `--sweep disturb.waypoint_ratio=0,0.1,0.2`; a run per level under
@@ -176,14 +177,7 @@ impl Prepared {
 
 fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     use stbooster::eval::run::{AgentKind, CandidateSource};
-    // disturb.* and eval.gah_delta are checked here; any other key edits the config file's
-    // text before validation (e.g. model.ablation.expert=graph for an ablation variant)
-    let (special, rest): (Vec<String>, Vec<String>) = a
-        .set
-        .iter()
-        .cloned()
-        .partition(|kv| kv.starts_with("disturb.") || kv.starts_with("eval.gah_delta="));
-    let mut cfg = Config::load_with(a.config.as_deref(), &rest)?;
+    let mut cfg = Config::load_with(a.config.as_deref(), &a.set)?;
     if let Some(seed) = a.seed {
         cfg.eval.seed = seed;
     }
@@ -202,20 +196,6 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     }
     if let Some(i) = a.instruction {
         cfg.eval.instruction = i;
-    }
-    for kv in &special {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
-        let v: f64 = v
-            .parse()
-            .with_context(|| format!("--set {kv}: `{v}` is not a number"))?;
-        if k == "eval.gah_delta" {
-            cfg.eval.gah_delta = Some(v);
-            continue;
-        }
-        let key = k.strip_prefix("disturb.").unwrap_or(k);
-        cfg.disturb.set(key, v).context("--set")?;
     }
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let mut file = load_split(&episodes_dir(&data), &a.split)

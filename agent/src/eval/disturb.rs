@@ -32,22 +32,18 @@ impl DisturbConfig {
         self.waypoint_ratio == 0.0 && self.noise_level == 0.0 && self.memory_decay == 0.0
     }
 
-    /// Sets one field by name (`waypoint_ratio`, `noise_level`, `memory_decay`), for sweeps.
-    pub fn set(&mut self, key: &str, value: f64) -> Result<(), EvalError> {
-        if !(0.0..=1.0).contains(&value) {
-            return Err(EvalError::DisturbLevel {
-                key: key.to_string(),
-                value,
-            });
-        }
-        match key {
-            "waypoint_ratio" => self.waypoint_ratio = value,
-            "noise_level" => self.noise_level = value,
-            "memory_decay" => self.memory_decay = value,
-            _ => {
-                return Err(EvalError::DisturbKey {
+    /// Each level must lie in [0, 1] (the config check names the first that does not).
+    pub fn check(&self) -> Result<(), EvalError> {
+        for (key, value) in [
+            ("waypoint_ratio", self.waypoint_ratio),
+            ("noise_level", self.noise_level),
+            ("memory_decay", self.memory_decay),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(EvalError::DisturbLevel {
                     key: key.to_string(),
-                })
+                    value,
+                });
             }
         }
         Ok(())
@@ -162,14 +158,19 @@ mod tests {
 
     #[test]
     fn a_level_is_set_by_name_and_a_bad_key_or_level_is_named() {
-        let mut d = DisturbConfig::default();
-        d.set("noise_level", 0.3).unwrap();
-        assert_eq!(d.noise_level, 0.3);
-        let err = d.set("memory_decay", 1.5).unwrap_err().to_string();
-        assert_eq!(err, "disturb.memory_decay = 1.5: must be in [0, 1]");
-        let err = d.set("wind", 0.1).unwrap_err().to_string();
-        assert!(err.starts_with("disturb.wind: unknown"), "{err}");
-        assert_eq!(d.memory_decay, 0.0);
+        use crate::config::Config;
+        let set = |kv: &str| Config::load_with(None, &[kv.to_string()]);
+        let c = set("disturb.noise_level=0.3").unwrap();
+        assert_eq!(c.disturb.noise_level, 0.3);
+        assert_eq!(c.disturb.memory_decay, 0.0);
+        let err = set("disturb.memory_decay=1.5").unwrap_err().to_string();
+        assert!(
+            err.contains("configs/cpu.toml with --set")
+                && err.contains("disturb.memory_decay = 1.5: must be in [0, 1]"),
+            "{err}"
+        );
+        let err = set("disturb.wind=0.1").unwrap_err().to_string();
+        assert!(err.contains("wind") && err.contains("disturb"), "{err}");
     }
 
     #[test]

@@ -48,9 +48,6 @@ pub enum EvalError {
     /// `disturb.KEY = VALUE` outside [0, 1].
     #[error("disturb.{key} = {value}: must be in [0, 1]")]
     DisturbLevel { key: String, value: f64 },
-    /// `disturb.KEY` that is no disturbance.
-    #[error("disturb.{key}: unknown (waypoint_ratio, noise_level, memory_decay)")]
-    DisturbKey { key: String },
     /// `instruction = "other"` on a split of fewer than two episodes.
     #[error("instruction = \"other\" needs a split of two episodes or more (this one has {episodes}): each episode takes another's instruction")]
     OtherInstruction { episodes: usize },

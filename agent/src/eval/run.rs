@@ -24,7 +24,7 @@ use crate::episode::{
     Outcome, ShortestPath, ViewpointGraphs,
 };
 use crate::model::agent::Agent;
-use crate::model::booster::{Choice, EncodedText, Memory};
+use crate::model::booster::{Choice, EncodedText, GahMode, GahUse, Memory};
 use crate::model::frame::ego_to_world;
 use crate::model::policy::{argmax, NodeKind as TokenKind};
 use crate::model::topo_map::{NodeId, TopoMap};
@@ -86,9 +86,6 @@ pub struct EvalConfig {
     /// decisions, or a noise map of the same magnitude in its place.
     #[serde(default)]
     pub gah: GahEval,
-    /// δ instead of the model config's (the GAH-weight analysis).
-    #[serde(default)]
-    pub gah_delta: Option<f64>,
     /// The instruction the agent is given (the unimodal ablation of Thomason et al., 2019):
     /// the episode's own, none, or another episode's.
     /// (Not written when `given`, so a run directory from before the switch still resumes.)
@@ -184,6 +181,20 @@ pub enum GahEval {
     Noise,
 }
 
+impl GahEval {
+    /// The decisions' [`GahMode`] for a model whose config says `gah_use`; `noise_seed` draws
+    /// the noise map's shuffle (`noise`).
+    pub fn mode(self, gah_use: GahUse, noise_seed: u64) -> GahMode {
+        match self {
+            GahEval::Model if gah_use == GahUse::Off => GahMode::Off,
+            GahEval::Model | GahEval::On => GahMode::Fused,
+            GahEval::Off => GahMode::Off,
+            GahEval::Only => GahMode::Only,
+            GahEval::Noise => GahMode::Noise(noise_seed),
+        }
+    }
+}
+
 impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
@@ -194,7 +205,6 @@ impl Default for EvalConfig {
             seed: 0,
             expert: Default::default(),
             gah: GahEval::Model,
-            gah_delta: None,
             instruction: InstructionEval::Given,
         }
     }
@@ -206,7 +216,6 @@ pub struct Runner<'a, S: Simulator = BridgeSimulator> {
     agent: Option<&'a Agent>,
     kind: AgentKind,
     cfg: EvalConfig,
-    use_gah: bool,
     graphs: ViewpointGraphs,
     wp: WaypointConfig,
     pano: Panorama,
@@ -255,20 +264,12 @@ impl<'a, S: Simulator> Runner<'a, S> {
         let wp = agent
             .map(|a| a.model_cfg.waypoint.clone())
             .unwrap_or_default();
-        let use_gah = match cfg.gah {
-            GahEval::Model => {
-                agent.is_some_and(|a| a.model_cfg.gah_use != crate::model::booster::GahUse::Off)
-            }
-            GahEval::Off => false,
-            GahEval::On | GahEval::Only | GahEval::Noise => true,
-        };
         let pano = Panorama::new(sim.config());
         Ok(Runner {
             sim,
             agent,
             kind,
             cfg,
-            use_gah,
             graphs: ViewpointGraphs::new(data),
             wp,
             pano,
@@ -377,7 +378,6 @@ impl<'a, S: Simulator> Runner<'a, S> {
                     text,
                     senses,
                     cfg: &self.cfg,
-                    use_gah: self.use_gah,
                     seed,
                     records,
                 };
@@ -456,7 +456,6 @@ struct BoosterNav<'r> {
     text: EncodedText,
     senses: Senses<'r>,
     cfg: &'r EvalConfig,
-    use_gah: bool,
     seed: u64,
     records: &'r mut Vec<DecisionRecord>,
 }
@@ -482,14 +481,13 @@ impl Navigator for BoosterNav<'_> {
             s.pano,
             pose,
             crate::model::booster::DecideOptions {
-                use_gah: self.use_gah,
-                gah_only: self.cfg.gah == GahEval::Only,
+                gah: self
+                    .cfg
+                    .gah
+                    .mode(self.agent.model_cfg.gah_use, self.seed ^ ((t as u64) << 32)),
                 given: oracle.as_deref(),
                 perturb,
                 expert: self.cfg.expert,
-                gah_delta: self.cfg.gah_delta,
-                gah_noise: (self.cfg.gah == GahEval::Noise)
-                    .then_some(self.seed ^ ((t as u64) << 32)),
             },
         )?;
         let g: Vec<f32> = out.logits.graph.to_vec1()?;

@@ -308,7 +308,8 @@ impl Agent {
 
     /// Loads trained weights; refuses a checkpoint made with another config. `model.gah_use`
     /// is not compared: it says whether fine-tuning ran the GAH, and evaluation uses it either
-    /// way (`eval --gah` decides); nor is `model.mlm_context`, a pretraining task's input that
+    /// way (`eval --gah` decides); nor is `model.gah.delta`, the fusion weight (no weight
+    /// depends on it: the GAH-weight analysis sets it at evaluation); nor is `model.mlm_context`, a pretraining task's input that
     /// navigation never reads (the language-to-vision layers it adds are left unread); nor
     /// `model.goal_room` and `model.landmark`, pretraining heads navigation never reads; nor
     /// `model.dropout`, which acts in training passes only and changes no weight.
@@ -319,6 +320,7 @@ impl Agent {
             Some(&self.config_json()),
             &[
                 "model.gah_use",
+                "model.gah.delta",
                 "model.mlm_context",
                 "model.goal_room",
                 "model.landmark",
@@ -349,6 +351,7 @@ impl Agent {
             Some(&self.config_json()),
             &[
                 "model.gah_use",
+                "model.gah.delta",
                 "model.ablation",
                 "model.mlm_context",
                 "model.goal_room",
@@ -449,10 +452,10 @@ impl Agent {
         text: &EncodedText,
         pano: &Panorama,
         pose: Pose,
-        use_gah: bool,
+        gah: super::booster::GahMode,
     ) -> Result<(Decision, PassOutput)> {
         let obs = self.observe(pano, pose)?;
-        Ok(self.net.decide(mem, text, &obs, use_gah, false)?)
+        Ok(self.net.decide(mem, text, &obs, gah)?)
     }
 }
 

@@ -35,21 +35,32 @@ pub type Perturb<'a> = &'a mut dyn FnMut(&mut Vec<Candidate>);
 /// How [`StBooster::decide_with`] decides.
 #[derive(Default)]
 pub struct DecideOptions<'a> {
-    /// Run stage 1 and fuse the GAH.
-    pub use_gah: bool,
-    /// Choose the top waypoint of `Ĥ` instead of the policy (analysis).
-    pub gah_only: bool,
+    /// What the decision does with the GAH (stage 1).
+    pub gah: GahMode,
     /// Candidates from outside (oracle waypoints) instead of the predictor's.
     pub given: Option<&'a [Candidate]>,
     /// Applied to the final candidates before they enter the map.
     pub perturb: Option<Perturb<'a>>,
     /// Which expert decides (the paper's rule over both by default).
     pub expert: super::policy::Expert,
-    /// The fusion weight δ instead of the config's (the GAH-weight analysis).
-    pub gah_delta: Option<f64>,
-    /// Replace the GAH by a noise map of the same magnitude (its values shuffled over the cells
-    /// by this seed) before fusion: the GAH analysis' control.
-    pub gah_noise: Option<u64>,
+}
+
+/// What one decision does with the goal-aware heatmap: the one form of the GAH switch that
+/// Algorithm 1 reads. [`GahUse`] (when training runs it) and `eval --gah` resolve to it; the
+/// fusion weight δ is always `model.gah.delta`. Candidates given from outside (oracle
+/// waypoints) skip stage 1 whatever the mode: there is no predictor heatmap to fuse with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GahMode {
+    /// Stage 1 skipped: the predictor's candidates as they are (`ŵ = w`).
+    #[default]
+    Off,
+    /// Stage 1, then `Ĥ = δ·H + P` and the second pass on its waypoints (Algorithm 1).
+    Fused,
+    /// As `Fused` with the GAH's values shuffled over its cells by this seed before fusion: a
+    /// noise map of the same magnitude (the GAH analysis' control).
+    Noise(u64),
+    /// As `Fused`, then the top waypoint of `Ĥ` is chosen instead of the policy (analysis).
+    Only,
 }
 
 /// Where the GAH is used (SPEC §3 config switches).
@@ -702,24 +713,20 @@ impl StBooster {
         Ok((cur, cands, outs))
     }
 
-    /// Algorithm 1 for one decision. `use_gah`: run stage 1 and fuse the GAH (evaluation with
-    /// [`GahUse::EvalOnly`] or [`GahUse::AlsoFinetune`]); `gah_only`: choose the top waypoint of
-    /// `Ĥ` instead of the policy (analysis).
+    /// Algorithm 1 for one decision, the GAH used as `gah` says.
     pub fn decide(
         &self,
         mem: &mut Memory,
         text: &EncodedText,
         obs: &Observation,
-        use_gah: bool,
-        gah_only: bool,
+        gah: GahMode,
     ) -> Result<(Decision, PassOutput)> {
         self.decide_with(
             mem,
             text,
             obs,
             DecideOptions {
-                use_gah,
-                gah_only,
+                gah,
                 ..Default::default()
             },
         )
@@ -737,13 +744,10 @@ impl StBooster {
         opts: DecideOptions,
     ) -> Result<(Decision, PassOutput)> {
         let DecideOptions {
-            use_gah,
-            gah_only,
+            gah,
             given,
             perturb,
             expert,
-            gah_delta,
-            gah_noise,
         } = opts;
         let (views, p) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
@@ -752,13 +756,9 @@ impl StBooster {
             Some(c) => c.to_vec(),
             None => nms(&p_v, &self.cfg.waypoint)?,
         };
-        let (use_gah, gah_only) = if given.is_some() {
-            (false, false)
-        } else {
-            (use_gah, gah_only)
-        };
+        let gah = if given.is_some() { GahMode::Off } else { gah };
         let step = mem.step;
-        let (fused, gah) = if use_gah || gah_only {
+        let (fused, gah_map) = if gah != GahMode::Off {
             let (mut t1, mut g1) = (mem.topo.clone(), mem.grid.clone());
             let (cur1, cands1) = self.update(&mut t1, &mut g1, obs, &views_v, &w, step)?;
             let s1 = self.pass(
@@ -775,13 +775,13 @@ impl StBooster {
                 text,
             )?;
             let mut h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
-            if let Some(seed) = gah_noise {
+            if let GahMode::Noise(seed) = gah {
                 use rand::seq::SliceRandom;
                 use rand::SeedableRng;
                 h.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
             }
             let polar = polar_resample(&h, &self.gah_grid, &self.cfg.waypoint)?;
-            let hat = fuse(&polar, &p_v, gah_delta.unwrap_or(self.cfg.gah.delta))?;
+            let hat = fuse(&polar, &p_v, self.cfg.gah.delta)?;
             (nms(&hat, &self.cfg.waypoint)?, Some(h))
         } else {
             (w.clone(), None)
@@ -794,7 +794,7 @@ impl StBooster {
         let (cur, cands, mut outs) =
             self.update_and_pass(mem, &[text], obs, &views, &views_v, &fused)?;
         let out = outs.remove(0);
-        let chosen = if gah_only {
+        let chosen = if gah == GahMode::Only {
             cands
                 .nodes
                 .first()
@@ -829,7 +829,7 @@ impl StBooster {
                 choice,
                 gamma,
                 stop_prob,
-                gah,
+                gah: gah_map,
             },
             out,
         ))
@@ -902,7 +902,7 @@ mod tests {
         let mut mem = net.memory();
         let t = text(&cfg);
         let (d1, out1) = net
-            .decide(&mut mem, &t, &obs(0.0, 0.0, 0.0, 1, &cfg), true, false)
+            .decide(&mut mem, &t, &obs(0.0, 0.0, 0.0, 1, &cfg), GahMode::Fused)
             .unwrap();
         assert_eq!(d1.step, 0);
         assert!(!d1.candidates.is_empty() && d1.candidates.len() <= 5);
@@ -917,7 +917,7 @@ mod tests {
             assert_eq!(mem.topo.node(node).unwrap().kind, NodeKind::Ghost);
         }
         let (d2, _) = net
-            .decide(&mut mem, &t, &obs(0.0, -1.5, 0.3, 2, &cfg), true, false)
+            .decide(&mut mem, &t, &obs(0.0, -1.5, 0.3, 2, &cfg), GahMode::Fused)
             .unwrap();
         assert_eq!(d2.step, 1);
         assert_eq!(mem.topo.visited().len(), 2);
@@ -929,7 +929,7 @@ mod tests {
             StBooster::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &c0).unwrap();
         let mut m0 = net0.memory();
         let (d, _) = net0
-            .decide(&mut m0, &t, &obs(0.0, 0.0, 0.0, 1, &c0), true, false)
+            .decide(&mut m0, &t, &obs(0.0, 0.0, 0.0, 1, &c0), GahMode::Fused)
             .unwrap();
         assert_eq!(d.candidates, d.fused_candidates);
     }
@@ -947,10 +947,10 @@ mod tests {
             let net = StBooster::new(vb, &cfg).unwrap();
             let mut mem = net.memory();
             let t = text(&cfg);
-            net.decide(&mut mem, &t, &obs(0.0, 0.0, 0.0, 1, &cfg), false, false)
+            net.decide(&mut mem, &t, &obs(0.0, 0.0, 0.0, 1, &cfg), GahMode::Off)
                 .unwrap();
             let (d, out) = net
-                .decide(&mut mem, &t, &obs(0.0, -1.0, 0.2, 2, &cfg), false, false)
+                .decide(&mut mem, &t, &obs(0.0, -1.0, 0.2, 2, &cfg), GahMode::Off)
                 .unwrap();
             let grads = out.logits.fused.sum_all().unwrap().backward().unwrap();
             let reached = |part: &str| {
@@ -1051,7 +1051,7 @@ mod tests {
             };
             let mut mem = net.memory();
             let (d, out) = net
-                .decide(&mut mem, &t, &obs(1.0, 2.0, 0.5, 3, &cfg), true, false)
+                .decide(&mut mem, &t, &obs(1.0, 2.0, 0.5, 3, &cfg), GahMode::Fused)
                 .unwrap();
             (
                 format!("{:?} {:?} {}", d.choice, d.fused_candidates, d.gamma),

@@ -33,7 +33,9 @@ use crate::episode::{
 use crate::eval::record::Summary;
 use crate::eval::run::{EvalConfig, Runner};
 use crate::model::agent::Agent;
-use crate::model::booster::{Choice, DecideOptions, EncodedText, GahUse, Memory, Observation};
+use crate::model::booster::{
+    Choice, DecideOptions, EncodedText, GahMode, GahUse, Memory, Observation,
+};
 use crate::model::nn::softmax;
 use crate::model::topo_map::{NodeId, TopoMap, STOP};
 
@@ -93,7 +95,8 @@ struct Student<'r> {
     env: EnvDrop,
     graphs: &'r mut ViewpointGraphs,
     aux: Option<NodeAuxRun<'r>>,
-    use_gah: bool,
+    /// The GAH in fine-tuning's decisions (`model.gah_use = "also_finetune"`: fused).
+    gah: GahMode,
     terms: Vec<candle_core::Tensor>,
     correct: usize,
     sim_s: f64,
@@ -133,7 +136,7 @@ impl Navigator for Student<'_> {
             &self.text,
             &obs,
             DecideOptions {
-                use_gah: self.use_gah && given.is_none(),
+                gah: self.gah,
                 given: given.as_deref(),
                 ..Default::default()
             },
@@ -238,7 +241,11 @@ fn run_episode(
         env: EnvDrop::new(tcfg.env_dropout)?,
         graphs,
         aux,
-        use_gah: agent.model_cfg.gah_use == GahUse::AlsoFinetune,
+        gah: if agent.model_cfg.gah_use == GahUse::AlsoFinetune {
+            GahMode::Fused
+        } else {
+            GahMode::Off
+        },
         terms: vec![],
         correct: 0,
         sim_s,
