@@ -44,6 +44,8 @@ enum Command {
     BenchModel(bench::BenchModelArgs),
     /// Run evaluation episodes: metrics.json, episodes.jsonl (resumable).
     Eval(eval::EvalArgs),
+    /// Join the shard directories of one `eval --shard` run into one run directory.
+    Merge(eval::MergeArgs),
     /// Run a regression suite against its golden metrics; non-zero exit on a regression.
     Regress(regress::RegressArgs),
     /// Write a checkpoint of the untrained model (pretrained encoders, freshly initialised
@@ -114,6 +116,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench(a) => bench::bench(a),
         Command::BenchModel(a) => bench::bench_models(a),
         Command::Eval(a) => eval::eval(a),
+        Command::Merge(a) => eval::merge(a),
         Command::EvalWorker(a) => eval::eval_worker(a),
         Command::Regress(a) => regress::regress(a),
         Command::InitCheckpoint { config, out } => train::init_checkpoint(config, &out),

@@ -1031,3 +1031,124 @@ fn sigterm_stops_a_run_like_ctrl_c_and_marks_it_incomplete() {
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(m["complete"], serde_json::json!(false), "{m}");
 }
+
+/// `eval --shard` and `merge`: two shards, one told its index by a Slurm job array's variables
+/// and one by a Kubernetes Indexed Job's, merge into the unsharded run's files byte for byte;
+/// shards of another run, a shard given twice and a missing shard are refused by name.
+#[test]
+fn two_shards_merged_equal_the_unsharded_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "--agent",
+        "teacher",
+        "--candidates",
+        "oracle",
+        "--episodes",
+        "6",
+    ];
+    let full = dir.path().join("full");
+    eval(&args, small_data(), &full);
+    let shard = |env: &[(&str, &str)], spec: &str, out: &Path| {
+        let mut c = stbooster();
+        for k in [
+            "SLURM_ARRAY_TASK_ID",
+            "SLURM_ARRAY_TASK_MIN",
+            "SLURM_ARRAY_TASK_COUNT",
+            "JOB_COMPLETION_INDEX",
+        ] {
+            c.env_remove(k);
+        }
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        let res = c
+            .arg("eval")
+            .args(args)
+            .args(["--shard", spec, "--data"])
+            .arg(small_data())
+            .arg("--out")
+            .arg(out)
+            .args(["--log", "warn"])
+            .output()
+            .unwrap();
+        assert!(
+            res.status.success(),
+            "{}",
+            String::from_utf8_lossy(&res.stderr)
+        );
+    };
+    let (s0, s1) = (dir.path().join("s0"), dir.path().join("s1"));
+    shard(&[("JOB_COMPLETION_INDEX", "0")], "2", &s0);
+    shard(
+        &[
+            ("SLURM_ARRAY_TASK_ID", "2"),
+            ("SLURM_ARRAY_TASK_MIN", "1"),
+            ("SLURM_ARRAY_TASK_COUNT", "2"),
+        ],
+        "auto",
+        &s1,
+    );
+    let (n0, n1) = (records(&s0).len(), records(&s1).len());
+    assert_eq!((n0, n1), (3, 3));
+    let merged = dir.path().join("merged");
+    let merge = |dirs: &[&Path]| {
+        stbooster()
+            .arg("merge")
+            .arg(&merged)
+            .args(dirs)
+            .output()
+            .unwrap()
+    };
+    let res = merge(&[&s1, &s0]);
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    for f in ["run.json", "episodes.jsonl", "metrics.json", "report.md"] {
+        assert_eq!(
+            std::fs::read(full.join(f)).unwrap(),
+            std::fs::read(merged.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    let pictures = |d: &Path| {
+        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d.join("pictures"))
+            .unwrap()
+            .map(|e| {
+                let e = e.unwrap();
+                (
+                    e.file_name().to_string_lossy().into_owned(),
+                    std::fs::read(e.path()).unwrap(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(pictures(&full), pictures(&merged));
+    // the merged directory is the unsharded run: eval into it finds every episode done
+    eval(&args, small_data(), &merged);
+    assert_eq!(
+        std::fs::read(full.join("episodes.jsonl")).unwrap(),
+        std::fs::read(merged.join("episodes.jsonl")).unwrap()
+    );
+    let fails = |dirs: &[&Path], says: &str| {
+        let res = merge(dirs);
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success() && err.contains(says), "{says}: {err}");
+    };
+    fails(&[&s0], "shard 1/2 is missing");
+    fails(&[&s0, &s0], "are both shard 0/2");
+    fails(&[&s0, &full], "was not made with --shard");
+    let other = dir.path().join("other");
+    let mut seeded = args.to_vec();
+    seeded.extend(["--seed", "5", "--shard", "1/2"]);
+    eval(&seeded, small_data(), &other);
+    fails(&[&s0, &other], "are shards of different runs");
+    // a shard that was stopped before its last episode
+    let lines = std::fs::read_to_string(s1.join("episodes.jsonl")).unwrap();
+    let cut: String = lines.lines().take(2).map(|l| format!("{l}\n")).collect();
+    std::fs::write(s1.join("episodes.jsonl"), cut).unwrap();
+    fails(&[&s0, &s1], "is partial: 1 of its episodes have no record");
+}

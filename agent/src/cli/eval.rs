@@ -65,6 +65,44 @@ pub struct EvalArgs {
     /// `--out`, then `sweep.json` and `sweep.png` there.
     #[arg(long)]
     pub sweep: Option<String>,
+    /// Run one shard of the selected episodes into `--out`: `K/N` (the K-th of N, from 0),
+    /// `N` (the index from a Slurm job array's `SLURM_ARRAY_TASK_ID` or a Kubernetes Indexed
+    /// Job's `JOB_COMPLETION_INDEX`) or `auto` (index and count from the Slurm job array).
+    /// The slices are grouped by scene; `stbooster merge` joins the shards (docs/CLUSTER.md).
+    #[arg(long)]
+    pub shard: Option<String>,
+}
+
+/// `stbooster merge`: the shards of one `eval --shard` run joined into one run directory.
+#[derive(Args, Debug, Clone)]
+pub struct MergeArgs {
+    /// The merged run directory (`run.json`, `episodes.jsonl`, `metrics.json`, `report.md`,
+    /// `pictures/`, as an unsharded run writes them).
+    pub out: PathBuf,
+    /// The shard directories, all N of them, in any order.
+    #[arg(required = true)]
+    pub shards: Vec<PathBuf>,
+}
+
+pub fn merge(a: MergeArgs) -> Result<ExitCode> {
+    let (s, recs, identity) = stbooster::eval::shard::merge(&a.out, &a.shards)?;
+    let expert: stbooster::model::policy::Expert =
+        serde_json::from_value(identity["config"]["eval"]["expert"].clone()).unwrap_or_default();
+    stbooster::eval::report::write_report(&a.out, &s, &recs, expert)?;
+    println!(
+        "merged {} shards: {} on {} ({} episodes): SR {:.1}%, SPL {:.1}%\nwrote {}/{{run.json, metrics.json, episodes.jsonl, report.md}}",
+        a.shards.len(),
+        s.agent,
+        s.split,
+        s.episodes,
+        s.SR * 100.0,
+        s.SPL * 100.0,
+        a.out.display()
+    );
+    if let Some(problem) = s.problem() {
+        bail!("{}: {problem}", a.out.display());
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
@@ -138,6 +176,8 @@ struct Prepared {
     agent: Option<stbooster::model::agent::Agent>,
     /// FNV-1a of the checkpoint file when the run uses it.
     checkpoint_fnv: Option<String>,
+    /// `--shard`: this run's shard, and the whole selection's episode ids in order.
+    shard: Option<(stbooster::eval::shard::Shard, Vec<String>)>,
 }
 
 impl Prepared {
@@ -245,6 +285,19 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
         // habitat-sim loads a scene's .glb on every scene change: each scene's episodes together
         stbooster_scenes::episodes::group_by_scene(&mut selected, &file.episodes);
     }
+    let shard = match &a.shard {
+        Some(spec) => {
+            let shard = stbooster::eval::shard::Shard::resolve(spec, &|k| std::env::var(k).ok())?;
+            let ids = selected
+                .iter()
+                .map(|&i| file.episodes[i].episode_id.to_string())
+                .collect();
+            selected = shard.slice(&selected, &file.episodes)?;
+            tracing::info!(%shard, episodes = selected.len(), "shard");
+            Some((shard, ids))
+        }
+        None => None,
+    };
     if cfg.sim.backend == stbooster_simbridge::BackendKind::Habitat
         && cfg.eval.candidates == CandidateSource::Oracle
         && a.agent != AgentKind::ShortestPath
@@ -325,6 +378,7 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
         selected,
         agent,
         checkpoint_fnv,
+        shard,
     })
 }
 
@@ -364,14 +418,17 @@ pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
     runner.set_disturb(p.cfg.disturb.clone());
     // what this run is: a rerun into the same directory must be the same run to resume it
-    RunIdentity::new(
+    let mut identity = RunIdentity::new(
         &a.split,
         a.agent.name(),
         a.checkpoint.as_deref(),
         p.checkpoint_fnv.as_deref(),
         &p.cfg,
-    )?
-    .claim(&a.out)?;
+    )?;
+    if let Some((shard, ids)) = &p.shard {
+        identity = identity.sharded(*shard, ids);
+    }
+    identity.claim(&a.out)?;
     let mut run = RunDir::open(&a.out)?;
     let done = run.finished_ids();
     let todo: Vec<_> = eps

@@ -70,6 +70,7 @@ pub fn regress(a: RegressArgs) -> Result<ExitCode> {
             episode_timeout_s: 900,
             set: vec![],
             sweep: None,
+            shard: None,
         };
         tracing::info!(case = %case.name, "running");
         let s = run_eval(&args).with_context(|| format!("regression case {}", case.name))?;

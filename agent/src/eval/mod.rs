@@ -9,6 +9,7 @@ pub mod record;
 pub mod regress;
 pub mod report;
 pub mod run;
+pub mod shard;
 pub mod sweep;
 pub mod workers;
 

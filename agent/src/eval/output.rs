@@ -26,7 +26,14 @@ pub struct RunIdentity {
 
 impl RunIdentity {
     /// The fields of `run.json`, compared in this order (the first that differs is named).
-    const FIELDS: [&'static str; 5] = ["split", "agent", "checkpoint", "checkpoint_fnv", "config"];
+    const FIELDS: [&'static str; 6] = [
+        "split",
+        "agent",
+        "checkpoint",
+        "checkpoint_fnv",
+        "config",
+        "shard",
+    ];
 
     /// `checkpoint_fnv`: FNV-1a of the checkpoint file's bytes when the run reads it; `config`:
     /// the resolved config, whose `[train]` table is left out (an evaluation reads none of it).
@@ -51,6 +58,28 @@ impl RunIdentity {
                 "config": config,
             }),
         })
+    }
+
+    /// This run's shard `shard` (`eval --shard`): `run.json` gains `shard`, with the whole
+    /// run's `selection` (episode ids in its order), which `merge` checks the shards cover.
+    pub fn sharded(mut self, shard: super::shard::Shard, selection: &[String]) -> RunIdentity {
+        if let Some(m) = self.value.as_object_mut() {
+            let info = super::shard::ShardInfo {
+                index: shard.index,
+                count: shard.count,
+                selection: selection.to_vec(),
+            };
+            m.insert(
+                "shard".into(),
+                serde_json::to_value(info).unwrap_or_default(),
+            );
+        }
+        self
+    }
+
+    /// The identity a `run.json` holds (`merge`: the shards' without their `shard`).
+    pub(crate) fn from_value(value: serde_json::Value) -> RunIdentity {
+        RunIdentity { value }
     }
 
     /// Claims `dir` for this run: writes `dir/run.json` when there is none (a new run), and
