@@ -2,23 +2,61 @@
 //! and what draws them: discs, lines and text in DejaVu Sans (shipped in `assets/fonts/`,
 //! embedded in the binary; no system font is read).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ab_glyph::{point, Font, FontRef, PxScale, ScaleFont};
-use anyhow::{Context, Result};
 use image::{Rgb, RgbImage};
 use stbooster_scenes::episodes::write_atomic;
 use stbooster_simbridge::{Panorama, TopDown, VIEWS};
 
+/// What went wrong writing or drawing a picture, a plot or an array.
+#[derive(Debug, thiserror::Error)]
+pub enum PictureError {
+    #[error("npy {}: shape {shape:?} does not match {values} values", path.display())]
+    NpyShape {
+        path: PathBuf,
+        shape: Vec<usize>,
+        values: usize,
+    },
+    #[error("encoding {}: {source}", path.display())]
+    Encode {
+        path: PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
+    /// Writing the file (atomically: the scenes crate's `write_atomic` names it).
+    #[error(transparent)]
+    Write(#[from] stbooster_scenes::SceneError),
+    #[error("assets/fonts/DejaVuSans.ttf (embedded): {0}")]
+    Font(String),
+    /// plotters could not draw a chart (`what` names it).
+    #[error("drawing {what}: {message}")]
+    Draw { what: String, message: String },
+}
+
+impl<E: std::error::Error + Send + Sync> From<plotters::drawing::DrawingAreaErrorKind<E>>
+    for PictureError
+{
+    fn from(e: plotters::drawing::DrawingAreaErrorKind<E>) -> Self {
+        PictureError::Draw {
+            what: "a chart".into(),
+            message: e.to_string(),
+        }
+    }
+}
+
+type Result<T, E = PictureError> = std::result::Result<T, E>;
+
 /// Writes an `f32` array in NumPy's `.npy` format (version 1.0, little-endian, C order).
 pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
-    anyhow::ensure!(
-        shape.iter().product::<usize>() == data.len(),
-        "npy {}: shape {shape:?} does not match {} values",
-        path.display(),
-        data.len()
-    );
+    if shape.iter().product::<usize>() != data.len() {
+        return Err(PictureError::NpyShape {
+            path: path.to_path_buf(),
+            shape: shape.to_vec(),
+            values: data.len(),
+        });
+    }
     let dims = shape
         .iter()
         .map(|d| d.to_string())
@@ -41,15 +79,18 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
     for v in data {
         out.extend_from_slice(&v.to_le_bytes());
     }
-    write_atomic(path, &out).with_context(|| format!("writing {}", path.display()))
+    Ok(write_atomic(path, &out)?)
 }
 
 /// Encodes an image as PNG and writes it atomically.
 pub fn save_png(path: &Path, img: &RgbImage) -> Result<()> {
     let mut bytes = std::io::Cursor::new(Vec::new());
     img.write_to(&mut bytes, image::ImageFormat::Png)
-        .with_context(|| format!("encoding {}", path.display()))?;
-    write_atomic(path, bytes.get_ref()).with_context(|| format!("writing {}", path.display()))
+        .map_err(|source| PictureError::Encode {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    Ok(write_atomic(path, bytes.get_ref())?)
 }
 
 /// View `i` of the panorama as an image.
@@ -198,7 +239,7 @@ pub fn font() -> Result<&'static FontRef<'static>> {
     static FONT: OnceLock<std::result::Result<FontRef<'static>, String>> = OnceLock::new();
     FONT.get_or_init(|| FontRef::try_from_slice(DEJAVU_SANS).map_err(|e| e.to_string()))
         .as_ref()
-        .map_err(|e| anyhow::anyhow!("assets/fonts/DejaVuSans.ttf (embedded): {e}"))
+        .map_err(|e| PictureError::Font(e.clone()))
 }
 
 /// Registers [`DEJAVU_SANS`] with plotters as [`PLOT_FONT`] (once; later calls return the first
@@ -209,10 +250,11 @@ pub fn plot_font() -> Result<&'static str> {
         plotters::style::register_font(PLOT_FONT, plotters::style::FontStyle::Normal, DEJAVU_SANS)
             .is_ok()
     });
-    anyhow::ensure!(
-        ok,
-        "assets/fonts/DejaVuSans.ttf (embedded): plotters could not register it as {PLOT_FONT:?}"
-    );
+    if !ok {
+        return Err(PictureError::Font(format!(
+            "plotters could not register it as {PLOT_FONT:?}"
+        )));
+    }
     Ok(PLOT_FONT)
 }
 

@@ -51,9 +51,18 @@ pub enum EvalError {
     /// `instruction = "other"` on a split of fewer than two episodes.
     #[error("instruction = \"other\" needs a split of two episodes or more (this one has {episodes}): each episode takes another's instruction")]
     OtherInstruction { episodes: usize },
+    /// `sweep.json` is there but holds no sweep rows.
+    #[error("{}: not a sweep file: {error}", path.display())]
+    SweepFile {
+        path: PathBuf,
+        error: serde_json::Error,
+    },
     /// Writing a file atomically (the scenes crate's `write_atomic` names it).
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// Drawing or writing a picture or a plot.
+    #[error(transparent)]
+    Picture(#[from] crate::io::PictureError),
 }
 
 impl EvalError {

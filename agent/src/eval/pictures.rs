@@ -12,12 +12,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
 use image::{Rgb, RgbImage};
 use stbooster_simbridge::TopDown;
 
 use super::record::{DecisionRecord, EpisodeRecord};
-use crate::io::{disc, draw_text, line, save_png, topdown_image};
+use crate::io::{disc, draw_text, line, save_png, topdown_image, PictureError};
 use crate::model::frame::world_to_ego;
 use crate::model::grid_map::GridConfig;
 
@@ -137,7 +136,7 @@ pub fn write_episode_picture(
     goal: [f64; 3],
     goal_radius_m: f64,
     rec: &EpisodeRecord,
-) -> Result<PathBuf> {
+) -> Result<PathBuf, PictureError> {
     let path = picture_path(dir, &rec.episode_id);
     save_png(
         &path,

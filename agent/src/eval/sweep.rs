@@ -5,14 +5,14 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result};
 use image::RgbImage;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use stbooster_scenes::episodes::write_atomic;
 
 use super::record::Summary;
-use crate::io::{plot_font, save_png};
+use super::EvalError;
+use crate::io::{plot_font, save_png, PictureError};
 
 /// One row of `sweep.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -27,11 +27,15 @@ pub struct SweepRow {
 
 /// Merges `rows` into `dir/sweep.json` (replacing rows of the same label, key and level) and
 /// redraws `dir/sweep.png` for `key`.
-pub fn write_sweep(dir: &Path, key: &str, rows: &[SweepRow]) -> Result<Vec<SweepRow>> {
+pub fn write_sweep(dir: &Path, key: &str, rows: &[SweepRow]) -> Result<Vec<SweepRow>, EvalError> {
     let path = dir.join("sweep.json");
     let mut all: Vec<SweepRow> = if path.is_file() {
-        serde_json::from_str(&std::fs::read_to_string(&path)?)
-            .with_context(|| format!("{}: not a sweep file", path.display()))?
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| EvalError::io("reading", &path, e))?;
+        serde_json::from_str(&text).map_err(|error| EvalError::SweepFile {
+            path: path.clone(),
+            error,
+        })?
     } else {
         vec![]
     };
@@ -48,7 +52,9 @@ pub fn write_sweep(dir: &Path, key: &str, rows: &[SweepRow]) -> Result<Vec<Sweep
     });
     write_atomic(
         &path,
-        (serde_json::to_string_pretty(&all)? + "\n").as_bytes(),
+        (serde_json::to_string_pretty(&all).map_err(|e| EvalError::serialise("sweep.json", e))?
+            + "\n")
+            .as_bytes(),
     )?;
     let img = plot(key, &all)?;
     save_png(&dir.join("sweep.png"), &img)?;
@@ -71,7 +77,7 @@ const LEGEND_H: u32 = 30;
 
 /// SR (left) and SPL (right) in percent against the level of `key`, one line with its points
 /// per label, the labels' colours in a strip below ([`SIZE`]).
-pub fn plot(key: &str, rows: &[SweepRow]) -> Result<RgbImage> {
+pub fn plot(key: &str, rows: &[SweepRow]) -> Result<RgbImage, PictureError> {
     let font = plot_font()?;
     let (w, h) = SIZE;
     let rows: Vec<&SweepRow> = rows.iter().filter(|r| r.key == key).collect();
@@ -145,8 +151,10 @@ pub fn plot(key: &str, rows: &[SweepRow]) -> Result<RgbImage> {
         }
         root.present()?;
     }
-    RgbImage::from_raw(w, h, buf)
-        .ok_or_else(|| anyhow::anyhow!("sweep plot of {key}: buffer is not {w} × {h} RGB"))
+    RgbImage::from_raw(w, h, buf).ok_or_else(|| PictureError::Draw {
+        what: format!("the sweep plot of {key}"),
+        message: format!("its buffer is not {w} × {h} RGB"),
+    })
 }
 
 #[cfg(test)]

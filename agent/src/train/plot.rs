@@ -7,7 +7,7 @@ use image::RgbImage;
 use plotters::prelude::*;
 
 use super::state::{read_log, Result, TrainError, LOG};
-use crate::io::{plot_font, save_png};
+use crate::io::{plot_font, save_png, PictureError};
 
 /// Size of each plot, pixels.
 pub const SIZE: (u32, u32) = (640, 320);
@@ -83,7 +83,11 @@ pub fn tick_label(v: f64, span: f64) -> String {
 
 /// Draws one curve ([`SIZE`]): the raw points in [`RAW`], their moving average over `window`
 /// points in [`AVERAGE`], axes with ticks, the iteration below and `key` as the title.
-pub fn draw(key: &str, pts: &[(f64, f64)], window: usize) -> anyhow::Result<RgbImage> {
+pub fn draw(
+    key: &str,
+    pts: &[(f64, f64)],
+    window: usize,
+) -> std::result::Result<RgbImage, PictureError> {
     let font = plot_font()?;
     let (w, h) = SIZE;
     let (xmin, xmax) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
@@ -144,8 +148,10 @@ pub fn draw(key: &str, pts: &[(f64, f64)], window: usize) -> anyhow::Result<RgbI
             .draw()?;
         root.present()?;
     }
-    RgbImage::from_raw(w, h, buf)
-        .ok_or_else(|| anyhow::anyhow!("plot of {key}: buffer is not {w} × {h} RGB"))
+    RgbImage::from_raw(w, h, buf).ok_or_else(|| PictureError::Draw {
+        what: format!("the plot of {key}"),
+        message: format!("its buffer is not {w} × {h} RGB"),
+    })
 }
 
 /// Redraws `dir/plots/*.png` from `dir/train.jsonl`; returns the files written.
@@ -161,7 +167,7 @@ pub fn write_plots(dir: &Path) -> Result<Vec<PathBuf>> {
         let p = dir.join("plots").join(format!("{key}.png"));
         draw(key, &pts, window)
             .and_then(|img| save_png(&p, &img))
-            .map_err(|e| TrainError::Invalid(format!("{}: {e:#}", p.display())))?;
+            .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
         out.push(p);
     }
     Ok(out)
