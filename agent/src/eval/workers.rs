@@ -16,9 +16,32 @@ use std::sync::mpsc::{channel, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
-
 use super::record::EpisodeRecord;
+
+/// What stops a parallel evaluation (an episode's own failure is recorded, not this).
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// Setting up the worker protocol or a worker's pipes (`doing` says which).
+    #[error("{doing}: {source}")]
+    Io {
+        doing: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A worker's first line was not `ready`.
+    #[error("worker slot {slot}: the worker said {line:?} instead of `ready`")]
+    NotReady { slot: usize, line: String },
+    /// A worker said nothing within the start-up time.
+    #[error("worker slot {slot}: the worker did not start within {seconds} s")]
+    Startup { slot: usize, seconds: u64 },
+}
+
+type Result<T, E = WorkerError> = std::result::Result<T, E>;
+
+fn io(doing: impl Into<String>) -> impl FnOnce(std::io::Error) -> WorkerError {
+    let doing = doing.into();
+    move |source| WorkerError::Io { doing, source }
+}
 
 /// The worker's side of the protocol: takes the process's stdout (the pipe to the parent) as
 /// the protocol's own file descriptor and points fd 1 at stderr, so that nothing printed later,
@@ -28,17 +51,18 @@ pub fn protocol_output() -> Result<std::fs::File> {
     use std::os::fd::AsFd;
     let stdout = std::io::stdout();
     let mut lock = stdout.lock();
-    lock.flush().context("flushing stdout")?;
+    lock.flush().map_err(io("flushing stdout"))?;
     // a duplicate at fd >= 3, close-on-exec: a subprocess the backend starts does not get it
     let proto = lock
         .as_fd()
         .try_clone_to_owned()
-        .context("duplicating stdout for the worker protocol")?;
+        .map_err(io("duplicating stdout for the worker protocol"))?;
     // SAFETY: dup2 takes two plain descriptor numbers; fds 1 and 2 are this process's standard
     // streams and stay open, and fd 1's Rust handle (`lock`) is flushed and held meanwhile.
     if unsafe { libc::dup2(libc::STDERR_FILENO, libc::STDOUT_FILENO) } < 0 {
-        return Err(std::io::Error::last_os_error())
-            .context("pointing stdout at stderr in the worker");
+        return Err(io("pointing stdout at stderr in the worker")(
+            std::io::Error::last_os_error(),
+        ));
     }
     drop(lock);
     Ok(std::fs::File::from(proto))
@@ -94,7 +118,7 @@ struct Worker {
 }
 
 impl Worker {
-    fn spawn(cmd: &WorkerCommand, startup: Duration) -> Result<Worker> {
+    fn spawn(cmd: &WorkerCommand, startup: Duration, slot: usize) -> Result<Worker> {
         let mut command = Command::new(&cmd.program);
         command
             .args(&cmd.args)
@@ -102,11 +126,15 @@ impl Worker {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
         die_with_parent(&mut command);
-        let mut child = command
-            .spawn()
-            .with_context(|| format!("starting worker {}", cmd.program.display()))?;
-        let stdin = child.stdin.take().context("worker stdin")?;
-        let stdout = child.stdout.take().context("worker stdout")?;
+        let mut child = command.spawn().map_err(io(format!(
+            "worker slot {slot}: starting {}",
+            cmd.program.display()
+        )))?;
+        let missing = |what: &str| {
+            io(format!("worker slot {slot}: its {what}"))(std::io::Error::other("not piped"))
+        };
+        let stdin = child.stdin.take().ok_or_else(|| missing("stdin"))?;
+        let stdout = child.stdout.take().ok_or_else(|| missing("stdout"))?;
         let (tx, lines) = channel();
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(|l| l.ok()) {
@@ -122,13 +150,16 @@ impl Worker {
         };
         match w.lines.recv_timeout(startup) {
             Ok(l) if l == "ready" => Ok(w),
-            Ok(l) => {
+            Ok(line) => {
                 w.kill();
-                bail!("worker said {l:?} instead of `ready`")
+                Err(WorkerError::NotReady { slot, line })
             }
             Err(_) => {
                 w.kill();
-                bail!("worker did not start within {} s", startup.as_secs())
+                Err(WorkerError::Startup {
+                    slot,
+                    seconds: startup.as_secs(),
+                })
             }
         }
     }
@@ -168,15 +199,16 @@ impl Drop for Worker {
 }
 
 /// Runs `episodes` on `n` workers; every outcome goes to `sink` as it arrives (in completion
-/// order). Stops dispatching when `stop` is set.
-pub fn run_parallel(
+/// order). Stops dispatching when `stop` is set. The first error, the sink's or a worker that
+/// cannot start, ends the run.
+pub fn run_parallel<E: From<WorkerError>>(
     cmd: &WorkerCommand,
     episodes: Vec<String>,
     n: usize,
     timeout: Duration,
     stop: Arc<AtomicBool>,
-    mut sink: impl FnMut(Outcome) -> Result<()>,
-) -> Result<()> {
+    mut sink: impl FnMut(Outcome) -> Result<(), E>,
+) -> Result<(), E> {
     let queue: Arc<Mutex<VecDeque<(String, u32)>>> =
         Arc::new(Mutex::new(episodes.into_iter().map(|e| (e, 0)).collect()));
     let (tx, rx): (Sender<Result<Outcome>>, Receiver<Result<Outcome>>) = channel();
@@ -194,10 +226,10 @@ pub fn run_parallel(
                     break;
                 };
                 if worker.is_none() {
-                    match Worker::spawn(&cmd, startup) {
+                    match Worker::spawn(&cmd, startup, slot) {
                         Ok(w) => worker = Some(w),
                         Err(e) => {
-                            let _ = tx.send(Err(e.context(format!("worker slot {slot}"))));
+                            let _ = tx.send(Err(e));
                             break;
                         }
                     }
@@ -240,7 +272,7 @@ pub fn run_parallel(
         let _ = h.join();
     }
     match first_err {
-        Some(e) => Err(e),
+        Some(e) => Err(e.into()),
         None => Ok(()),
     }
 }
