@@ -4,7 +4,8 @@ set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
-BIN="$ROOT/target/debug/stbooster"
+# STBOOSTER_BIN: another build of the binary (e.g. a copy kept fixed while the tree is rebuilt)
+BIN="${STBOOSTER_BIN:-$ROOT/target/debug/stbooster}"
 PYTHON="${PYTHON:-python3}"
 
 say() { printf '\033[1m==> %s\033[0m\n' "$*" >&2; }
