@@ -84,7 +84,7 @@ pub fn tensor_checksum<'a>(
 }
 
 /// Checks the stored checksum of a deserialised file against its tensors; a file without
-/// one (written before checksums existed, such as the shipped `checkpoints/cpu.safetensors`)
+/// one (written before checksums existed, such as the checkpoint shipped until session 14)
 /// passes with a warning.
 fn verify_checksum(path: &Path, bytes: &[u8], st: &safetensors::SafeTensors) -> Result<()> {
     let (_, meta) =
@@ -643,7 +643,7 @@ mod tests {
         }
     }
 
-    /// A checkpoint written before checksums existed (the shipped one) still loads.
+    /// A checkpoint written before checksums existed still loads.
     #[test]
     fn a_checkpoint_without_a_checksum_loads() {
         let dir = tempfile::tempdir().unwrap();
@@ -677,8 +677,6 @@ mod tests {
         let b = VarMap::new();
         model(&b, 3);
         load(&b, &p, Some("{}")).unwrap();
-        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/cpu.safetensors");
-        assert_eq!(read_metadata(&shipped, CHECKSUM_KEY).unwrap(), None);
     }
 
     /// `--init-only`: only the named prefixes are read; the rest keep their built values, and a
