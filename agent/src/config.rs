@@ -79,6 +79,14 @@ impl Config {
                 },
             }
         })?;
+        cfg.checked(path)
+    }
+
+    /// The checks every config passes after it is read: the simulator's, the model's, the
+    /// encoders', training's and the disturbances'. Also for a config that was resolved
+    /// elsewhere and sent whole (an evaluation worker's); `path` is used in messages.
+    pub fn checked(self, path: &Path) -> Result<Config, ConfigError> {
+        let cfg = self;
         cfg.sim.validate().map_err(|e| ConfigError::Invalid {
             path: path.to_path_buf(),
             source: Box::new(e),
@@ -199,6 +207,41 @@ mod tests {
     use super::*;
 
     const GOOD: &str = include_str!("../../configs/tiny.toml");
+
+    /// An evaluation worker receives the parent's resolved config as JSON: every preset, with
+    /// overrides in every table, must come back equal, field for field and bit for bit.
+    #[test]
+    fn every_preset_survives_the_json_a_worker_receives() {
+        let mut n = 0;
+        for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs")).unwrap()
+        {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let Ok(cfg) = Config::load(&path) else {
+                continue; // a suite file (regress.toml) is not a config
+            };
+            let sets: Vec<String> = [
+                "eval.seed=12345",
+                "disturb.noise_level=0.1",
+                "model.gah.delta=1.000000000000001e-4",
+                "train.pretrain.splits=[\"train\", \"train_aug\"]",
+                "train.pretrain.train_only=[\"mlm.\"]",
+            ]
+            .map(String::from)
+            .to_vec();
+            for c in [cfg, Config::load_with(Some(&path), &sets).unwrap()] {
+                let json = serde_json::to_string(&c).unwrap();
+                let back: Config = serde_json::from_str(&json).unwrap();
+                let back = back.checked(Path::new("json")).unwrap();
+                assert_eq!(back, c, "{}", path.display());
+                assert_eq!(serde_json::to_string(&back).unwrap(), json);
+            }
+            n += 1;
+        }
+        assert!(n >= 3, "the presets were read ({n})");
+    }
 
     #[test]
     fn set_overrides_nested_values_before_validation() {

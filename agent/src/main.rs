@@ -85,10 +85,11 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
     },
-    /// (internal) One evaluation worker: episode ids on stdin, records on the pipe that was its
-    /// stdout (taken over at start; fd 1 then goes to stderr).
+    /// (internal) One evaluation worker: its job (the resolved config) and then episode ids on
+    /// stdin, records on the pipe that was its stdout (taken over at start; fd 1 then goes to
+    /// stderr).
     #[command(hide = true)]
-    EvalWorker(eval::EvalArgs),
+    EvalWorker,
 }
 
 fn main() -> ExitCode {
@@ -117,7 +118,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::BenchModel(a) => bench::bench_models(a),
         Command::Eval(a) => eval::eval(a),
         Command::Merge(a) => eval::merge(a),
-        Command::EvalWorker(a) => eval::eval_worker(a),
+        Command::EvalWorker => eval::eval_worker(),
         Command::Regress(a) => regress::regress(a),
         Command::InitCheckpoint { config, out } => train::init_checkpoint(config, &out),
         Command::ExportCheckpoint { config, from, out } => {

@@ -215,8 +215,9 @@ impl Prepared {
     }
 }
 
-fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
-    use stbooster::eval::run::{AgentKind, CandidateSource};
+/// The run's config: the file, its `--set` overrides and the flags that override `[eval]`.
+fn resolve_config(a: &EvalArgs) -> Result<Config> {
+    use stbooster::eval::run::CandidateSource;
     let mut cfg = Config::load_with(a.config.as_deref(), &a.set)?;
     if let Some(seed) = a.seed {
         cfg.eval.seed = seed;
@@ -237,23 +238,77 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
     if let Some(i) = a.instruction {
         cfg.eval.instruction = i;
     }
-    let data = a.data.clone().unwrap_or_else(default_data_dir);
-    let mut file = load_split(&episodes_dir(&data), &a.split)
-        .with_context(|| format!("loading split {} from {}", a.split, data.display()))?;
+    Ok(cfg)
+}
+
+/// The split's episodes with the run's instruction applied, and the dense ground truth nDTW is
+/// measured against (a file that is there must load).
+fn load_episodes(
+    cfg: &Config,
+    data: &Path,
+    split: &str,
+) -> Result<(
+    EpisodeFile,
+    Option<std::collections::BTreeMap<String, stbooster_scenes::episodes::GroundTruth>>,
+)> {
+    let mut file = load_split(&episodes_dir(data), split)
+        .with_context(|| format!("loading split {split} from {}", data.display()))?;
     cfg.eval
         .instruction
         .apply(&mut file.episodes)
-        .with_context(|| format!("split {} of {}", a.split, data.display()))?;
-    // the dense ground truth nDTW is measured against; a file that is there must load
-    let (_, gt_path) = stbooster_scenes::episodes::split_paths(&episodes_dir(&data), &a.split);
+        .with_context(|| format!("split {split} of {}", data.display()))?;
+    let (_, gt_path) = stbooster_scenes::episodes::split_paths(&episodes_dir(data), split);
     let gt = if gt_path.is_file() {
         Some(stbooster_scenes::episodes::load_ground_truth(
-            &episodes_dir(&data),
-            &a.split,
+            &episodes_dir(data),
+            split,
         )?)
     } else {
         None
     };
+    Ok((file, gt))
+}
+
+/// Whether the run needs trained weights: the model agent, and any agent but shortest-path
+/// with predictor candidates.
+fn needs_model(cfg: &Config, agent: stbooster::eval::run::AgentKind) -> bool {
+    use stbooster::eval::run::{AgentKind, CandidateSource};
+    agent == AgentKind::Stbooster
+        || (agent != AgentKind::ShortestPath && cfg.eval.candidates == CandidateSource::Predictor)
+}
+
+/// The checkpoint path a run reads (`checkpoints/cpu.safetensors` unless given).
+fn checkpoint_path(checkpoint: Option<&Path>) -> PathBuf {
+    stbooster::model::agent::resolve(checkpoint.unwrap_or(Path::new("checkpoints/cpu.safetensors")))
+}
+
+/// The agent with its weights loaded, or a clear error when the checkpoint is missing.
+fn load_agent(
+    cfg: &Config,
+    agent: stbooster::eval::run::AgentKind,
+    checkpoint: Option<&Path>,
+) -> Result<stbooster::model::agent::Agent> {
+    let ck = checkpoint_path(checkpoint);
+    if !ck.is_file() {
+        bail!(
+            "no checkpoint at {}: the `{}` agent with `{:?}` candidates needs trained weights (pass --checkpoint), \
+             or run a model-free agent: --agent teacher|random --candidates oracle, or --agent shortest-path",
+            ck.display(),
+            agent.name(),
+            cfg.eval.candidates
+        );
+    }
+    let model =
+        stbooster::model::agent::Agent::new(&cfg.model, &cfg.encoders, &candle_core::Device::Cpu)?;
+    model.load_checkpoint(&ck)?;
+    Ok(model)
+}
+
+fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
+    use stbooster::eval::run::{AgentKind, CandidateSource};
+    let cfg = resolve_config(a)?;
+    let data = a.data.clone().unwrap_or_else(default_data_dir);
+    let (file, gt) = load_episodes(&cfg, &data, &a.split)?;
     let mut selected: Vec<usize> = (0..file.episodes.len()).collect();
     if let Some(sel) = &a.episodes {
         if let Ok(n) = sel.parse::<usize>() {
@@ -325,48 +380,23 @@ fn prepare(a: &EvalArgs, load_model: bool) -> Result<Prepared> {
             );
         }
     }
-    let needs_model = a.agent == AgentKind::Stbooster
-        || (a.agent != AgentKind::ShortestPath
-            && cfg.eval.candidates == CandidateSource::Predictor);
+    let needs_model = needs_model(&cfg, a.agent);
     // the weights' content, so that a rerun into a run directory with a retrained checkpoint at
     // the same path is refused instead of resuming the old weights' episodes
     let checkpoint_fnv = if needs_model {
-        let ck = stbooster::model::agent::resolve(
-            a.checkpoint
-                .as_deref()
-                .unwrap_or(Path::new("checkpoints/cpu.safetensors")),
-        );
-        std::fs::read(&ck).ok().map(|b| {
-            format!(
-                "{:016x}",
-                stbooster::train::rollout::fnv(0xcbf2_9ce4_8422_2325, &b)
-            )
-        })
+        std::fs::read(checkpoint_path(a.checkpoint.as_deref()))
+            .ok()
+            .map(|b| {
+                format!(
+                    "{:016x}",
+                    stbooster::train::rollout::fnv(0xcbf2_9ce4_8422_2325, &b)
+                )
+            })
     } else {
         None
     };
     let agent = if needs_model && load_model {
-        let ck = a
-            .checkpoint
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("checkpoints/cpu.safetensors"));
-        let ck = stbooster::model::agent::resolve(&ck);
-        if !ck.is_file() {
-            bail!(
-                "no checkpoint at {}: the `{}` agent with `{:?}` candidates needs trained weights (pass --checkpoint), \
-                 or run a model-free agent: --agent teacher|random --candidates oracle, or --agent shortest-path",
-                ck.display(),
-                a.agent.name(),
-                cfg.eval.candidates
-            );
-        }
-        let agent = stbooster::model::agent::Agent::new(
-            &cfg.model,
-            &cfg.encoders,
-            &candle_core::Device::Cpu,
-        )?;
-        agent.load_checkpoint(&ck)?;
-        Some(agent)
+        Some(load_agent(&cfg, a.agent, a.checkpoint.as_deref())?)
     } else {
         None
     };
@@ -476,48 +506,19 @@ pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
             record(&mut run, rec)?;
         }
     } else {
-        let mut args: Vec<String> = [
-            "eval-worker",
-            "--split",
-            &a.split,
-            "--agent",
-            a.agent.name(),
-            "--log",
-            "warn",
-        ]
-        .map(String::from)
-        .to_vec();
-        let mut opt = |flag: &str, v: Option<String>| {
-            if let Some(v) = v {
-                args.push(flag.into());
-                args.push(v);
-            }
+        // the worker gets the resolved config, not the flags: it cannot read a config file
+        // that changed since, nor apply an override differently
+        let job = WorkerJob {
+            config: p.cfg.clone(),
+            split: a.split.clone(),
+            agent: a.agent,
+            checkpoint: a.checkpoint.clone(),
+            data: p.data.clone(),
         };
-        opt(
-            "--config",
-            a.config.as_ref().map(|c| c.display().to_string()),
-        );
-        opt(
-            "--checkpoint",
-            a.checkpoint.as_ref().map(|c| c.display().to_string()),
-        );
-        opt("--candidates", a.candidates.clone());
-        fn value<V: clap::ValueEnum>(v: &Option<V>) -> Option<String> {
-            v.as_ref()
-                .and_then(|v| v.to_possible_value())
-                .map(|p| p.get_name().to_string())
-        }
-        opt("--expert", value(&a.expert));
-        opt("--gah", value(&a.gah));
-        opt("--instruction", value(&a.instruction));
-        opt("--seed", Some(p.cfg.eval.seed.to_string()));
-        opt("--data", Some(p.data.display().to_string()));
-        for kv in &a.set {
-            opt("--set", Some(kv.clone()));
-        }
         let cmd = WorkerCommand {
             program: std::env::current_exe()?,
-            args,
+            args: ["eval-worker", "--log", "warn"].map(String::from).to_vec(),
+            job: Some(serde_json::to_string(&job)?),
         };
         let ids: Vec<String> = todo.iter().map(|e| e.episode_id.to_string()).collect();
         let timeout = std::time::Duration::from_secs(a.episode_timeout_s);
@@ -576,30 +577,61 @@ pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
     Ok(s)
 }
 
-/// `stbooster eval-worker`: the worker side of `eval --workers N`.
-pub fn eval_worker(a: EvalArgs) -> Result<ExitCode> {
+/// What `eval --workers N` sends each worker as the first line on its stdin: the run's
+/// resolved config (its file, `--set` words and flags applied) and what to load.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WorkerJob {
+    config: Config,
+    split: String,
+    agent: stbooster::eval::run::AgentKind,
+    checkpoint: Option<PathBuf>,
+    data: PathBuf,
+}
+
+/// `stbooster eval-worker`: the worker side of `eval --workers N`. Its job comes on stdin
+/// ([`WorkerJob`]), then episode ids, one a line.
+pub fn eval_worker() -> Result<ExitCode> {
     use stbooster::eval::run::Runner;
     use std::io::{BufRead, Write};
     // first: the protocol gets its own descriptor, and stdout goes to stderr from here on
     let mut out = std::io::BufWriter::new(stbooster::eval::workers::protocol_output()?);
-    let p = prepare(&a, true)?;
-    let sim = BridgeSimulator::new(&p.cfg.sim, &p.data)?;
-    let mut runner = Runner::new(sim, p.agent.as_ref(), a.agent, p.cfg.eval.clone(), &p.data)?;
-    runner.set_disturb(p.cfg.disturb.clone());
+    let mut lines = std::io::stdin().lock().lines();
+    let job = lines
+        .next()
+        .context("worker: stdin closed before the job")?
+        .context("worker: reading the job")?;
+    let job: WorkerJob = serde_json::from_str(&job).context("worker: the job line")?;
+    // checked as a config file is (the parent checked it too)
+    let cfg = job.config.checked(Path::new("the worker's job"))?;
+    let (file, gt) = load_episodes(&cfg, &job.data, &job.split)?;
+    let agent = if needs_model(&cfg, job.agent) {
+        Some(load_agent(&cfg, job.agent, job.checkpoint.as_deref())?)
+    } else {
+        None
+    };
+    let reference = |id: &str| {
+        gt.as_ref()
+            .and_then(|g| g.get(id))
+            .map(|g| g.locations.clone())
+            .unwrap_or_default()
+    };
+    let sim = BridgeSimulator::new(&cfg.sim, &job.data)?;
+    let mut runner = Runner::new(sim, agent.as_ref(), job.agent, cfg.eval.clone(), &job.data)?;
+    runner.set_disturb(cfg.disturb.clone());
     writeln!(out, "ready")?;
     out.flush()?;
-    for line in std::io::stdin().lock().lines() {
+    for line in lines {
         let id = line?;
         test_hooks(&id);
-        let Some(ep) = p
-            .file
+        let Some(ep) = file
             .episodes
             .iter()
             .find(|e| e.episode_id.to_string() == id)
         else {
-            bail!("worker: no episode {id} in split {}", a.split);
+            bail!("worker: no episode {id} in split {}", job.split);
         };
-        let rec = runner.run_episode(ep, &p.reference(&id));
+        let rec = runner.run_episode(ep, &reference(&id));
         writeln!(out, "{}", serde_json::to_string(&rec)?)?;
         out.flush()?;
     }

@@ -98,6 +98,9 @@ fn die_with_parent(_: &mut Command) {}
 pub struct WorkerCommand {
     pub program: PathBuf,
     pub args: Vec<String>,
+    /// The first line every started worker reads on its stdin, before any episode id (the
+    /// evaluation's resolved job, as JSON on one line); a restarted worker gets it again.
+    pub job: Option<String>,
 }
 
 /// What a worker slot reports for an episode.
@@ -148,6 +151,12 @@ impl Worker {
             stdin,
             lines,
         };
+        if let Some(job) = &cmd.job {
+            debug_assert!(!job.contains('\n'), "the job is one line");
+            writeln!(w.stdin, "{job}")
+                .and_then(|_| w.stdin.flush())
+                .map_err(io(format!("worker slot {slot}: sending the job")))?;
+        }
         match w.lines.recv_timeout(startup) {
             Ok(l) if l == "ready" => Ok(w),
             Ok(line) => {
