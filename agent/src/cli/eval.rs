@@ -95,8 +95,8 @@ pub fn merge(a: MergeArgs) -> Result<ExitCode> {
         s.agent,
         s.split,
         s.episodes,
-        s.SR * 100.0,
-        s.SPL * 100.0,
+        s.mean.SR * 100.0,
+        s.mean.SPL * 100.0,
         a.out.display()
     );
     if let Some(problem) = s.problem() {
@@ -140,8 +140,8 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             let s = run_eval(&one)?;
             println!(
                 "{key} = {level}: SR {:.1}%, SPL {:.1}% ({} episodes)",
-                s.SR * 100.0,
-                s.SPL * 100.0,
+                s.mean.SR * 100.0,
+                s.mean.SPL * 100.0,
                 s.episodes
             );
             rows.push(SweepRow {
@@ -158,7 +158,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     let s = run_eval(&a)?;
     println!(
         "{} on {} ({} episodes): TL {:.2} m, NE {:.2} m, OSR {:.1}%, SR {:.1}%, SPL {:.1}%, nDTW {:.1}%, SDTW {:.1}%\nwrote {}/{{metrics.json, episodes.jsonl}}",
-        s.agent, s.split, s.episodes, s.TL, s.NE, s.OSR * 100.0, s.SR * 100.0, s.SPL * 100.0, s.nDTW * 100.0, s.SDTW * 100.0,
+        s.agent, s.split, s.episodes, s.mean.TL, s.mean.NE, s.mean.OSR * 100.0, s.mean.SR * 100.0, s.mean.SPL * 100.0, s.mean.nDTW * 100.0, s.mean.SDTW * 100.0,
         a.out.display()
     );
     Ok(ExitCode::SUCCESS)

@@ -29,6 +29,46 @@ pub struct EpisodeMetrics {
     pub SDTW: f64,
 }
 
+impl EpisodeMetrics {
+    /// The mean of each metric over `all` (all 0 over none): summed in order from +0.0, then
+    /// divided by the count (`sum` of nothing would be −0.0).
+    pub fn mean(all: impl IntoIterator<Item = EpisodeMetrics>) -> EpisodeMetrics {
+        let zero = EpisodeMetrics {
+            TL: 0.0,
+            NE: 0.0,
+            OSR: 0.0,
+            SR: 0.0,
+            SPL: 0.0,
+            nDTW: 0.0,
+            SDTW: 0.0,
+        };
+        let (n, sum) = all.into_iter().fold((0usize, zero), |(n, a), m| {
+            (
+                n + 1,
+                EpisodeMetrics {
+                    TL: a.TL + m.TL,
+                    NE: a.NE + m.NE,
+                    OSR: a.OSR + m.OSR,
+                    SR: a.SR + m.SR,
+                    SPL: a.SPL + m.SPL,
+                    nDTW: a.nDTW + m.nDTW,
+                    SDTW: a.SDTW + m.SDTW,
+                },
+            )
+        });
+        let n = n.max(1) as f64;
+        EpisodeMetrics {
+            TL: sum.TL / n,
+            NE: sum.NE / n,
+            OSR: sum.OSR / n,
+            SR: sum.SR / n,
+            SPL: sum.SPL / n,
+            nDTW: sum.nDTW / n,
+            SDTW: sum.SDTW / n,
+        }
+    }
+}
+
 fn euclid(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }

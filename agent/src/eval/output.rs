@@ -420,7 +420,7 @@ mod tests {
             .problem()
             .unwrap()
             .contains("every one of the 1 episodes failed"));
-        assert_eq!(s.SR.to_string(), "0");
+        assert_eq!(s.mean.SR.to_string(), "0");
 
         // records of episodes outside the selection (an earlier, larger run) are left out
         let (s, recs) = run

@@ -48,7 +48,10 @@ pub struct DecisionRecord {
     pub experts_agree: Option<bool>,
 }
 
-/// One line of `episodes.jsonl`.
+/// One line of `episodes.jsonl`. Its metrics stay top-level fields, with `success` (a bool)
+/// where [`Summary`] has the rate `SR`; [`EpisodeRecord::metrics`] is the one conversion. A
+/// `#[serde(flatten)]` here would make every read buffer the record's trajectory and decisions
+/// whole before filling it, the price [`Summary`] (a few numbers) pays for its flattened means.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[allow(non_snake_case)] // the benchmark's metric names
 pub struct EpisodeRecord {
@@ -121,13 +124,9 @@ pub struct Summary {
     pub agent: String,
     /// Episodes that ran without an error (the means are over these).
     pub episodes: usize,
-    pub TL: f64,
-    pub NE: f64,
-    pub OSR: f64,
-    pub SR: f64,
-    pub SPL: f64,
-    pub nDTW: f64,
-    pub SDTW: f64,
+    /// The metrics' means over those episodes (`TL` … `SDTW` at the top level of the file).
+    #[serde(flatten)]
+    pub mean: EpisodeMetrics,
     /// Episodes selected for the run (finished or not).
     #[serde(default)]
     pub episodes_total: usize,
@@ -158,20 +157,11 @@ impl Summary {
     /// Means over the records without an error; every record counts as selected.
     pub fn of(split: &str, agent: &str, records: &[EpisodeRecord]) -> Summary {
         let ok: Vec<&EpisodeRecord> = records.iter().filter(|r| r.error.is_none()).collect();
-        let n = ok.len().max(1) as f64;
-        // folded from +0.0: `sum` of nothing is −0.0, which a run without a good episode showed
-        let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| ok.iter().fold(0.0, |a, r| a + f(r)) / n;
         Summary {
             split: split.to_string(),
             agent: agent.to_string(),
             episodes: ok.len(),
-            TL: mean(&|r| r.TL),
-            NE: mean(&|r| r.NE),
-            OSR: mean(&|r| r.OSR),
-            SR: mean(&|r| r.success as u8 as f64),
-            SPL: mean(&|r| r.SPL),
-            nDTW: mean(&|r| r.nDTW),
-            SDTW: mean(&|r| r.SDTW),
+            mean: EpisodeMetrics::mean(ok.iter().map(|r| r.metrics())),
             episodes_total: records.len(),
             episodes_failed: records.len() - ok.len(),
             complete: true,

@@ -76,13 +76,13 @@ impl Suite {
 /// A summary's metrics by name.
 pub fn metrics_of(s: &Summary) -> BTreeMap<String, f64> {
     [
-        ("TL", s.TL),
-        ("NE", s.NE),
-        ("OSR", s.OSR),
-        ("SR", s.SR),
-        ("SPL", s.SPL),
-        ("nDTW", s.nDTW),
-        ("SDTW", s.SDTW),
+        ("TL", s.mean.TL),
+        ("NE", s.mean.NE),
+        ("OSR", s.mean.OSR),
+        ("SR", s.mean.SR),
+        ("SPL", s.mean.SPL),
+        ("nDTW", s.mean.nDTW),
+        ("SDTW", s.mean.SDTW),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))

@@ -249,43 +249,43 @@ const METRICS: [Metric; 7] = [
     Metric {
         name: "TL (m)",
         rate: false,
-        value: |s| s.TL,
+        value: |s| s.mean.TL,
         of: |r| r.TL,
     },
     Metric {
         name: "NE (m)",
         rate: false,
-        value: |s| s.NE,
+        value: |s| s.mean.NE,
         of: |r| r.NE,
     },
     Metric {
         name: "OSR (%)",
         rate: true,
-        value: |s| s.OSR,
+        value: |s| s.mean.OSR,
         of: |r| r.OSR,
     },
     Metric {
         name: "SR (%)",
         rate: true,
-        value: |s| s.SR,
+        value: |s| s.mean.SR,
         of: |r| r.success as u8 as f64,
     },
     Metric {
         name: "SPL (%)",
         rate: true,
-        value: |s| s.SPL,
+        value: |s| s.mean.SPL,
         of: |r| r.SPL,
     },
     Metric {
         name: "nDTW (%)",
         rate: true,
-        value: |s| s.nDTW,
+        value: |s| s.mean.nDTW,
         of: |r| r.nDTW,
     },
     Metric {
         name: "SDTW (%)",
         rate: true,
-        value: |s| s.SDTW,
+        value: |s| s.mean.SDTW,
         of: |r| r.SDTW,
     },
 ];
@@ -427,8 +427,8 @@ pub fn render_report_expert(
     let (gel, n) = expert_agreement(records);
     let _ = writeln!(out, "| LSR (%) | GSR (%) | GEL (%) |");
     let _ = writeln!(out, "|---:|---:|---:|");
-    let lsr = (expert == Expert::Grid).then_some(summary.SR);
-    let gsr = (expert == Expert::Graph).then_some(summary.SR);
+    let lsr = (expert == Expert::Grid).then_some(summary.mean.SR);
+    let gsr = (expert == Expert::Graph).then_some(summary.mean.SR);
     let _ = writeln!(
         out,
         "| {} | {} | {} |\n",

@@ -101,8 +101,8 @@ pub fn plot(key: &str, rows: &[SweepRow]) -> Result<RgbImage, PictureError> {
         let (charts, legend) = root.split_vertically(h - LEGEND_H);
         let panels = charts.split_evenly((1, 2));
         for (area, (name, get)) in panels.iter().zip([
-            ("SR %", (|s: &Summary| s.SR) as fn(&Summary) -> f64),
-            ("SPL %", |s: &Summary| s.SPL),
+            ("SR %", (|s: &Summary| s.mean.SR) as fn(&Summary) -> f64),
+            ("SPL %", |s: &Summary| s.mean.SPL),
         ]) {
             let mut chart = ChartBuilder::on(area)
                 .caption(name, (font, 18))
@@ -170,13 +170,15 @@ mod tests {
                 split: "s".into(),
                 agent: label.into(),
                 episodes: 3,
-                TL: 1.0,
-                NE: 1.0,
-                OSR: sr,
-                SR: sr,
-                SPL: sr / 2.0,
-                nDTW: 0.5,
-                SDTW: 0.2,
+                mean: crate::eval::metrics::EpisodeMetrics {
+                    TL: 1.0,
+                    NE: 1.0,
+                    OSR: sr,
+                    SR: sr,
+                    SPL: sr / 2.0,
+                    nDTW: 0.5,
+                    SDTW: 0.2,
+                },
                 episodes_total: 3,
                 episodes_failed: 0,
                 complete: true,
@@ -206,6 +208,7 @@ mod tests {
                 .find(|r| r.label == "teacher" && r.level == 0.5)
                 .unwrap()
                 .summary
+                .mean
                 .SR,
             0.7
         );
@@ -252,7 +255,7 @@ mod tests {
         );
         assert_eq!(plot("other.key", &[r.clone()]).unwrap().dimensions(), SIZE);
         r.level = f64::NAN;
-        r.summary.SR = f64::INFINITY;
+        r.summary.mean.SR = f64::INFINITY;
         assert_eq!(
             plot("disturb.waypoint_ratio", &[r]).unwrap().dimensions(),
             SIZE

@@ -408,15 +408,16 @@ pub fn finetune(
                 .get("best_SR")
                 .and_then(|b| b.as_f64())
                 .unwrap_or(-1.0);
-            if sm.SR > best {
+            if sm.mean.SR > best {
                 agent
                     .save_checkpoint(&tr.dir.join("best.safetensors"))
                     .map_err(|e| TrainError::Invalid(e.to_string()))?;
-                tr.extra = serde_json::json!({ "best_SR": sm.SR, "best_iteration": tr.iteration });
+                tr.extra =
+                    serde_json::json!({ "best_SR": sm.mean.SR, "best_iteration": tr.iteration });
             }
             if let Some(o) = rec.as_object_mut() {
-                o.insert("val_SR".into(), sm.SR.into());
-                o.insert("val_SPL".into(), sm.SPL.into());
+                o.insert("val_SR".into(), sm.mean.SR.into());
+                o.insert("val_SPL".into(), sm.mean.SPL.into());
             }
         }
         tr.log(rec.clone())?;
