@@ -128,3 +128,41 @@ pub fn room_episode(x: f64, z: f64, heading: f64) -> Episode {
         reference_path: vec![[x, 0.0, z], [1.0, 0.0, 1.0]],
     }
 }
+
+/// `configs/tiny.toml` plus `extra` (the `[eval]` and `[train]` tables), written into `dir`. The
+/// feature cache goes into `dir` too.
+pub fn tiny_config(dir: &Path, extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(repo().join("configs/tiny.toml")).unwrap();
+    let p = dir.join("tiny-train.toml");
+    let cache = dir.join("cache");
+    std::fs::write(
+        &p,
+        format!(
+            "{base}\n[train]\ncache_dir = \"{}\"\n{extra}",
+            cache.display()
+        ),
+    )
+    .unwrap();
+    p
+}
+
+/// A checkpoint's tensors by name, as f32 (training checkpoints are F32).
+pub fn weights(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut out: Vec<(String, Vec<f32>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| {
+            (
+                n,
+                v.data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            )
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}

@@ -68,21 +68,21 @@ fn teacher_shortest_path_and_random_on_the_default_val_unseen() {
     let teacher = summary(&t);
     assert!(teacher.episodes >= 100);
     assert!(
-        teacher.SR >= 0.9,
+        teacher.mean.SR >= 0.9,
         "teacher with oracle waypoints: SR {}",
-        teacher.SR
+        teacher.mean.SR
     );
     let s = dir.path().join("sp");
     eval(&["--agent", "shortest-path"], &data, &s);
     let sp = summary(&s);
-    assert!(sp.SR >= 0.95, "shortest-path: SR {}", sp.SR);
+    assert!(sp.mean.SR >= 0.95, "shortest-path: SR {}", sp.mean.SR);
     let r = dir.path().join("random");
     eval(&["--agent", "random", "--candidates", "oracle"], &data, &r);
     let random = summary(&r);
     assert!(
-        random.SR < 0.3 && random.SR < teacher.SR - 0.5,
+        random.mean.SR < 0.3 && random.mean.SR < teacher.mean.SR - 0.5,
         "random: SR {}",
-        random.SR
+        random.mean.SR
     );
     // records are complete
     for rec in records(&t) {
@@ -282,7 +282,7 @@ fn all_failed_and_empty_runs_exit_non_zero_and_episodes_0_means_all() {
     );
     let s = summary(&out);
     assert_eq!((s.episodes, s.episodes_total, s.episodes_failed), (0, 2, 2));
-    assert_eq!(s.SR.to_string(), "0", "not -0");
+    assert_eq!(s.mean.SR.to_string(), "0", "not -0");
 
     // an empty split: refused before anything runs
     let (empty, _) = stbooster_scenes::episodes::split_paths(&ep_dir, "empty");
@@ -861,17 +861,17 @@ fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
     );
     let teacher = summary(&t);
     assert!(
-        teacher.SR >= 0.8,
+        teacher.mean.SR >= 0.8,
         "teacher with predicted waypoints: SR {}",
-        teacher.SR
+        teacher.mean.SR
     );
     let a = dir.path().join("agent");
     eval(&["--episodes", "32"], &data, &a);
     let agent = summary(&a);
     assert!(
-        agent.SR >= SHIPPED_MIN_SR,
+        agent.mean.SR >= SHIPPED_MIN_SR,
         "the shipped checkpoint on 32 val_unseen episodes: SR {}",
-        agent.SR
+        agent.mean.SR
     );
     let g = dir.path().join("grid");
     eval(

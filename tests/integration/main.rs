@@ -9,4 +9,5 @@ mod common;
 mod dataset;
 mod eval;
 mod model;
+mod mpi;
 mod train;

@@ -3,34 +3,17 @@
 //! with the same weights as an uninterrupted one; a NaN stops the run with its last checkpoint
 //! intact; the waypoint and fine-tuning commands run, log and checkpoint.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 use stbooster::eval::record::Summary;
 use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
-use crate::common::{repo, small_data};
+use crate::common::{repo, small_data, tiny_config, weights};
 
 fn stbooster() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stbooster"))
-}
-
-/// `configs/tiny.toml` plus `extra` (the `[eval]` and `[train]` tables), written into `dir`. The
-/// feature cache goes into `dir` too.
-fn tiny_config(dir: &Path, extra: &str) -> PathBuf {
-    let base = std::fs::read_to_string(repo().join("configs/tiny.toml")).unwrap();
-    let p = dir.join("tiny-train.toml");
-    let cache = dir.join("cache");
-    std::fs::write(
-        &p,
-        format!(
-            "{base}\n[train]\ncache_dir = \"{}\"\n{extra}",
-            cache.display()
-        ),
-    )
-    .unwrap();
-    p
 }
 
 fn run(cmd: &str, config: &Path, args: &[&str]) -> std::process::Output {
@@ -48,26 +31,6 @@ fn run(cmd: &str, config: &Path, args: &[&str]) -> std::process::Output {
 
 fn ok(o: &std::process::Output) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
-
-fn weights(path: &Path) -> Vec<(String, Vec<f32>)> {
-    let bytes = std::fs::read(path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut out: Vec<(String, Vec<f32>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, v)| {
-            (
-                n,
-                v.data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-            )
-        })
-        .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    out
 }
 
 const OVERFIT: &str = r#"
@@ -132,9 +95,9 @@ fn a_tiny_config_overfits_a_handful_of_episodes_and_then_navigates_them() {
     let s: Summary =
         serde_json::from_str(&std::fs::read_to_string(ev.join("metrics.json")).unwrap()).unwrap();
     assert!(
-        s.SR >= 0.99,
+        s.mean.SR >= 0.99,
         "SR on the episodes it was trained on: {}",
-        s.SR
+        s.mean.SR
     );
 }
 

@@ -10,6 +10,7 @@ use clap::Args;
 use indicatif::ProgressBar;
 use stbooster::config::{default_data_dir, Config};
 use stbooster::model::agent::{resolve, Agent};
+use stbooster::train::collective::Collective;
 use stbooster::train::plot::write_plots;
 use stbooster::train::pretrain::{export_weights, take_episodes};
 use stbooster::train::state::{Session, CHECKPOINT};
@@ -66,6 +67,12 @@ struct Setup {
 }
 
 fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
+    setup_rank(a, stage, false)
+}
+
+/// [`setup`] for a data-parallel rank: a `replica` (a rank other than 0) reads the run and
+/// writes nothing.
+fn setup_rank(a: &TrainArgs, stage: &str, replica: bool) -> Result<Setup> {
     let cfg = Config::load_with(a.config.as_deref(), &a.set)?;
     let data = a.data.clone().unwrap_or_else(default_data_dir);
     let (dir, resume) = match (&a.resume, &a.out) {
@@ -82,6 +89,8 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
     }
     if resume {
         check_run_args(&dir, stage, a)?;
+    }
+    if resume && !replica {
         // a checkpoint write that a kill interrupted
         let n = stbooster_scenes::episodes::remove_stale_temps(&dir)?;
         if n > 0 {
@@ -116,6 +125,7 @@ fn setup(a: &TrainArgs, stage: &str) -> Result<Setup> {
         session: Session {
             resume,
             stop_at: a.stop_at,
+            replica,
         },
         agent,
     })
@@ -186,6 +196,7 @@ fn finish(agent: &Agent, dir: &Path) -> Result<()> {
 
 pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
     use stbooster::train::waypoints::{evaluate, load_graphs, train_waypoints};
+    one_process_only("train-waypoints")?;
     let mut s = setup(&a, "waypoints")?;
     if let Some(n) = a.iterations {
         s.cfg.train.waypoints.iterations = n;
@@ -326,10 +337,42 @@ fn selected(file: &EpisodeFile, n: usize) -> Vec<&Episode> {
     take_episodes(&file.episodes, n)
 }
 
+/// The ranks of this pretraining: an MPI job's (`mpirun -np R`, with the `mpi` feature), else
+/// this process alone.
 pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
+    #[cfg(feature = "mpi")]
+    {
+        if let Some(mpi) = stbooster::train::collective::Mpi::init() {
+            return pretrain_on(a, &mpi);
+        }
+    }
+    pretrain_on(a, &stbooster::train::collective::Local)
+}
+
+fn pretrain_on(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
+    match pretrain_ranked(a, comm) {
+        Err(e) if comm.size() > 1 => {
+            // the other ranks would wait in the next sum: end the job
+            eprintln!("error (rank {}): {}", comm.rank(), super::error_chain(&e));
+            comm.abort(1)
+        }
+        r => r,
+    }
+}
+
+fn pretrain_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
     use stbooster::train::pretrain::{pretrain, PretrainRun};
     use stbooster::train::rollout::{build_rollouts, encoder_key, FeatureCache, RolloutSpec};
-    let mut s = setup(&a, "pretrain")?;
+    let mut s = setup_rank(&a, "pretrain", !comm.writes())?;
+    if comm.size() > 1 {
+        tracing::info!(
+            "rank {} of {}: slots b of each step's batch with b mod {} = {}",
+            comm.rank(),
+            comm.size(),
+            comm.size(),
+            comm.rank()
+        );
+    }
     let t = &mut s.cfg.train.pretrain;
     overrides(&a, &mut t.iterations, &mut t.episodes);
     if a.init.is_none() && !s.session.resume {
@@ -345,7 +388,12 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     }
     stbooster::train::node_aux::check_heads(&s.agent, "pretrain", pc.goal_room, pc.landmark)?;
     stbooster::train::node_aux::check_room_channel(&s.agent, &pc)?;
-    record_run_args(&s.dir, "pretrain", &a, s.session.resume)?;
+    if comm.writes() {
+        record_run_args(&s.dir, "pretrain", &a, s.session.resume)?;
+    } else {
+        // rank 0 builds the feature cache first; the others then read it complete
+        comm.barrier();
+    }
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
     let cache = FeatureCache::with_dtype(&s.cfg.train.cache_dir, &key, s.cfg.train.cache_dtype);
@@ -386,9 +434,16 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         )?);
         pb.finish_and_clear();
     }
+    if comm.writes() && comm.size() > 1 {
+        comm.barrier();
+    }
     let decisions: usize = rollouts.iter().map(|r| r.steps.len()).sum();
     tracing::info!("{} rollouts, {decisions} decisions", rollouts.len());
-    let pb = bar(pc.iterations, "pretrain", 0);
+    let pb = if comm.writes() {
+        bar(pc.iterations, "pretrain", 0)
+    } else {
+        ProgressBar::hidden()
+    };
     let keys = [
         "loss_mlm",
         "loss_hsap",
@@ -400,6 +455,7 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
         "goal_room_acc",
         "landmark_acc",
     ];
+    let mut report = reporter(&pb, pc.log_every, &keys);
     let tr = pretrain(
         &s.agent,
         &s.cfg.train,
@@ -410,9 +466,17 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
             session: s.session,
             data: s.data.clone(),
         },
-        reporter(&pb, pc.log_every, &keys),
+        comm,
+        |it: u64, rec: &serde_json::Value| {
+            if comm.writes() {
+                report(it, rec)
+            }
+        },
     )?;
     pb.finish_and_clear();
+    if !comm.writes() {
+        return Ok(ExitCode::SUCCESS);
+    }
     println!(
         "pretrain: {} iterations in {:.0} s this session",
         tr.iteration,
@@ -423,9 +487,28 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Refuses to run `stage` as several ranks of an MPI job (only pretraining shares its steps):
+/// the ranks would write one run directory at once.
+fn one_process_only(stage: &str) -> Result<()> {
+    #[cfg(feature = "mpi")]
+    {
+        if let Some(mpi) = stbooster::train::collective::Mpi::init() {
+            if mpi.size() > 1 {
+                if mpi.writes() {
+                    eprintln!("error: `stbooster {stage}` does not run over MPI ({} ranks): run it as one process; only `pretrain` shares its steps among ranks", mpi.size());
+                }
+                mpi.abort(2);
+            }
+        }
+    }
+    let _ = stage;
+    Ok(())
+}
+
 pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     use stbooster::eval::run::{AgentKind, Runner};
     use stbooster::train::finetune::{finetune, Validation};
+    one_process_only("finetune")?;
     let mut s = setup(&a, "finetune")?;
     let t = &mut s.cfg.train.finetune;
     overrides(&a, &mut t.iterations, &mut t.episodes);

@@ -240,7 +240,19 @@ pub struct PretrainConfig {
     /// waypoint added to every HSAP rollout (the pass computes the GAH anyway), so that GAHP
     /// needs no iterations of its own (`gahp = 0` then); 0 by default.
     pub gahp_with_hsap: f64,
+    /// Each rollout of a step draws from its own streams (its episode, task, masks, feature
+    /// dropout, and the transformer dropout), seeded by the run's seed, the iteration and its
+    /// slot in the batch, rather than all of a step's rollouts from the run's one RNG in turn: a
+    /// step's rollouts then no longer depend on each other, so data-parallel ranks can share
+    /// them ([`super::collective`]; needed for `mpirun -np R` with R > 1). Off by default (the
+    /// runs made before it keep their draws); left out of a config's JSON when off.
+    #[serde(skip_serializing_if = "is_false")]
+    pub rollout_streams: bool,
     pub seed: u64,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl Default for PretrainConfig {
@@ -265,6 +277,7 @@ impl Default for PretrainConfig {
             train_only: vec![],
             batch: 1,
             gahp_with_hsap: 0.0,
+            rollout_streams: false,
             seed: 0,
         }
     }

@@ -2,6 +2,7 @@
 //! `pretrain` (MLM, HSAP, GAHP on cached teacher-forced rollouts) and `finetune` (online, teacher
 //! → student forcing), on one run-directory format with exact resume ([`state`]).
 
+pub mod collective;
 pub mod config;
 pub mod dropout;
 pub mod finetune;

@@ -13,8 +13,10 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
+use super::collective::Collective;
 use super::config::TrainConfig;
 use super::dropout::{feature_dropout, EnvDrop};
 use super::losses;
@@ -433,10 +435,17 @@ pub fn pretrain(
     cache: &FeatureCache,
     rollouts: &[Rollout],
     run: &PretrainRun,
+    comm: &dyn Collective,
     mut progress: impl FnMut(u64, &serde_json::Value),
 ) -> Result<Trainer> {
     let pc = &tcfg.pretrain;
     tcfg.check().map_err(TrainError::Invalid)?;
+    if comm.size() > 1 && !pc.rollout_streams {
+        return Err(TrainError::Invalid(format!(
+            "{} ranks share each step: that needs train.pretrain.rollout_streams = true (each rollout its own seeded streams, so a rank can draw its slots alone)",
+            comm.size()
+        )));
+    }
     if !pc.train_text && pc.mlm > 0.0 && agent.model_cfg.mlm_context == MlmContext::Text {
         return Err(TrainError::Invalid(
             "train.pretrain.mlm > 0 needs train.pretrain.train_text = true with model.mlm_context = \"text\" (MLM then trains the text encoder alone); or set model.mlm_context = \"maps\"".into(),
@@ -517,8 +526,10 @@ pub fn pretrain(
         );
         let json = serde_json::to_vec_pretty(&rep)
             .map_err(|e| TrainError::Invalid(format!("room head report: {e}")))?;
-        stbooster_scenes::episodes::write_atomic(&run.dir.join("room_head.json"), &json)
-            .map_err(|e| TrainError::Invalid(e.to_string()))?;
+        if tr.writes() {
+            stbooster_scenes::episodes::write_atomic(&run.dir.join("room_head.json"), &json)
+                .map_err(|e| TrainError::Invalid(e.to_string()))?;
+        }
     }
     let aux_of = |r: &Rollout| -> Option<NodeAux> {
         NodeAux::of(
@@ -541,18 +552,35 @@ pub fn pretrain(
         }
         Ok(t)
     };
+    // a step retried because none of its rollouts had anything to learn from (no masked
+    // token): with per-rollout streams the retry must draw anew
+    let mut retry = 0u64;
     while tr.running(pc.iterations) {
         let t0 = Instant::now();
-        // the transformer layers' dropout, for this step's passes only (one seeded stream
-        // over its B rollouts)
-        let dropout = agent.net.dropout().train(tr.dropout_seed());
+        // the transformer layers' dropout, for this step's passes only: one seeded stream over
+        // its B rollouts, or with `rollout_streams` one per rollout
+        let step_seed = tr.dropout_seed();
+        let dropout = (!pc.rollout_streams).then(|| agent.net.dropout().train(step_seed));
         let mut gb = GradBatch::default();
         let mut items: Vec<Item> = Vec::with_capacity(pc.batch);
         let mut forward_s = 0.0;
-        for _ in 0..pc.batch {
+        for slot in 0..pc.batch {
             let tf = Instant::now();
-            let k = tr.rng.gen_range(0..rollouts.len());
-            let task = draw_task(weights, &mut tr.rng);
+            // the run's one stream, taken for this rollout and put back after it, or the
+            // rollout's own
+            let mut rng = if pc.rollout_streams {
+                ChaCha8Rng::seed_from_u64(slot_seed(step_seed, slot, retry, 0))
+            } else {
+                tr.rng.clone()
+            };
+            let _slot_dropout = pc.rollout_streams.then(|| {
+                agent
+                    .net
+                    .dropout()
+                    .train(slot_seed(step_seed, slot, retry, 1))
+            });
+            let k = rng.gen_range(0..rollouts.len());
+            let task = draw_task(weights, &mut rng);
             let r = &rollouts[k];
             let batch = format!("{} episode {} ({})", r.split, r.episode_id, task.name());
             let mut item = Item {
@@ -567,12 +595,17 @@ pub fn pretrain(
                 rooms: None,
                 gahp: None,
             };
+            if !comm.owns(slot) {
+                // another rank's rollout: its numbers come with the sums below
+                items.push(item);
+                continue;
+            }
             let loss = match task {
                 Task::Mlm => {
                     let l = match agent.model_cfg.mlm_context {
-                        MlmContext::Text => mlm_loss(agent, &r.instruction, &mut tr.rng)?,
+                        MlmContext::Text => mlm_loss(agent, &r.instruction, &mut rng)?,
                         MlmContext::Maps => {
-                            mlm_maps_loss(agent, cache, r, tcfg, pc.train_text, &mut tr.rng)?
+                            mlm_maps_loss(agent, cache, r, tcfg, pc.train_text, &mut rng)?
                         }
                     };
                     l.map(|(l, a)| {
@@ -582,9 +615,9 @@ pub fn pretrain(
                 }
                 Task::Contrast => {
                     let p = &partners[k];
-                    let other = &rollouts[p[tr.rng.gen_range(0..p.len())]];
+                    let other = &rollouts[p[rng.gen_range(0..p.len())]];
                     let (text, alt) = (text_of(&r.instruction)?, text_of(&other.instruction)?);
-                    let c = contrast_loss(agent, cache, r, &text, &alt, tcfg, &mut tr.rng)?;
+                    let c = contrast_loss(agent, cache, r, &text, &alt, tcfg, &mut rng)?;
                     if c.loss.is_some() {
                         item.ratio = Some(c.ratio);
                     }
@@ -593,8 +626,7 @@ pub fn pretrain(
                 }
                 _ => {
                     let text = text_of(&r.instruction)?;
-                    let rl =
-                        rollout_loss(agent, cache, r, &text, task, tcfg, aux_of(r), &mut tr.rng)?;
+                    let rl = rollout_loss(agent, cache, r, &text, task, tcfg, aux_of(r), &mut rng)?;
                     item.acc = (task == Task::Hsap && rl.decisions > 0)
                         .then(|| rl.correct as f64 / rl.decisions as f64);
                     item.goal_room = rl.goal_room;
@@ -604,6 +636,9 @@ pub fn pretrain(
                     rl.loss
                 }
             };
+            if !pc.rollout_streams {
+                tr.rng = rng;
+            }
             forward_s += tf.elapsed().as_secs_f64();
             if let Some(loss) = loss {
                 // nothing to learn from (no masked token) adds nothing: the draw still
@@ -614,9 +649,14 @@ pub fn pretrain(
             items.push(item);
         }
         drop(dropout);
+        if comm.size() > 1 {
+            share_step(comm, &tr, &mut gb, &mut items)?;
+        }
         if gb.len == 0 {
+            retry += 1;
             continue;
         }
+        retry = 0;
         let what = if pc.batch == 1 {
             let i = &items[0];
             format!("{} episode {} ({})", i.split, i.episode, i.task.name())
@@ -632,6 +672,115 @@ pub fn pretrain(
         progress(tr.iteration, &rec);
     }
     Ok(tr)
+}
+
+/// The seed of stream `which` (0: the rollout's draws, 1: its transformer dropout) of slot
+/// `slot` of the step whose dropout seed is `step_seed`, on its `retry`-th attempt
+/// ([`super::config::PretrainConfig::rollout_streams`]): SplitMix64 over the words.
+fn slot_seed(step_seed: u64, slot: usize, retry: u64, which: u64) -> u64 {
+    let mut z = step_seed;
+    for w in [slot as u64, retry, which] {
+        z = z
+            .wrapping_add(w)
+            .wrapping_add(0x9e37_79b9_7f4a_7c15)
+            .wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+    }
+    z
+}
+
+/// Numbers per slot in [`share_step`]'s sum: four optional values (present, value) and three
+/// optional node-task records (present, bce, correct, labelled).
+const SLOT_NUMBERS: usize = 4 * 2 + 3 * 4;
+
+/// Sums a data-parallel step over the ranks: the gradients of every trainable variable (a
+/// variable no rank has a gradient for stays without one), the batch's loss and count, and each
+/// slot's logged numbers from the rank that rolled it out. Every rank then holds what one
+/// process rolling out the whole batch would, up to the order of the gradients' sums.
+fn share_step(
+    comm: &dyn Collective,
+    tr: &Trainer,
+    gb: &mut GradBatch,
+    items: &mut [Item],
+) -> Result<()> {
+    super::collective::die_for_test(comm.rank(), tr.iteration);
+    // the gradients, flattened in the trainer's variable order
+    let mut present = vec![0.0f64; tr.vars.len()];
+    let mut sizes = Vec::with_capacity(tr.vars.len());
+    for (i, (_, v)) in tr.vars.iter().enumerate() {
+        sizes.push(v.as_tensor().elem_count());
+        if gb.grad(v.as_tensor()).is_some() {
+            present[i] = 1.0;
+        }
+    }
+    let mut flat = vec![0.0f32; sizes.iter().sum()];
+    let mut off = 0;
+    for ((_, v), n) in tr.vars.iter().zip(&sizes) {
+        if let Some(g) = gb.grad(v.as_tensor()) {
+            let g: Vec<f32> = g
+                .to_dtype(candle_core::DType::F32)?
+                .flatten_all()?
+                .to_vec1()?;
+            flat[off..off + n].copy_from_slice(&g);
+        }
+        off += n;
+    }
+    comm.sum_f32(&mut flat);
+    comm.sum_f64(&mut present);
+    let mut off = 0;
+    let mut grads = Vec::with_capacity(tr.vars.len());
+    for (((_, v), n), p) in tr.vars.iter().zip(&sizes).zip(&present) {
+        if *p > 0.0 {
+            let t = v.as_tensor();
+            let g = candle_core::Tensor::from_slice(&flat[off..off + n], t.shape(), t.device())?
+                .to_dtype(t.dtype())?;
+            grads.push((t.clone(), g));
+        }
+        off += n;
+    }
+    gb.replace_grads(grads)?;
+    // the loss, the count and the slots' numbers
+    let mut nums = vec![0.0f64; 2 + items.len() * SLOT_NUMBERS];
+    nums[0] = gb.loss;
+    nums[1] = gb.len as f64;
+    for (b, it) in items.iter().enumerate() {
+        if !comm.owns(b) {
+            continue;
+        }
+        let o = &mut nums[2 + b * SLOT_NUMBERS..2 + (b + 1) * SLOT_NUMBERS];
+        for (j, v) in [it.loss, it.acc, it.ratio, it.gahp].iter().enumerate() {
+            if let Some(v) = v {
+                o[2 * j] = 1.0;
+                o[2 * j + 1] = *v;
+            }
+        }
+        for (j, a) in [it.goal_room, it.landmark, it.rooms].iter().enumerate() {
+            if let Some(a) = a {
+                let o = &mut o[8 + 4 * j..12 + 4 * j];
+                o.copy_from_slice(&[1.0, a.bce, a.correct as f64, a.labelled as f64]);
+            }
+        }
+    }
+    comm.sum_f64(&mut nums);
+    gb.loss = nums[0];
+    gb.len = nums[1] as usize;
+    for (b, it) in items.iter_mut().enumerate() {
+        let o = &nums[2 + b * SLOT_NUMBERS..2 + (b + 1) * SLOT_NUMBERS];
+        let opt = |j: usize| (o[2 * j] > 0.0).then_some(o[2 * j + 1]);
+        (it.loss, it.acc, it.ratio, it.gahp) = (opt(0), opt(1), opt(2), opt(3));
+        let aux = |j: usize| {
+            let o = &o[8 + 4 * j..12 + 4 * j];
+            (o[0] > 0.0).then(|| AuxRecord {
+                bce: o[1],
+                correct: o[2] as usize,
+                labelled: o[3] as usize,
+            })
+        };
+        (it.goal_room, it.landmark, it.rooms) = (aux(0), aux(1), aux(2));
+    }
+    Ok(())
 }
 
 /// One rollout of an optimiser step's batch, as logged.

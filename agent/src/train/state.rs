@@ -192,6 +192,25 @@ impl GradBatch {
         }
         Ok(value)
     }
+
+    /// The summed gradient of `var` so far, if any loss reached it.
+    pub fn grad(&self, var: &Tensor) -> Option<&Tensor> {
+        self.grads.as_ref()?.get(var)
+    }
+
+    /// Replaces the summed gradients by `grads` (variable, gradient): a data-parallel step's
+    /// sums over the ranks.
+    pub fn replace_grads(&mut self, grads: Vec<(Tensor, Tensor)>) -> Result<()> {
+        // a store with nothing in it: the gradients of a constant (candle makes stores only
+        // by a backward pass)
+        let mut store =
+            Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?.backward()?;
+        for (v, g) in grads {
+            store.insert(&v, g);
+        }
+        self.grads = Some(store);
+        Ok(())
+    }
 }
 
 /// A training run: the directory, the optimiser, the schedule, the RNG and the iteration.
@@ -212,7 +231,8 @@ pub struct Trainer {
     config_json: String,
     /// Where this session ends ([`Session::stop_at`]).
     stop_at: Option<u64>,
-    log: std::fs::File,
+    /// `train.jsonl`, appended to; `None` on a replica.
+    log: Option<std::fs::File>,
     pub started: Instant,
 }
 
@@ -224,6 +244,9 @@ pub struct Session {
     /// End this session after this iteration, with a checkpoint, on the schedule of the run's
     /// whole length (`--stop-at`); a later `--resume` continues exactly from there.
     pub stop_at: Option<u64>,
+    /// A data-parallel rank other than 0 ([`super::collective`]): it reads the run (its
+    /// checkpoint when resuming) and writes nothing, neither the log nor checkpoints.
+    pub replica: bool,
 }
 
 /// How to open a run.
@@ -248,7 +271,10 @@ impl Trainer {
     pub fn open(spec: RunSpec, all: &VarMap, trainable: Vec<(String, Var)>) -> Result<Trainer> {
         let dir = spec.dir.to_path_buf();
         let ck = dir.join(CHECKPOINT);
-        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        let replica = spec.session.replica;
+        if !replica {
+            std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        }
         let mut opt = AdamW::new(
             trainable.clone(),
             AdamWConfig {
@@ -286,7 +312,11 @@ impl Trainer {
                 .map_err(|e| TrainError::Invalid(format!("{}: {e}", ck.display())))?;
             iteration = meta.iteration;
             extra = meta.extra;
-            truncate_log(&log_path, iteration)?;
+            if !replica {
+                truncate_log(&log_path, iteration)?;
+            }
+        } else if replica {
+            // rank 0 checks and prepares the directory
         } else if ck.exists() {
             return Err(TrainError::Invalid(format!(
                 "{} already holds a run ({CHECKPOINT}); continue it with --resume {0}, or choose another --out",
@@ -304,11 +334,17 @@ impl Trainer {
                 )));
             }
         }
-        let log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log_path)
-            .map_err(io_err(&log_path))?;
+        let log = if replica {
+            None
+        } else {
+            Some(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(&log_path)
+                    .map_err(io_err(&log_path))?,
+            )
+        };
         Ok(Trainer {
             dir,
             stage: spec.stage.to_string(),
@@ -400,14 +436,25 @@ impl Trainer {
         if let Some(o) = record.as_object_mut() {
             o.insert("iteration".into(), self.iteration.into());
         }
+        let Some(log) = self.log.as_mut() else {
+            return Ok(());
+        };
         let path = self.dir.join(LOG);
-        writeln!(self.log, "{record}").map_err(io_err(&path))?;
-        self.log.flush().map_err(io_err(&path))
+        writeln!(log, "{record}").map_err(io_err(&path))?;
+        log.flush().map_err(io_err(&path))
+    }
+
+    /// Whether this process writes the run's files (not a data-parallel replica).
+    pub fn writes(&self) -> bool {
+        self.log.is_some()
     }
 
     /// Writes `checkpoint.safetensors` atomically: every weight of `all`, the moments, the
     /// iteration, the RNG, `extra`.
     pub fn checkpoint(&self, all: &VarMap) -> Result<()> {
+        if !self.writes() {
+            return Ok(());
+        }
         let meta = TrainMeta {
             stage: self.stage.clone(),
             iteration: self.iteration,
@@ -545,6 +592,7 @@ mod tests {
             session: Session {
                 resume,
                 stop_at: (iters < 10).then_some(iters),
+                replica: false,
             },
             schedule: LrSchedule {
                 peak: 0.05,
@@ -675,6 +723,7 @@ mod tests {
         spec.session = Session {
             resume: true,
             stop_at: Some(5),
+            replica: false,
         };
         let e = Trainer::open(spec, &vm, vars).unwrap_err().to_string();
         assert!(

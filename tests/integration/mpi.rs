@@ -1,0 +1,266 @@
+//! Data-parallel pretraining over MPI (issue 20), run with a binary built with `--features mpi`
+//! named by `STBOOSTER_MPI_BIN` (`./scripts/test` builds it, installs nothing, and sets it with
+//! `STBOOSTER_REQUIRE_MPI=1`, so in CI these tests cannot skip): 2 ranks give 1 rank's weights
+//! up to the order of the gradients' sums; a 2-rank run stopped and resumed equals an
+//! uninterrupted one bit for bit; a rank that dies, or fails, ends the job without a hang and
+//! the last checkpoint resumes.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
+
+use crate::common::{small_data, tiny_config, weights};
+
+/// The MPI build, or `None` (a message says the tests skip) where it was not built.
+fn mpi_bin() -> Option<PathBuf> {
+    match std::env::var_os("STBOOSTER_MPI_BIN") {
+        Some(p) => {
+            let p = PathBuf::from(p);
+            assert!(
+                p.is_file(),
+                "STBOOSTER_MPI_BIN={} is not a file",
+                p.display()
+            );
+            Some(p)
+        }
+        None => {
+            assert!(
+                std::env::var_os("STBOOSTER_REQUIRE_MPI").is_none(),
+                "STBOOSTER_REQUIRE_MPI is set but STBOOSTER_MPI_BIN is not"
+            );
+            eprintln!("skipped: STBOOSTER_MPI_BIN is not set (./scripts/test builds the MPI binary and sets it)");
+            None
+        }
+    }
+}
+
+const TRAIN: &str = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 4
+lr = 1e-3
+warmup = 1
+checkpoint_every = 2
+batch = 4
+rollout_streams = true
+mlm = 0.0
+hsap = 1.0
+gahp = 0.0
+gahp_with_hsap = 1.0
+train_text = false
+"#;
+
+fn config(dir: &Path) -> PathBuf {
+    tiny_config(dir, TRAIN)
+}
+
+/// `mpirun -np ranks BIN pretrain --config CFG --data DATA ARGS`, one thread a rank.
+fn mpirun(bin: &Path, ranks: usize, cfg: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut c = Command::new("mpirun");
+    c.args([
+        "-np",
+        &ranks.to_string(),
+        "--oversubscribe",
+        "--bind-to",
+        "none",
+    ]);
+    // OpenMPI refuses root without it (CI containers run as root)
+    c.env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .env("RAYON_NUM_THREADS", "1");
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.arg(bin)
+        .arg("pretrain")
+        .arg("--config")
+        .arg(cfg)
+        .arg("--data")
+        .arg(small_data())
+        .args(args)
+        .args(["--log", "warn"]);
+    c.output().expect("mpirun (Debian: openmpi-bin)")
+}
+
+fn ok(o: &Output) {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// R = 2 against R = 1 with the same 4 rollouts a step, 4 AdamW steps at lr 1e-3: the same
+/// rollouts and tasks (the log names them), losses within 1e-5, and every variable whose
+/// gradient is above rounding within 1e-6 in its weights and 1e-4 in its first moments (the
+/// sums differ in order only: 1 rank adds g0 + g1 + g2 + g3, 2 ranks (g0 + g2) + (g1 + g3));
+/// rank 0 alone writes the run, and a 2-rank run stopped at 2 and resumed equals the
+/// uninterrupted one bit for bit.
+#[test]
+fn two_ranks_train_the_weights_of_one_and_resume_exactly() {
+    let Some(bin) = mpi_bin() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path());
+    let (one, two, cut) = (
+        d.path().join("r1"),
+        d.path().join("r2"),
+        d.path().join("cut"),
+    );
+    ok(&mpirun(
+        &bin,
+        1,
+        &cfg,
+        &["--out", one.to_str().unwrap()],
+        &[],
+    ));
+    ok(&mpirun(
+        &bin,
+        2,
+        &cfg,
+        &["--out", two.to_str().unwrap()],
+        &[],
+    ));
+    let (l1, l2) = (
+        read_log(&one.join(LOG)).unwrap(),
+        read_log(&two.join(LOG)).unwrap(),
+    );
+    assert_eq!(l1.len(), 4);
+    assert_eq!(l2.len(), 4, "rank 0 alone writes the log");
+    for (a, b) in l1.iter().zip(&l2) {
+        for k in ["episode", "n_hsap", "batch", "iteration"] {
+            assert_eq!(a[k], b[k], "{k}");
+        }
+        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "loss {x} vs {y}");
+        let (x, y) = (
+            a["hsap_acc"].as_f64().unwrap(),
+            b["hsap_acc"].as_f64().unwrap(),
+        );
+        assert!((x - y).abs() <= 1e-9, "hsap_acc {x} vs {y}");
+    }
+    // every variable whose gradient is above rounding: the same weights within 1e-6 and the
+    // same first moments within 1e-4 of their largest; the others' gradients are 0 in exact
+    // arithmetic (an attention key's bias, a bias under a softmax), rounding noise that Adam
+    // scales to steps of the learning rate's size whatever the order of its sums
+    let (a, b) = (
+        weights(&one.join(CHECKPOINT)),
+        weights(&two.join(CHECKPOINT)),
+    );
+    let get = |t: &[(String, Vec<f32>)], n: &str| t.iter().find(|x| x.0 == n).map(|x| x.1.clone());
+    let amax = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    let dmax = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .fold(0.0f32, |m, (p, q)| m.max((p - q).abs()))
+    };
+    let (mut checked, mut noise) = (0, 0);
+    let (mut worst_w, mut worst_m) = (0.0f32, 0.0f32);
+    for (name, x) in a.iter().filter(|t| !t.0.starts_with("optim.")) {
+        let y = get(&b, name).unwrap();
+        let Some(m1) = get(&a, &format!("optim.m.{name}")) else {
+            assert_eq!(x, &y, "{name}: not trained, unchanged");
+            continue;
+        };
+        let m2 = get(&b, &format!("optim.m.{name}")).unwrap();
+        if amax(&m1) <= 1e-8 {
+            noise += 1;
+            continue;
+        }
+        checked += 1;
+        worst_w = worst_w.max(dmax(x, &y));
+        worst_m = worst_m.max(dmax(&m1, &m2) / amax(&m1));
+    }
+    eprintln!("{checked} variables checked, {noise} at rounding; weights within {worst_w:e}, moments within {worst_m:e}");
+    assert!(
+        checked >= 100 && noise * 4 <= checked,
+        "{checked} variables checked, {noise} at rounding"
+    );
+    assert!(worst_w <= 1e-6, "weights differ by {worst_w}");
+    assert!(
+        worst_m <= 1e-4,
+        "first moments differ by {worst_m} of their largest"
+    );
+    assert_eq!(read_meta(&two.join(CHECKPOINT)).unwrap().iteration, 4);
+    // stopped at 2, resumed with the same 2 ranks: the uninterrupted run, bit for bit
+    ok(&mpirun(
+        &bin,
+        2,
+        &cfg,
+        &["--out", cut.to_str().unwrap(), "--stop-at", "2"],
+        &[],
+    ));
+    assert_eq!(read_meta(&cut.join(CHECKPOINT)).unwrap().iteration, 2);
+    ok(&mpirun(
+        &bin,
+        2,
+        &cfg,
+        &["--resume", cut.to_str().unwrap()],
+        &[],
+    ));
+    assert_eq!(
+        weights(&cut.join(CHECKPOINT)),
+        weights(&two.join(CHECKPOINT)),
+        "a resumed 2-rank run equals the uninterrupted one"
+    );
+    assert_eq!(read_log(&cut.join(LOG)).unwrap().len(), 4);
+}
+
+/// A rank killed (SIGKILL) at the fourth step's sums, and ranks whose loss is NaN in the fourth
+/// step (after iteration 3, so iteration 2's checkpoint was written before step 3's sums):
+/// each ends the whole job with an error within a minute (no hang in the other rank's sum),
+/// the checkpoint of iteration 2 is intact, and the run resumes from it to the end.
+#[test]
+fn a_dead_or_failing_rank_ends_the_job_and_the_last_checkpoint_resumes() {
+    let Some(bin) = mpi_bin() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path());
+    for (name, env) in [
+        ("killed", ("STBOOSTER_TEST_KILL_RANK", "1:3")),
+        ("nan", ("STBOOSTER_TEST_NAN_AT", "3")),
+    ] {
+        let out = d.path().join(name);
+        let t = Instant::now();
+        let o = mpirun(&bin, 2, &cfg, &["--out", out.to_str().unwrap()], &[env]);
+        assert!(!o.status.success(), "{name}: the job must fail");
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "{name}: the job took {:?} to end",
+            t.elapsed()
+        );
+        let meta = read_meta(&out.join(CHECKPOINT)).unwrap();
+        assert_eq!(
+            meta.iteration, 2,
+            "{name}: the last checkpoint is iteration 2's"
+        );
+        ok(&mpirun(
+            &bin,
+            2,
+            &cfg,
+            &["--resume", out.to_str().unwrap()],
+            &[],
+        ));
+        assert_eq!(read_meta(&out.join(CHECKPOINT)).unwrap().iteration, 4);
+    }
+}
+
+/// More than one rank without per-rollout streams is refused, naming the setting.
+#[test]
+fn two_ranks_need_per_rollout_streams() {
+    let Some(bin) = mpi_bin() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path());
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("rollout_streams = true", "rollout_streams = false");
+    std::fs::write(&cfg, text).unwrap();
+    let out = d.path().join("refused");
+    let o = mpirun(&bin, 2, &cfg, &["--out", out.to_str().unwrap()], &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("train.pretrain.rollout_streams"), "{err}");
+}
