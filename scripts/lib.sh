@@ -56,6 +56,23 @@ build() {
     (cd "$ROOT" && cargo build --quiet --bin stbooster)
 }
 
+# The MPI build (issue 20: data-parallel pretraining, `--features mpi`) as target/debug/stbooster-mpi,
+# where MPI is installed (Debian: openmpi-bin libopenmpi-dev libclang-dev; .ci/run installs them).
+# Without it the MPI tests say they skip, unless STBOOSTER_REQUIRE_MPI=1 (CI), which stops here.
+build_mpi() {
+    if ! command -v mpirun >/dev/null || ! command -v mpicc >/dev/null; then
+        [ "${STBOOSTER_REQUIRE_MPI:-0}" = 1 ] && die "STBOOSTER_REQUIRE_MPI=1 but MPI is not installed: sudo apt-get install openmpi-bin libopenmpi-dev libclang-dev"
+        say "MPI not installed: the data-parallel tests skip (sudo apt-get install openmpi-bin libopenmpi-dev libclang-dev)"
+        return 0
+    fi
+    say "building stbooster with the mpi feature (target/debug/stbooster-mpi)"
+    (cd "$ROOT" && cargo build --quiet --features mpi --bin stbooster \
+        && cp target/debug/stbooster target/debug/stbooster-mpi.tmp \
+        && mv target/debug/stbooster-mpi.tmp target/debug/stbooster-mpi \
+        && cargo build --quiet --bin stbooster)
+    export STBOOSTER_MPI_BIN="$ROOT/target/debug/stbooster-mpi"
+}
+
 ensure_data() {
     say "default scene set in data/ (generated once; regenerated when the generator changes)"
     "$BIN" scenes generate --out "$ROOT/data" --if-changed
