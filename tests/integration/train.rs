@@ -3,7 +3,7 @@
 //! with the same weights as an uninterrupted one; a NaN stops the run with its last checkpoint
 //! intact; the waypoint and fine-tuning commands run, log and checkpoint.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -977,4 +977,89 @@ fn the_room_channel_fits_its_head_trains_it_and_needs_its_switch_to_be_read() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("model.semantic_rooms = true"), "{err}");
+}
+
+/// The feature cache is keyed by scene id and pose, and another data set reuses the ids for other
+/// houses: pretraining on a set of another seed with the same cache is refused, naming the scene
+/// and what to do (before, the other houses' cached features were read as these); a cached
+/// rollout whose scene or instruction is not its episode's is recorded again, with a warning.
+#[test]
+fn a_feature_cache_of_another_data_set_is_refused_and_stale_rollouts_are_recorded_again() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(
+        d.path(),
+        "[eval]\ncandidates = \"oracle\"\n\n[train.pretrain]\niterations = 1\nmlm = 0.0\ngahp = 0.0\ntrain_text = false\n",
+    );
+    let a = d.path().join("a");
+    ok(&run("pretrain", &cfg, &["--out", a.to_str().unwrap()]));
+    // another seed: the same scene ids, other houses
+    let other = d.path().join("other-data");
+    stbooster_scenes::generate::generate(&other, &crate::common::small_options(12), &|_, _| {})
+        .unwrap();
+    let o = stbooster()
+        .arg("pretrain")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--data")
+        .arg(&other)
+        .args([
+            "--out",
+            d.path().join("b").to_str().unwrap(),
+            "--log",
+            "warn",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        !o.status.success(),
+        "another data set's cache must be refused"
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("was cached from other scene files") && err.contains("train.cache_dir"),
+        "{err}"
+    );
+    // the same data with its cached rollouts' instructions changed: recorded again
+    let rollouts: Vec<PathBuf> = walk(&d.path().join("cache"))
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "jsonl"))
+        .collect();
+    assert!(!rollouts.is_empty(), "the cache holds rollouts");
+    let mut n = 0;
+    for p in &rollouts {
+        let text: String = std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v["instruction"] = "stale".into();
+                n += 1;
+                format!("{v}\n")
+            })
+            .collect();
+        std::fs::write(p, text).unwrap();
+    }
+    let c = d.path().join("c");
+    let o = run("pretrain", &cfg, &["--out", c.to_str().unwrap()]);
+    ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("recorded again"), "{err}");
+    let lines: usize = rollouts
+        .iter()
+        .map(|p| std::fs::read_to_string(p).unwrap().lines().count())
+        .sum();
+    assert_eq!(lines, 2 * n, "each stale rollout recorded once more");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = vec![];
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
 }

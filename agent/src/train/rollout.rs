@@ -210,6 +210,55 @@ impl FeatureCache {
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
     }
 
+    /// Features are stored by scene id and pose, and another data set (another seed, a
+    /// regenerated set) reuses the same scene ids for other houses: each scene's features carry
+    /// the FNV-1a of its scene files (`features/<scene>/scene.fnv`, written when the first is
+    /// stored) and a cache built from other files with that id is refused, naming both. A scene
+    /// without files under `data/scenes/` (habitat's Matterport3D) is not checked; a directory
+    /// written before the mark existed takes the current files' mark.
+    pub fn check_scene(&self, data: &Path, scene: &str) -> Result<()> {
+        let dir = stbooster_scenes::generate::scene_dir(data, scene);
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            return Ok(());
+        };
+        let mut files: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        for f in &files {
+            let bytes = std::fs::read(f).map_err(|source| TrainError::Io {
+                path: f.clone(),
+                source,
+            })?;
+            h = fnv(h, f.file_name().map_or(&[][..], |n| n.as_encoded_bytes()));
+            h = fnv(h, &bytes);
+        }
+        let mark = format!("{h:016x}");
+        let path = self.root.join("features").join(scene).join("scene.fnv");
+        match std::fs::read_to_string(&path) {
+            Ok(old) if old.trim() == mark => Ok(()),
+            Ok(old) => Err(TrainError::Invalid(format!(
+                "feature cache {}: scene {scene} was cached from other scene files (mark {}) than {} has (mark {mark}): another data set reuses the id; use another train.cache_dir for it, or delete {}",
+                self.root.display(),
+                old.trim(),
+                dir.display(),
+                path.parent().map_or(path.clone(), Path::to_path_buf).display()
+            ))),
+            Err(_) => {
+                if let Some(d) = path.parent() {
+                    std::fs::create_dir_all(d).map_err(|source| TrainError::Io {
+                        path: d.to_path_buf(),
+                        source,
+                    })?;
+                }
+                stbooster_scenes::episodes::write_atomic(&path, format!("{mark}\n").as_bytes())
+                    .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
+            }
+        }
+    }
+
     pub fn has(&self, scene: &str, pose: &Pose) -> bool {
         self.feature_path(scene, pose).is_file()
     }
@@ -354,17 +403,37 @@ pub fn build_rollouts(
     let mut have = cache.rollouts(&file)?;
     let mut pano = Panorama::new(sim.config());
     let mut graphs = ViewpointGraphs::new(spec.data);
+    let mut checked: HashSet<String> = HashSet::new();
+    let mut stale = 0usize;
     for (i, ep) in episodes.iter().enumerate() {
         let id = ep.episode_id.to_string();
-        if have.contains_key(&id) {
-            progress(i + 1);
-            continue;
+        if checked.insert(ep.scene_id.clone()) {
+            cache.check_scene(spec.data, &ep.scene_id)?;
+        }
+        // a rollout recorded for another episode under this id (another data set) is recorded
+        // again; the later line wins when the file is read
+        match have.get(&id) {
+            Some(r)
+                if r.scene_id == ep.scene_id
+                    && r.instruction == ep.instruction.instruction_text =>
+            {
+                progress(i + 1);
+                continue;
+            }
+            Some(_) => stale += 1,
+            None => {}
         }
         let r = record_rollout(cache, spec, ep, agent, sim, &mut pano, &mut graphs)
             .map_err(|e| TrainError::Invalid(format!("episode {id}: {e}")))?;
         cache.append(&file, &r)?;
         have.insert(id, r);
         progress(i + 1);
+    }
+    if stale > 0 {
+        tracing::warn!(
+            "{stale} cached rollouts of split {} were recorded for other episodes with the same ids (another data set): recorded again",
+            spec.split
+        );
     }
     let wanted: HashSet<String> = episodes.iter().map(|e| e.episode_id.to_string()).collect();
     let mut out: Vec<Rollout> = vec![];
