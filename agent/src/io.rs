@@ -7,7 +7,7 @@ use std::sync::OnceLock;
 
 use ab_glyph::{point, Font, FontRef, PxScale, ScaleFont};
 use image::{Rgb, RgbImage};
-use stbooster_scenes::episodes::write_atomic;
+use stbooster_scenes::atomic::write_atomic;
 use stbooster_simbridge::{Panorama, TopDown, VIEWS};
 
 /// What went wrong writing or drawing a picture, a plot or an array.

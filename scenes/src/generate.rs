@@ -20,9 +20,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::write_atomic;
 use crate::episodes::{
-    split_paths, tokenize, write_atomic, write_json, Episode, EpisodeFile, EpisodeInfo, Goal,
-    GroundTruth, Id, Instruction, Vocab,
+    split_paths, tokenize, write_json, Episode, EpisodeFile, EpisodeInfo, Goal, GroundTruth, Id,
+    Instruction, Vocab,
 };
 use crate::error::{Result, SceneError};
 use crate::geometry::{heading_to_quat, r4, wrap_angle, P2};

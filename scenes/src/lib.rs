@@ -4,6 +4,7 @@
 //! instructions (`instructions`), R2R-CE episode files (`episodes`) and the data-set generator
 //! (`generate`).
 
+pub mod atomic;
 pub mod catalogue;
 pub mod episodes;
 pub mod error;

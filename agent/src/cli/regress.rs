@@ -80,7 +80,7 @@ pub fn regress(a: RegressArgs) -> Result<ExitCode> {
         let mut merged = golden.clone();
         merged.extend(now.clone());
         let text = serde_json::to_string_pretty(&merged)? + "\n";
-        stbooster_scenes::episodes::write_atomic(&golden_path, text.as_bytes())?;
+        stbooster_scenes::atomic::write_atomic(&golden_path, text.as_bytes())?;
         println!("blessed {} cases into {}", now.len(), golden_path.display());
         return Ok(ExitCode::SUCCESS);
     }

@@ -92,7 +92,7 @@ fn setup_rank(a: &TrainArgs, stage: &str, replica: bool) -> Result<Setup> {
     }
     if resume && !replica {
         // a checkpoint write that a kill interrupted
-        let n = stbooster_scenes::episodes::remove_stale_temps(&dir)?;
+        let n = stbooster_scenes::atomic::remove_stale_temps(&dir)?;
         if n > 0 {
             tracing::info!(
                 "removed {n} unfinished temporary files from {}",
@@ -236,7 +236,7 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
         "split": "val_unseen", "iterations": tr.iteration, "wall_s": tr.elapsed_s(),
         "at_start": before, "trained": after,
     });
-    stbooster_scenes::episodes::write_atomic(
+    stbooster_scenes::atomic::write_atomic(
         &s.dir.join("waypoints.json"),
         (serde_json::to_string_pretty(&report)? + "\n").as_bytes(),
     )?;
@@ -316,7 +316,7 @@ fn record_run_args(dir: &Path, stage: &str, a: &TrainArgs, resume: bool) -> Resu
     }
     let now = run_args(stage, a);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    stbooster_scenes::episodes::write_atomic(
+    stbooster_scenes::atomic::write_atomic(
         &path,
         (serde_json::to_string_pretty(&now)? + "\n").as_bytes(),
     )
@@ -663,7 +663,7 @@ pub fn probe_instruction(a: ProbeArgs) -> Result<ExitCode> {
     })?;
     pb.finish_and_clear();
     let json = serde_json::to_vec_pretty(&rep)?;
-    stbooster_scenes::episodes::write_atomic(&a.out, &json)
+    stbooster_scenes::atomic::write_atomic(&a.out, &json)
         .with_context(|| format!("writing {}", a.out.display()))?;
     println!(
         "probe on {} ({} episodes, {} left out), other = {:?}: log P(path | own) − log P(path | other) = {:.3} [{:.3}, {:.3}] nats; told apart {:.1}% [{:.1}, {:.1}]; teacher agreement {:.1}% own, {:.1}% other; wrote {}",

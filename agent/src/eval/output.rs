@@ -9,7 +9,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
-use stbooster_scenes::episodes::write_atomic;
+use stbooster_scenes::atomic::write_atomic;
 
 use super::record::{EpisodeRecord, Summary};
 use super::EvalError;
@@ -123,7 +123,7 @@ impl RunIdentity {
         }
         // what a killed run left half-written
         for d in [dir.to_path_buf(), dir.join("pictures")] {
-            let n = stbooster_scenes::episodes::remove_stale_temps(&d)?;
+            let n = stbooster_scenes::atomic::remove_stale_temps(&d)?;
             if n > 0 {
                 tracing::info!(
                     "removed {n} unfinished temporary files from {}",

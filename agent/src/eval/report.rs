@@ -13,7 +13,7 @@ use crate::model::policy::Expert;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use stbooster_scenes::episodes::write_atomic;
+use stbooster_scenes::atomic::write_atomic;
 
 use super::record::{EpisodeRecord, Summary};
 use super::EvalError;

@@ -13,7 +13,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use stbooster_scenes::episodes::{group_by_scene, write_atomic, Episode};
+use stbooster_scenes::atomic::write_atomic;
+use stbooster_scenes::episodes::{group_by_scene, Episode};
 
 use super::output::{RunDir, RunIdentity};
 use super::record::{EpisodeRecord, Summary};

@@ -8,7 +8,7 @@ use std::path::Path;
 use image::RgbImage;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
-use stbooster_scenes::episodes::write_atomic;
+use stbooster_scenes::atomic::write_atomic;
 
 use super::record::Summary;
 use super::EvalError;

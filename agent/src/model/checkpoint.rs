@@ -236,7 +236,7 @@ fn write_tensors(
     meta.insert(CHECKSUM_KEY.to_string(), checksum);
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| format_error(path, e))?;
     let bytes = canonical_header(bytes);
-    stbooster_scenes::episodes::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
+    stbooster_scenes::atomic::write_atomic(path, &bytes).map_err(|e| CheckpointError::Io {
         path: path.to_path_buf(),
         source: std::io::Error::other(e.to_string()),
     })

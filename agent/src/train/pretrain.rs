@@ -527,7 +527,7 @@ pub fn pretrain(
         let json = serde_json::to_vec_pretty(&rep)
             .map_err(|e| TrainError::Invalid(format!("room head report: {e}")))?;
         if tr.writes() {
-            stbooster_scenes::episodes::write_atomic(&run.dir.join("room_head.json"), &json)
+            stbooster_scenes::atomic::write_atomic(&run.dir.join("room_head.json"), &json)
                 .map_err(|e| TrainError::Invalid(e.to_string()))?;
         }
     }

@@ -206,7 +206,7 @@ impl FeatureCache {
             .collect::<Result<_>>()?;
         let bytes = safetensors::serialize(views, None)
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
-        stbooster_scenes::episodes::write_atomic(&path, &bytes)
+        stbooster_scenes::atomic::write_atomic(&path, &bytes)
             .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
     }
 
@@ -253,7 +253,7 @@ impl FeatureCache {
                         source,
                     })?;
                 }
-                stbooster_scenes::episodes::write_atomic(&path, format!("{mark}\n").as_bytes())
+                stbooster_scenes::atomic::write_atomic(&path, format!("{mark}\n").as_bytes())
                     .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
             }
         }

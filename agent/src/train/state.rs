@@ -517,7 +517,7 @@ fn truncate_log(path: &Path, iteration: u64) -> Result<()> {
             kept.push('\n');
         }
     }
-    stbooster_scenes::episodes::write_atomic(path, kept.as_bytes())
+    stbooster_scenes::atomic::write_atomic(path, kept.as_bytes())
         .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))
 }
 
