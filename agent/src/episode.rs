@@ -271,7 +271,7 @@ pub fn add_to_map(
 }
 
 /// Where candidate waypoints come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum CandidateSource {
     /// The waypoint predictor (needs the model).

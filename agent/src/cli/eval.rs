@@ -29,9 +29,9 @@ pub struct EvalArgs {
     pub checkpoint: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "stbooster")]
     pub agent: stbooster::eval::run::AgentKind,
-    /// Candidate waypoints: `predictor` or `oracle` (overrides `[eval] candidates`).
-    #[arg(long)]
-    pub candidates: Option<String>,
+    /// Candidate waypoints (overrides `[eval] candidates`).
+    #[arg(long, value_enum)]
+    pub candidates: Option<stbooster::eval::run::CandidateSource>,
     /// Which expert decides (overrides `[eval] expert`): the expert ablation, LSR / GSR.
     #[arg(long, value_enum)]
     pub expert: Option<stbooster::model::policy::Expert>,
@@ -217,17 +217,12 @@ impl Prepared {
 
 /// The run's config: the file, its `--set` overrides and the flags that override `[eval]`.
 fn resolve_config(a: &EvalArgs) -> Result<Config> {
-    use stbooster::eval::run::CandidateSource;
     let mut cfg = Config::load_with(a.config.as_deref(), &a.set)?;
     if let Some(seed) = a.seed {
         cfg.eval.seed = seed;
     }
-    if let Some(c) = &a.candidates {
-        cfg.eval.candidates = match c.as_str() {
-            "oracle" => CandidateSource::Oracle,
-            "predictor" => CandidateSource::Predictor,
-            other => bail!("--candidates {other}: expected `predictor` or `oracle`"),
-        };
+    if let Some(c) = a.candidates {
+        cfg.eval.candidates = c;
     }
     if let Some(e) = a.expert {
         cfg.eval.expert = e;

@@ -44,22 +44,13 @@ pub fn regress(a: RegressArgs) -> Result<ExitCode> {
         .iter()
         .filter(|c| a.only.as_ref().is_none_or(|o| c.name.contains(o.as_str())))
     {
-        let agent: stbooster::eval::run::AgentKind = clap::ValueEnum::from_str(&case.agent, true)
-            .map_err(|e| {
-            anyhow::anyhow!(
-                "{}: case {}: agent `{}`: {e}",
-                a.suite.display(),
-                case.name,
-                case.agent
-            )
-        })?;
         let args = EvalArgs {
             config: Some(resolve(&case.config)),
             split: case.split.clone(),
             episodes: Some(case.episodes.to_string()),
             checkpoint: case.checkpoint.as_ref().map(|c| resolve(c)),
-            agent,
-            candidates: case.candidates.clone(),
+            agent: case.agent,
+            candidates: case.candidates,
             expert: None,
             gah: None,
             instruction: None,

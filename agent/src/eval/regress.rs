@@ -32,9 +32,9 @@ pub struct Case {
     pub config: PathBuf,
     #[serde(default)]
     pub checkpoint: Option<PathBuf>,
-    pub agent: String,
+    pub agent: super::run::AgentKind,
     #[serde(default)]
-    pub candidates: Option<String>,
+    pub candidates: Option<super::run::CandidateSource>,
     pub split: String,
     /// The first N episodes of the split.
     pub episodes: usize,
