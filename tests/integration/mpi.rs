@@ -60,6 +60,18 @@ fn config(dir: &Path) -> PathBuf {
 
 /// `mpirun -np ranks BIN pretrain --config CFG --data DATA ARGS`, one thread a rank.
 fn mpirun(bin: &Path, ranks: usize, cfg: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
+    mpirun_cmd(bin, "pretrain", ranks, cfg, args, env)
+}
+
+/// `mpirun -np ranks BIN CMD --config CFG --data DATA ARGS`, one thread a rank.
+fn mpirun_cmd(
+    bin: &Path,
+    cmd: &str,
+    ranks: usize,
+    cfg: &Path,
+    args: &[&str],
+    env: &[(&str, &str)],
+) -> Output {
     let mut c = Command::new("mpirun");
     c.args([
         "-np",
@@ -76,7 +88,7 @@ fn mpirun(bin: &Path, ranks: usize, cfg: &Path, args: &[&str], env: &[(&str, &st
         c.env(k, v);
     }
     c.arg(bin)
-        .arg("pretrain")
+        .arg(cmd)
         .arg("--config")
         .arg(cfg)
         .arg("--data")
@@ -143,14 +155,39 @@ fn two_ranks_train_the_weights_of_one_and_resume_exactly() {
         );
         assert!((x - y).abs() <= 1e-9, "hsap_acc {x} vs {y}");
     }
-    // every variable whose gradient is above rounding: the same weights within 1e-6 and the
-    // same first moments within 1e-4 of their largest; the others' gradients are 0 in exact
-    // arithmetic (an attention key's bias, a bias under a softmax), rounding noise that Adam
-    // scales to steps of the learning rate's size whatever the order of its sums
-    let (a, b) = (
-        weights(&one.join(CHECKPOINT)),
+    same_up_to_sum_order(&one.join(CHECKPOINT), &two.join(CHECKPOINT));
+    assert_eq!(read_meta(&two.join(CHECKPOINT)).unwrap().iteration, 4);
+    // stopped at 2, resumed with the same 2 ranks: the uninterrupted run, bit for bit
+    ok(&mpirun(
+        &bin,
+        2,
+        &cfg,
+        &["--out", cut.to_str().unwrap(), "--stop-at", "2"],
+        &[],
+    ));
+    assert_eq!(read_meta(&cut.join(CHECKPOINT)).unwrap().iteration, 2);
+    ok(&mpirun(
+        &bin,
+        2,
+        &cfg,
+        &["--resume", cut.to_str().unwrap()],
+        &[],
+    ));
+    assert_eq!(
+        weights(&cut.join(CHECKPOINT)),
         weights(&two.join(CHECKPOINT)),
+        "a resumed 2-rank run equals the uninterrupted one"
     );
+    assert_eq!(read_log(&cut.join(LOG)).unwrap().len(), 4);
+}
+
+/// Two checkpoints of one run made by different numbers of ranks: every variable whose
+/// gradient is above rounding has the same weights within 1e-6 and the same first moments within
+/// 1e-4 of their largest; the others' gradients are 0 in exact arithmetic (an attention key's
+/// bias, a bias under a softmax), rounding noise that Adam scales to steps of the learning rate's
+/// size whatever the order of its sums.
+fn same_up_to_sum_order(one: &Path, two: &Path) {
+    let (a, b) = (weights(one), weights(two));
     let get = |t: &[(String, Vec<f32>)], n: &str| t.iter().find(|x| x.0 == n).map(|x| x.1.clone());
     let amax = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
     let dmax = |x: &[f32], y: &[f32]| {
@@ -185,29 +222,69 @@ fn two_ranks_train_the_weights_of_one_and_resume_exactly() {
         worst_m <= 1e-4,
         "first moments differ by {worst_m} of their largest"
     );
-    assert_eq!(read_meta(&two.join(CHECKPOINT)).unwrap().iteration, 4);
-    // stopped at 2, resumed with the same 2 ranks: the uninterrupted run, bit for bit
-    ok(&mpirun(
+}
+
+const FINETUNE: &str = r#"
+[eval]
+candidates = "oracle"
+
+[train.finetune]
+iterations = 3
+lr = 1e-3
+warmup = 1
+teacher_interval = 2
+checkpoint_every = 3
+val_every = 0
+batch = 2
+rollout_streams = true
+train_text = false
+"#;
+
+/// Fine-tuning online, 2 ranks against 1 with the same 2 episodes a step (each rank its own
+/// simulator): the same episodes, decisions and teacher agreement in the log, the loss within
+/// 1e-5, the weights as [`same_up_to_sum_order`] says.
+#[test]
+fn two_ranks_fine_tune_the_weights_of_one() {
+    let Some(bin) = mpi_bin() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), FINETUNE);
+    let (one, two) = (d.path().join("f1"), d.path().join("f2"));
+    ok(&mpirun_cmd(
         &bin,
-        2,
+        "finetune",
+        1,
         &cfg,
-        &["--out", cut.to_str().unwrap(), "--stop-at", "2"],
+        &["--out", one.to_str().unwrap()],
         &[],
     ));
-    assert_eq!(read_meta(&cut.join(CHECKPOINT)).unwrap().iteration, 2);
-    ok(&mpirun(
+    ok(&mpirun_cmd(
         &bin,
+        "finetune",
         2,
         &cfg,
-        &["--resume", cut.to_str().unwrap()],
+        &["--out", two.to_str().unwrap()],
         &[],
     ));
-    assert_eq!(
-        weights(&cut.join(CHECKPOINT)),
-        weights(&two.join(CHECKPOINT)),
-        "a resumed 2-rank run equals the uninterrupted one"
+    let (l1, l2) = (
+        read_log(&one.join(LOG)).unwrap(),
+        read_log(&two.join(LOG)).unwrap(),
     );
-    assert_eq!(read_log(&cut.join(LOG)).unwrap().len(), 4);
+    assert_eq!(l1.len(), 3);
+    assert_eq!(l2.len(), 3, "rank 0 alone writes the log");
+    for (a, b) in l1.iter().zip(&l2) {
+        for k in [
+            "episode",
+            "decisions",
+            "hsap_acc",
+            "episode_success",
+            "iteration",
+        ] {
+            assert_eq!(a[k], b[k], "{k}");
+        }
+        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "loss {x} vs {y}");
+    }
+    same_up_to_sum_order(&one.join(CHECKPOINT), &two.join(CHECKPOINT));
 }
 
 /// A rank killed (SIGKILL) at the fourth step's sums, and ranks whose loss is NaN in the fourth

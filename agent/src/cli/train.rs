@@ -343,16 +343,18 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     #[cfg(feature = "mpi")]
     {
         if let Some(mpi) = stbooster::train::collective::Mpi::init() {
-            return pretrain_on(a, &mpi);
+            return ranked(&mpi, || pretrain_ranked(a, &mpi));
         }
     }
-    pretrain_on(a, &stbooster::train::collective::Local)
+    pretrain_ranked(a, &stbooster::train::collective::Local)
 }
 
-fn pretrain_on(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
-    match pretrain_ranked(a, comm) {
+/// Runs one rank's `body`; an error on a rank of several ends the whole job (the other ranks
+/// would wait in the next sum).
+#[cfg(feature = "mpi")]
+fn ranked(comm: &dyn Collective, body: impl FnOnce() -> Result<ExitCode>) -> Result<ExitCode> {
+    match body() {
         Err(e) if comm.size() > 1 => {
-            // the other ranks would wait in the next sum: end the job
             eprintln!("error (rank {}): {}", comm.rank(), super::error_chain(&e));
             comm.abort(1)
         }
@@ -505,11 +507,22 @@ fn one_process_only(stage: &str) -> Result<()> {
     Ok(())
 }
 
+/// The ranks of this fine-tuning: an MPI job's (`mpirun -np R`, with the `mpi` feature), else
+/// this process alone.
 pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
+    #[cfg(feature = "mpi")]
+    {
+        if let Some(mpi) = stbooster::train::collective::Mpi::init() {
+            return ranked(&mpi, || finetune_ranked(a, &mpi));
+        }
+    }
+    finetune_ranked(a, &stbooster::train::collective::Local)
+}
+
+fn finetune_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
     use stbooster::eval::run::{AgentKind, Runner};
     use stbooster::train::finetune::{finetune, Validation};
-    one_process_only("finetune")?;
-    let mut s = setup(&a, "finetune")?;
+    let mut s = setup_rank(&a, "finetune", !comm.writes())?;
     let t = &mut s.cfg.train.finetune;
     overrides(&a, &mut t.iterations, &mut t.episodes);
     let fc = s.cfg.train.finetune.clone();
@@ -517,12 +530,15 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
         tracing::warn!("no --init: fine-tuning from the untrained model");
     }
     stbooster::train::node_aux::check_heads(&s.agent, "finetune", fc.goal_room, fc.landmark)?;
-    record_run_args(&s.dir, "finetune", &a, s.session.resume)?;
+    if comm.writes() {
+        record_run_args(&s.dir, "finetune", &a, s.session.resume)?;
+    }
     let file = split(&s.data, "train")?;
     let eps = selected(&file, fc.episodes);
     let val_file;
     let gt;
-    let val = if fc.val_every > 0 && fc.val_episodes > 0 {
+    // rank 0 alone validates
+    let val = if comm.writes() && fc.val_every > 0 && fc.val_episodes > 0 {
         let vs = fc.val_split.as_str();
         val_file = split(&s.data, vs).with_context(|| {
             format!("train.finetune.val_split = {vs:?}: the data set has no such split (scene sets generated before it existed lack val_select: regenerate with `stbooster scenes generate`, or set train.finetune.val_every = 0)")
@@ -553,21 +569,36 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
         None
     };
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
-    let pb = bar(fc.iterations, "finetune", 0);
+    let pb = if comm.writes() {
+        bar(fc.iterations, "finetune", 0)
+    } else {
+        ProgressBar::hidden()
+    };
     let keys = ["loss_hsap", "teacher_ratio", "val_SR"];
+    let mut report = reporter(&pb, fc.log_every, &keys);
     let tr = finetune(
         &s.agent,
         &s.cfg.train,
         &s.cfg.eval,
         &mut sim,
         &eps,
-        &s.data,
-        &s.dir,
-        s.session,
+        &stbooster::train::finetune::FinetuneRun {
+            dir: s.dir.clone(),
+            session: s.session,
+            data: s.data.clone(),
+        },
         val,
-        reporter(&pb, fc.log_every, &keys),
+        comm,
+        |it: u64, rec: &serde_json::Value| {
+            if comm.writes() {
+                report(it, rec)
+            }
+        },
     )?;
     pb.finish_and_clear();
+    if !comm.writes() {
+        return Ok(ExitCode::SUCCESS);
+    }
     println!(
         "finetune: {} iterations in {:.0} s this session; best val SR {}",
         tr.iteration,

@@ -325,6 +325,11 @@ pub struct FinetuneConfig {
     pub student: StudentAction,
     /// Episodes per optimiser step (their losses' gradients averaged); one iteration is one step.
     pub batch: usize,
+    /// Each episode of a step its own seeded streams, as
+    /// [`PretrainConfig::rollout_streams`] (needed for `mpirun -np R` with R > 1); off by
+    /// default, left out of a config's JSON when off.
+    #[serde(skip_serializing_if = "is_false")]
+    pub rollout_streams: bool,
     pub seed: u64,
 }
 
@@ -358,6 +363,7 @@ impl Default for FinetuneConfig {
             landmark: 0.0,
             student: StudentAction::Decide,
             batch: 1,
+            rollout_streams: false,
             seed: 0,
         }
     }

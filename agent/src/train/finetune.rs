@@ -15,16 +15,18 @@
 use std::time::Instant;
 
 use candle_core::D;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use stbooster_scenes::episodes::Episode;
 use stbooster_simbridge::{Panorama, Simulator};
 
+use super::collective::Collective;
 use super::config::{StudentAction, TrainConfig};
 use super::dropout::{feature_dropout, EnvDrop};
 use super::losses;
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::{teacher_ratio, LrSchedule};
-use super::pretrain::{encode_text, policy_vars};
+use super::pretrain::{encode_text, policy_vars, slot_seed};
 use super::state::{poison_for_test, GradBatch, Result, RunSpec, Session, TrainError, Trainer};
 use crate::episode::{
     drive, teacher_choice, CandidateSource, DecisionPoint, EpisodeError, Limits, Navigator,
@@ -66,6 +68,7 @@ fn detached(mut o: Observation) -> Observation {
 }
 
 /// What one online episode gave.
+#[derive(Default)]
 struct EpisodeOut {
     loss: Option<candle_core::Tensor>,
     correct: usize,
@@ -280,6 +283,66 @@ fn run_episode(
 }
 
 /// The online fine-tuning loop; returns the trainer (its checkpoint written).
+/// Where a fine-tuning run lives and reads its scenes.
+pub struct FinetuneRun {
+    /// The run directory.
+    pub dir: std::path::PathBuf,
+    /// New or resumed, and where this session stops.
+    pub session: Session,
+    /// The data directory (scenes, viewpoint graphs, house layouts).
+    pub data: std::path::PathBuf,
+}
+
+/// Numbers per episode in [`share_episodes`]'s sum: correct, decisions, success, and two
+/// optional node-task records (present, bce, correct, labelled). The timings stay each rank's
+/// own (the log's are rank 0's).
+const EPISODE_NUMBERS: usize = 3 + 2 * 4;
+
+/// Sums a data-parallel step over the ranks: the gradients, loss and count
+/// ([`GradBatch::sum_over`]), and each episode's logged numbers from the rank that ran it.
+fn share_episodes(
+    comm: &dyn Collective,
+    tr: &Trainer,
+    gb: &mut GradBatch,
+    outs: &mut [EpisodeOut],
+) -> Result<()> {
+    super::collective::die_for_test(comm.rank(), tr.iteration);
+    gb.sum_over(comm, &tr.vars)?;
+    let mut nums = vec![0.0f64; outs.len() * EPISODE_NUMBERS];
+    for (b, o) in outs.iter().enumerate() {
+        if !comm.owns(b) {
+            continue;
+        }
+        let n = &mut nums[b * EPISODE_NUMBERS..(b + 1) * EPISODE_NUMBERS];
+        n[..3].copy_from_slice(&[o.correct as f64, o.decisions as f64, o.success as u8 as f64]);
+        for (j, a) in [o.goal_room, o.landmark].iter().enumerate() {
+            if let Some(a) = a {
+                n[3 + 4 * j..7 + 4 * j].copy_from_slice(&[
+                    1.0,
+                    a.bce,
+                    a.correct as f64,
+                    a.labelled as f64,
+                ]);
+            }
+        }
+    }
+    comm.sum_f64(&mut nums);
+    for (b, o) in outs.iter_mut().enumerate() {
+        let n = &nums[b * EPISODE_NUMBERS..(b + 1) * EPISODE_NUMBERS];
+        (o.correct, o.decisions, o.success) = (n[0] as usize, n[1] as usize, n[2] > 0.0);
+        let aux = |j: usize| {
+            let a = &n[3 + 4 * j..7 + 4 * j];
+            (a[0] > 0.0).then(|| AuxRecord {
+                bce: a[1],
+                correct: a[2] as usize,
+                labelled: a[3] as usize,
+            })
+        };
+        (o.goal_room, o.landmark) = (aux(0), aux(1));
+    }
+    Ok(())
+}
+
 #[allow(clippy::too_many_arguments)] // the run's parts
 pub fn finetune(
     agent: &Agent,
@@ -287,14 +350,19 @@ pub fn finetune(
     ecfg: &EvalConfig,
     sim: &mut dyn Simulator,
     episodes: &[&Episode],
-    data: &std::path::Path,
-    dir: &std::path::Path,
-    session: Session,
+    run: &FinetuneRun,
     mut val: Option<Validation>,
+    comm: &dyn Collective,
     mut progress: impl FnMut(u64, &serde_json::Value),
 ) -> Result<Trainer> {
     let fc = &tcfg.finetune;
     tcfg.check().map_err(TrainError::Invalid)?;
+    if comm.size() > 1 && !fc.rollout_streams {
+        return Err(TrainError::Invalid(format!(
+            "{} ranks share each step: that needs train.finetune.rollout_streams = true (each episode its own seeded streams, so a rank can draw its slots alone)",
+            comm.size()
+        )));
+    }
     if episodes.is_empty() {
         return Err(TrainError::Invalid("finetune: no train episodes".into()));
     }
@@ -304,8 +372,8 @@ pub fn finetune(
     let mut tr = Trainer::open(
         RunSpec {
             stage: "finetune",
-            dir,
-            session,
+            dir: &run.dir,
+            session: run.session,
             schedule: LrSchedule {
                 peak: fc.lr,
                 warmup: fc.warmup,
@@ -321,25 +389,49 @@ pub fn finetune(
         policy_vars(agent, fc.train_text),
     )?;
     let mut pano = Panorama::new(sim.config());
+    let data = run.data.as_path();
     let mut graphs = ViewpointGraphs::new(data);
     let mut houses = std::collections::HashMap::new();
+    // a step retried because none of its episodes had a loss: with per-episode streams the
+    // retry must draw anew
+    let mut retry = 0u64;
     while tr.running(fc.iterations) {
         let t0 = Instant::now();
         let ratio = teacher_ratio(tr.iteration, fc.teacher_interval);
-        // the transformer layers' dropout, for this step's episodes only (not its validation)
-        let dropout = agent.net.dropout().train(tr.dropout_seed());
+        // the transformer layers' dropout, for this step's episodes only (not its validation):
+        // one stream over the step, or with `rollout_streams` one per episode
+        let step_seed = tr.dropout_seed();
+        let dropout = (!fc.rollout_streams).then(|| agent.net.dropout().train(step_seed));
         let mut gb = GradBatch::default();
         let mut outs = Vec::with_capacity(fc.batch);
         let mut names = Vec::with_capacity(fc.batch);
-        for _ in 0..fc.batch {
-            let ep = episodes[tr.rng.gen_range(0..episodes.len())];
+        for slot in 0..fc.batch {
+            // the run's one stream, taken for this episode and put back after it, or its own
+            let mut rng = if fc.rollout_streams {
+                ChaCha8Rng::seed_from_u64(slot_seed(step_seed, slot, retry, 0))
+            } else {
+                tr.rng.clone()
+            };
+            let _slot_dropout = fc.rollout_streams.then(|| {
+                agent
+                    .net
+                    .dropout()
+                    .train(slot_seed(step_seed, slot, retry, 1))
+            });
+            let ep = episodes[rng.gen_range(0..episodes.len())];
+            let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
+            if !comm.owns(slot) {
+                // another rank's episode: its numbers come with the sums below
+                names.push((ep.episode_id.to_string(), batch));
+                outs.push(EpisodeOut::default());
+                continue;
+            }
             if fc.goal_room > 0.0 || fc.landmark > 0.0 {
                 node_aux::load_houses(&mut houses, data, [ep.scene_id.as_str()])?;
             }
             let aux = houses
                 .get(&ep.scene_id)
                 .and_then(|h| NodeAux::of(agent, h, fc.goal_room, fc.landmark, 0.0));
-            let batch = format!("episode {} ({})", ep.episode_id, ep.scene_id);
             let mut out = run_episode(
                 agent,
                 sim,
@@ -348,11 +440,14 @@ pub fn finetune(
                 ecfg,
                 tcfg,
                 ratio,
-                &mut tr.rng,
+                &mut rng,
                 &mut graphs,
                 aux,
             )
             .map_err(|e| TrainError::Invalid(format!("{batch}: {e}")))?;
+            if !fc.rollout_streams {
+                tr.rng = rng;
+            }
             if let Some(loss) = out.loss.take() {
                 let loss = poison_for_test(loss, tr.iteration)?;
                 gb.add(&tr, &loss, 1.0 / fc.batch as f64, &batch)?;
@@ -361,9 +456,14 @@ pub fn finetune(
             outs.push(out);
         }
         drop(dropout);
+        if comm.size() > 1 {
+            share_episodes(comm, &tr, &mut gb, &mut outs)?;
+        }
         if gb.len == 0 {
+            retry += 1;
             continue;
         }
+        retry = 0;
         let what = if fc.batch == 1 {
             names[0].1.clone()
         } else {
@@ -399,8 +499,10 @@ pub fn finetune(
         if let (true, Some(o)) = (fc.batch > 1, rec.as_object_mut()) {
             o.insert("batch".into(), fc.batch.into());
         }
-        let validate =
-            fc.val_every > 0 && (tr.iteration % fc.val_every == 0 || tr.iteration == fc.iterations);
+        // rank 0 alone validates (it writes `best.safetensors`); the others wait in the next sum
+        let validate = tr.writes()
+            && fc.val_every > 0
+            && (tr.iteration % fc.val_every == 0 || tr.iteration == fc.iterations);
         if let (true, Some(v)) = (validate, val.as_mut()) {
             let sm = v.run();
             let best = tr

@@ -677,7 +677,7 @@ pub fn pretrain(
 /// The seed of stream `which` (0: the rollout's draws, 1: its transformer dropout) of slot
 /// `slot` of the step whose dropout seed is `step_seed`, on its `retry`-th attempt
 /// ([`super::config::PretrainConfig::rollout_streams`]): SplitMix64 over the words.
-fn slot_seed(step_seed: u64, slot: usize, retry: u64, which: u64) -> u64 {
+pub(crate) fn slot_seed(step_seed: u64, slot: usize, retry: u64, which: u64) -> u64 {
     let mut z = step_seed;
     for w in [slot as u64, retry, which] {
         z = z
@@ -695,9 +695,8 @@ fn slot_seed(step_seed: u64, slot: usize, retry: u64, which: u64) -> u64 {
 /// optional node-task records (present, bce, correct, labelled).
 const SLOT_NUMBERS: usize = 4 * 2 + 3 * 4;
 
-/// Sums a data-parallel step over the ranks: the gradients of every trainable variable (a
-/// variable no rank has a gradient for stays without one), the batch's loss and count, and each
-/// slot's logged numbers from the rank that rolled it out. Every rank then holds what one
+/// Sums a data-parallel step over the ranks: the gradients, the batch's loss and count
+/// ([`GradBatch::sum_over`]), and each slot's logged numbers from the rank that rolled it out. Every rank then holds what one
 /// process rolling out the whole batch would, up to the order of the gradients' sums.
 fn share_step(
     comm: &dyn Collective,
@@ -706,50 +705,14 @@ fn share_step(
     items: &mut [Item],
 ) -> Result<()> {
     super::collective::die_for_test(comm.rank(), tr.iteration);
-    // the gradients, flattened in the trainer's variable order
-    let mut present = vec![0.0f64; tr.vars.len()];
-    let mut sizes = Vec::with_capacity(tr.vars.len());
-    for (i, (_, v)) in tr.vars.iter().enumerate() {
-        sizes.push(v.as_tensor().elem_count());
-        if gb.grad(v.as_tensor()).is_some() {
-            present[i] = 1.0;
-        }
-    }
-    let mut flat = vec![0.0f32; sizes.iter().sum()];
-    let mut off = 0;
-    for ((_, v), n) in tr.vars.iter().zip(&sizes) {
-        if let Some(g) = gb.grad(v.as_tensor()) {
-            let g: Vec<f32> = g
-                .to_dtype(candle_core::DType::F32)?
-                .flatten_all()?
-                .to_vec1()?;
-            flat[off..off + n].copy_from_slice(&g);
-        }
-        off += n;
-    }
-    comm.sum_f32(&mut flat);
-    comm.sum_f64(&mut present);
-    let mut off = 0;
-    let mut grads = Vec::with_capacity(tr.vars.len());
-    for (((_, v), n), p) in tr.vars.iter().zip(&sizes).zip(&present) {
-        if *p > 0.0 {
-            let t = v.as_tensor();
-            let g = candle_core::Tensor::from_slice(&flat[off..off + n], t.shape(), t.device())?
-                .to_dtype(t.dtype())?;
-            grads.push((t.clone(), g));
-        }
-        off += n;
-    }
-    gb.replace_grads(grads)?;
-    // the loss, the count and the slots' numbers
-    let mut nums = vec![0.0f64; 2 + items.len() * SLOT_NUMBERS];
-    nums[0] = gb.loss;
-    nums[1] = gb.len as f64;
+    gb.sum_over(comm, &tr.vars)?;
+    // the slots' numbers
+    let mut nums = vec![0.0f64; items.len() * SLOT_NUMBERS];
     for (b, it) in items.iter().enumerate() {
         if !comm.owns(b) {
             continue;
         }
-        let o = &mut nums[2 + b * SLOT_NUMBERS..2 + (b + 1) * SLOT_NUMBERS];
+        let o = &mut nums[b * SLOT_NUMBERS..(b + 1) * SLOT_NUMBERS];
         for (j, v) in [it.loss, it.acc, it.ratio, it.gahp].iter().enumerate() {
             if let Some(v) = v {
                 o[2 * j] = 1.0;
@@ -764,10 +727,8 @@ fn share_step(
         }
     }
     comm.sum_f64(&mut nums);
-    gb.loss = nums[0];
-    gb.len = nums[1] as usize;
     for (b, it) in items.iter_mut().enumerate() {
-        let o = &nums[2 + b * SLOT_NUMBERS..2 + (b + 1) * SLOT_NUMBERS];
+        let o = &nums[b * SLOT_NUMBERS..(b + 1) * SLOT_NUMBERS];
         let opt = |j: usize| (o[2 * j] > 0.0).then_some(o[2 * j + 1]);
         (it.loss, it.acc, it.ratio, it.gahp) = (opt(0), opt(1), opt(2), opt(3));
         let aux = |j: usize| {

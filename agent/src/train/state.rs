@@ -193,6 +193,56 @@ impl GradBatch {
         Ok(value)
     }
 
+    /// Sums the batch over data-parallel ranks ([`super::collective`]): every trainable
+    /// variable's gradient (flattened in `vars`' order; one no rank has stays without one), the
+    /// weighted loss and the count. Every rank then holds what one process running the whole
+    /// batch would, up to the order of the sums.
+    pub fn sum_over(
+        &mut self,
+        comm: &dyn super::collective::Collective,
+        vars: &[(String, Var)],
+    ) -> Result<()> {
+        let mut present = vec![0.0f64; vars.len() + 2];
+        let mut sizes = Vec::with_capacity(vars.len());
+        for (i, (_, v)) in vars.iter().enumerate() {
+            sizes.push(v.as_tensor().elem_count());
+            if self.grad(v.as_tensor()).is_some() {
+                present[i] = 1.0;
+            }
+        }
+        present[vars.len()] = self.loss;
+        present[vars.len() + 1] = self.len as f64;
+        let mut flat = vec![0.0f32; sizes.iter().sum()];
+        let mut off = 0;
+        for ((_, v), n) in vars.iter().zip(&sizes) {
+            if let Some(g) = self.grad(v.as_tensor()) {
+                let g: Vec<f32> = g
+                    .to_dtype(candle_core::DType::F32)?
+                    .flatten_all()?
+                    .to_vec1()?;
+                flat[off..off + n].copy_from_slice(&g);
+            }
+            off += n;
+        }
+        comm.sum_f32(&mut flat);
+        comm.sum_f64(&mut present);
+        let mut off = 0;
+        let mut grads = Vec::with_capacity(vars.len());
+        for (((_, v), n), p) in vars.iter().zip(&sizes).zip(&present) {
+            if *p > 0.0 {
+                let t = v.as_tensor();
+                let g = Tensor::from_slice(&flat[off..off + n], t.shape(), t.device())?
+                    .to_dtype(t.dtype())?;
+                grads.push((t.clone(), g));
+            }
+            off += n;
+        }
+        self.replace_grads(grads)?;
+        self.loss = present[vars.len()];
+        self.len = present[vars.len() + 1] as usize;
+        Ok(())
+    }
+
     /// The summed gradient of `var` so far, if any loss reached it.
     pub fn grad(&self, var: &Tensor) -> Option<&Tensor> {
         self.grads.as_ref()?.get(var)
