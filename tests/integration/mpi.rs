@@ -118,44 +118,16 @@ fn two_ranks_train_the_weights_of_one_and_resume_exactly() {
     let Some(bin) = mpi_bin() else { return };
     let d = tempfile::tempdir().unwrap();
     let cfg = config(d.path());
-    let (one, two, cut) = (
-        d.path().join("r1"),
-        d.path().join("r2"),
-        d.path().join("cut"),
-    );
-    ok(&mpirun(
+    let (_, two) = one_against_two_ranks(
         &bin,
-        1,
+        "pretrain",
         &cfg,
-        &["--out", one.to_str().unwrap()],
-        &[],
-    ));
-    ok(&mpirun(
-        &bin,
-        2,
-        &cfg,
-        &["--out", two.to_str().unwrap()],
-        &[],
-    ));
-    let (l1, l2) = (
-        read_log(&one.join(LOG)).unwrap(),
-        read_log(&two.join(LOG)).unwrap(),
+        d.path(),
+        4,
+        &["episode", "n_hsap", "batch", "iteration"],
+        &["hsap_acc"],
     );
-    assert_eq!(l1.len(), 4);
-    assert_eq!(l2.len(), 4, "rank 0 alone writes the log");
-    for (a, b) in l1.iter().zip(&l2) {
-        for k in ["episode", "n_hsap", "batch", "iteration"] {
-            assert_eq!(a[k], b[k], "{k}");
-        }
-        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
-        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "loss {x} vs {y}");
-        let (x, y) = (
-            a["hsap_acc"].as_f64().unwrap(),
-            b["hsap_acc"].as_f64().unwrap(),
-        );
-        assert!((x - y).abs() <= 1e-9, "hsap_acc {x} vs {y}");
-    }
-    same_up_to_sum_order(&one.join(CHECKPOINT), &two.join(CHECKPOINT));
+    let cut = d.path().join("cut");
     assert_eq!(read_meta(&two.join(CHECKPOINT)).unwrap().iteration, 4);
     // stopped at 2, resumed with the same 2 ranks: the uninterrupted run, bit for bit
     ok(&mpirun(
@@ -179,6 +151,57 @@ fn two_ranks_train_the_weights_of_one_and_resume_exactly() {
         "a resumed 2-rank run equals the uninterrupted one"
     );
     assert_eq!(read_log(&cut.join(LOG)).unwrap().len(), 4);
+}
+
+/// `cmd` on 1 rank and on 2 into `dir/1` and `dir/2`, each run `steps` steps: the logs (rank 0
+/// alone writes one) agree on `equal` exactly, on `close` within 1e-9 and on the loss within
+/// 1e-5, and the checkpoints as [`same_up_to_sum_order`] says. Returns both run directories.
+fn one_against_two_ranks(
+    bin: &Path,
+    cmd: &str,
+    cfg: &Path,
+    dir: &Path,
+    steps: usize,
+    equal: &[&str],
+    close: &[&str],
+) -> (PathBuf, PathBuf) {
+    let (one, two) = (dir.join("1"), dir.join("2"));
+    ok(&mpirun_cmd(
+        bin,
+        cmd,
+        1,
+        cfg,
+        &["--out", one.to_str().unwrap()],
+        &[],
+    ));
+    ok(&mpirun_cmd(
+        bin,
+        cmd,
+        2,
+        cfg,
+        &["--out", two.to_str().unwrap()],
+        &[],
+    ));
+    let (l1, l2) = (
+        read_log(&one.join(LOG)).unwrap(),
+        read_log(&two.join(LOG)).unwrap(),
+    );
+    assert_eq!(l1.len(), steps);
+    assert_eq!(l2.len(), steps, "rank 0 alone writes the log");
+    for (a, b) in l1.iter().zip(&l2) {
+        for k in equal {
+            assert_eq!(a[k], b[k], "{k}");
+        }
+        let num = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap();
+        let (x, y) = (num(a, "loss"), num(b, "loss"));
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "loss {x} vs {y}");
+        for k in close {
+            let (x, y) = (num(a, k), num(b, k));
+            assert!((x - y).abs() <= 1e-9, "{k} {x} vs {y}");
+        }
+    }
+    same_up_to_sum_order(&one.join(CHECKPOINT), &two.join(CHECKPOINT));
+    (one, two)
 }
 
 /// Two checkpoints of one run made by different numbers of ranks: every variable whose
@@ -248,43 +271,21 @@ fn two_ranks_fine_tune_the_weights_of_one() {
     let Some(bin) = mpi_bin() else { return };
     let d = tempfile::tempdir().unwrap();
     let cfg = tiny_config(d.path(), FINETUNE);
-    let (one, two) = (d.path().join("f1"), d.path().join("f2"));
-    ok(&mpirun_cmd(
+    one_against_two_ranks(
         &bin,
         "finetune",
-        1,
         &cfg,
-        &["--out", one.to_str().unwrap()],
-        &[],
-    ));
-    ok(&mpirun_cmd(
-        &bin,
-        "finetune",
-        2,
-        &cfg,
-        &["--out", two.to_str().unwrap()],
-        &[],
-    ));
-    let (l1, l2) = (
-        read_log(&one.join(LOG)).unwrap(),
-        read_log(&two.join(LOG)).unwrap(),
-    );
-    assert_eq!(l1.len(), 3);
-    assert_eq!(l2.len(), 3, "rank 0 alone writes the log");
-    for (a, b) in l1.iter().zip(&l2) {
-        for k in [
+        d.path(),
+        3,
+        &[
             "episode",
             "decisions",
             "hsap_acc",
             "episode_success",
             "iteration",
-        ] {
-            assert_eq!(a[k], b[k], "{k}");
-        }
-        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
-        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "loss {x} vs {y}");
-    }
-    same_up_to_sum_order(&one.join(CHECKPOINT), &two.join(CHECKPOINT));
+        ],
+        &[],
+    );
 }
 
 /// A rank killed (SIGKILL) at the fourth step's sums, and ranks whose loss is NaN in the fourth

@@ -489,15 +489,15 @@ fn pretrain_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Refuses to run `stage` as several ranks of an MPI job (only pretraining shares its steps):
-/// the ranks would write one run directory at once.
+/// Refuses to run `stage` as several ranks of an MPI job (only pretraining and fine-tuning
+/// share their steps): the ranks would write one run directory at once.
 fn one_process_only(stage: &str) -> Result<()> {
     #[cfg(feature = "mpi")]
     {
         if let Some(mpi) = stbooster::train::collective::Mpi::init() {
             if mpi.size() > 1 {
                 if mpi.writes() {
-                    eprintln!("error: `stbooster {stage}` does not run over MPI ({} ranks): run it as one process; only `pretrain` shares its steps among ranks", mpi.size());
+                    eprintln!("error: `stbooster {stage}` does not run over MPI ({} ranks): run it as one process; only `pretrain` and `finetune` share their steps among ranks", mpi.size());
                 }
                 mpi.abort(2);
             }

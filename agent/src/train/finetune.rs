@@ -282,7 +282,6 @@ fn run_episode(
     })
 }
 
-/// The online fine-tuning loop; returns the trainer (its checkpoint written).
 /// Where a fine-tuning run lives and reads its scenes.
 pub struct FinetuneRun {
     /// The run directory.
@@ -315,34 +314,21 @@ fn share_episodes(
         }
         let n = &mut nums[b * EPISODE_NUMBERS..(b + 1) * EPISODE_NUMBERS];
         n[..3].copy_from_slice(&[o.correct as f64, o.decisions as f64, o.success as u8 as f64]);
-        for (j, a) in [o.goal_room, o.landmark].iter().enumerate() {
-            if let Some(a) = a {
-                n[3 + 4 * j..7 + 4 * j].copy_from_slice(&[
-                    1.0,
-                    a.bce,
-                    a.correct as f64,
-                    a.labelled as f64,
-                ]);
-            }
+        for (j, a) in [o.goal_room, o.landmark].into_iter().enumerate() {
+            n[3 + 4 * j..7 + 4 * j].copy_from_slice(&AuxRecord::to_numbers(a));
         }
     }
     comm.sum_f64(&mut nums);
     for (b, o) in outs.iter_mut().enumerate() {
         let n = &nums[b * EPISODE_NUMBERS..(b + 1) * EPISODE_NUMBERS];
         (o.correct, o.decisions, o.success) = (n[0] as usize, n[1] as usize, n[2] > 0.0);
-        let aux = |j: usize| {
-            let a = &n[3 + 4 * j..7 + 4 * j];
-            (a[0] > 0.0).then(|| AuxRecord {
-                bce: a[1],
-                correct: a[2] as usize,
-                labelled: a[3] as usize,
-            })
-        };
+        let aux = |j: usize| AuxRecord::from_numbers(&n[3 + 4 * j..7 + 4 * j]);
         (o.goal_room, o.landmark) = (aux(0), aux(1));
     }
     Ok(())
 }
 
+/// The online fine-tuning loop; returns the trainer (its checkpoint written).
 #[allow(clippy::too_many_arguments)] // the run's parts
 pub fn finetune(
     agent: &Agent,

@@ -118,6 +118,23 @@ impl AuxRecord {
     pub fn accuracy(&self) -> f64 {
         self.correct as f64 / self.labelled.max(1) as f64
     }
+
+    /// `record` as the 4 numbers a data-parallel step sums over the ranks (present, bce,
+    /// correct, labelled; all 0 when absent), for [`AuxRecord::from_numbers`].
+    pub fn to_numbers(record: Option<AuxRecord>) -> [f64; 4] {
+        record.map_or([0.0; 4], |a| {
+            [1.0, a.bce, a.correct as f64, a.labelled as f64]
+        })
+    }
+
+    /// The record that [`AuxRecord::to_numbers`] wrote, if it was present.
+    pub fn from_numbers(n: &[f64]) -> Option<AuxRecord> {
+        (n[0] > 0.0).then(|| AuxRecord {
+            bce: n[1],
+            correct: n[2] as usize,
+            labelled: n[3] as usize,
+        })
+    }
 }
 
 /// One task's terms over an episode's decisions.

@@ -696,8 +696,9 @@ pub(crate) fn slot_seed(step_seed: u64, slot: usize, retry: u64, which: u64) -> 
 const SLOT_NUMBERS: usize = 4 * 2 + 3 * 4;
 
 /// Sums a data-parallel step over the ranks: the gradients, the batch's loss and count
-/// ([`GradBatch::sum_over`]), and each slot's logged numbers from the rank that rolled it out. Every rank then holds what one
-/// process rolling out the whole batch would, up to the order of the gradients' sums.
+/// ([`GradBatch::sum_over`]), and each slot's logged numbers from the rank that rolled it out.
+/// Every rank then holds what one process rolling out the whole batch would, up to the order
+/// of the gradients' sums.
 fn share_step(
     comm: &dyn Collective,
     tr: &Trainer,
@@ -719,11 +720,11 @@ fn share_step(
                 o[2 * j + 1] = *v;
             }
         }
-        for (j, a) in [it.goal_room, it.landmark, it.rooms].iter().enumerate() {
-            if let Some(a) = a {
-                let o = &mut o[8 + 4 * j..12 + 4 * j];
-                o.copy_from_slice(&[1.0, a.bce, a.correct as f64, a.labelled as f64]);
-            }
+        for (j, a) in [it.goal_room, it.landmark, it.rooms]
+            .into_iter()
+            .enumerate()
+        {
+            o[8 + 4 * j..12 + 4 * j].copy_from_slice(&AuxRecord::to_numbers(a));
         }
     }
     comm.sum_f64(&mut nums);
@@ -731,14 +732,7 @@ fn share_step(
         let o = &nums[b * SLOT_NUMBERS..(b + 1) * SLOT_NUMBERS];
         let opt = |j: usize| (o[2 * j] > 0.0).then_some(o[2 * j + 1]);
         (it.loss, it.acc, it.ratio, it.gahp) = (opt(0), opt(1), opt(2), opt(3));
-        let aux = |j: usize| {
-            let o = &o[8 + 4 * j..12 + 4 * j];
-            (o[0] > 0.0).then(|| AuxRecord {
-                bce: o[1],
-                correct: o[2] as usize,
-                labelled: o[3] as usize,
-            })
-        };
+        let aux = |j: usize| AuxRecord::from_numbers(&o[8 + 4 * j..12 + 4 * j]);
         (it.goal_room, it.landmark, it.rooms) = (aux(0), aux(1), aux(2));
     }
     Ok(())

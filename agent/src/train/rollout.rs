@@ -212,8 +212,8 @@ impl FeatureCache {
 
     /// Features are stored by scene id and pose, and another data set (another seed, a
     /// regenerated set) reuses the same scene ids for other houses: each scene's features carry
-    /// the FNV-1a of its scene files (`features/<scene>/scene.fnv`, written when the first is
-    /// stored) and a cache built from other files with that id is refused, naming both. A scene
+    /// the FNV-1a of its scene files (`features/<scene>/scene.fnv`, written by the first check)
+    /// and a cache built from other files with that id is refused, naming both. A scene
     /// without files under `data/scenes/` (habitat's Matterport3D) is not checked; a directory
     /// written before the mark existed takes the current files' mark.
     pub fn check_scene(&self, data: &Path, scene: &str) -> Result<()> {

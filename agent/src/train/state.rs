@@ -202,16 +202,17 @@ impl GradBatch {
         comm: &dyn super::collective::Collective,
         vars: &[(String, Var)],
     ) -> Result<()> {
-        let mut present = vec![0.0f64; vars.len() + 2];
+        // one per variable (1 where this rank has its gradient), then the loss and the count
+        let mut head = vec![0.0f64; vars.len() + 2];
         let mut sizes = Vec::with_capacity(vars.len());
         for (i, (_, v)) in vars.iter().enumerate() {
             sizes.push(v.as_tensor().elem_count());
             if self.grad(v.as_tensor()).is_some() {
-                present[i] = 1.0;
+                head[i] = 1.0;
             }
         }
-        present[vars.len()] = self.loss;
-        present[vars.len() + 1] = self.len as f64;
+        head[vars.len()] = self.loss;
+        head[vars.len() + 1] = self.len as f64;
         let mut flat = vec![0.0f32; sizes.iter().sum()];
         let mut off = 0;
         for ((_, v), n) in vars.iter().zip(&sizes) {
@@ -225,10 +226,10 @@ impl GradBatch {
             off += n;
         }
         comm.sum_f32(&mut flat);
-        comm.sum_f64(&mut present);
+        comm.sum_f64(&mut head);
         let mut off = 0;
         let mut grads = Vec::with_capacity(vars.len());
-        for (((_, v), n), p) in vars.iter().zip(&sizes).zip(&present) {
+        for (((_, v), n), p) in vars.iter().zip(&sizes).zip(&head) {
             if *p > 0.0 {
                 let t = v.as_tensor();
                 let g = Tensor::from_slice(&flat[off..off + n], t.shape(), t.device())?
@@ -238,8 +239,8 @@ impl GradBatch {
             off += n;
         }
         self.replace_grads(grads)?;
-        self.loss = present[vars.len()];
-        self.len = present[vars.len() + 1] as usize;
+        self.loss = head[vars.len()];
+        self.len = head[vars.len() + 1] as usize;
         Ok(())
     }
 
