@@ -11,7 +11,9 @@ use std::time::{Duration, Instant};
 
 use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
-use crate::common::{small_data, tiny_config, weights};
+use stbooster_scenes::generate::{generate, GenerateOptions};
+
+use crate::common::{small_data, small_options, tiny_config, walk, weights};
 
 /// The MPI build, or `None` (a message says the tests skip) where it was not built.
 fn mpi_bin() -> Option<PathBuf> {
@@ -60,7 +62,7 @@ fn config(dir: &Path) -> PathBuf {
 
 /// `mpirun -np ranks BIN pretrain --config CFG --data DATA ARGS`, one thread a rank.
 fn mpirun(bin: &Path, ranks: usize, cfg: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
-    mpirun_cmd(bin, "pretrain", ranks, cfg, args, env)
+    mpirun_cmd(bin, "pretrain", ranks, cfg, small_data(), args, env)
 }
 
 /// `mpirun -np ranks BIN CMD --config CFG --data DATA ARGS`, one thread a rank.
@@ -69,6 +71,7 @@ fn mpirun_cmd(
     cmd: &str,
     ranks: usize,
     cfg: &Path,
+    data: &Path,
     args: &[&str],
     env: &[(&str, &str)],
 ) -> Output {
@@ -92,7 +95,7 @@ fn mpirun_cmd(
         .arg("--config")
         .arg(cfg)
         .arg("--data")
-        .arg(small_data())
+        .arg(data)
         .args(args)
         .args(["--log", "warn"]);
     c.output().expect("mpirun (Debian: openmpi-bin)")
@@ -153,6 +156,105 @@ fn two_ranks_train_the_weights_of_one_and_resume_exactly() {
     assert_eq!(read_log(&cut.join(LOG)).unwrap().len(), 4);
 }
 
+/// The feature cache built by 2 ranks at once (house h by rank h mod 2, each with its own
+/// simulator, into its part file; rank 0 merges) is the one 1 rank builds: the same files, every
+/// panorama's features and scene mark byte for byte, the same rollouts, no part file left.
+#[test]
+fn two_ranks_build_the_feature_cache_of_one() {
+    let Some(bin) = mpi_bin() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let cfg = config(d.path());
+    // the small set with 3 train houses: rank 0 builds houses 0 and 2, rank 1 house 1
+    let data = d.path().join("data");
+    let opts = GenerateOptions {
+        train_houses: 3,
+        ..small_options(11)
+    };
+    generate(&data, &opts, &|_, _| {}).unwrap();
+    let mut caches = vec![];
+    for ranks in [1, 2] {
+        let cache = d.path().join(format!("cache-{ranks}"));
+        let out = d.path().join(format!("run-{ranks}"));
+        let set = format!("train.cache_dir=\"{}\"", cache.display());
+        ok(&mpirun_cmd(
+            &bin,
+            "pretrain",
+            ranks,
+            &cfg,
+            &data,
+            &[
+                "--out",
+                out.to_str().unwrap(),
+                "--iterations",
+                "1",
+                "--set",
+                &set,
+            ],
+            &[],
+        ));
+        caches.push(cache);
+    }
+    let files = |root: &Path| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = walk(root)
+            .into_iter()
+            .map(|p| p.strip_prefix(root).unwrap().to_path_buf())
+            .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (files(&caches[0]), files(&caches[1]));
+    assert_eq!(a, b, "the same files");
+    let scenes = a
+        .iter()
+        .filter(|p| p.file_name().is_some_and(|n| n == "scene.fnv"))
+        .count();
+    assert_eq!(scenes, 3, "each rank builds some houses");
+    let mut rollouts = 0;
+    for f in &a {
+        let (x, y) = (
+            std::fs::read(caches[0].join(f)).unwrap(),
+            std::fs::read(caches[1].join(f)).unwrap(),
+        );
+        if f.extension().is_some_and(|e| e == "jsonl") {
+            assert!(!f.to_string_lossy().contains(".part"), "{f:?} left");
+            // the same rollouts, in the order the ranks' parts were merged
+            let by_id = |t: &[u8]| -> std::collections::BTreeMap<String, serde_json::Value> {
+                String::from_utf8_lossy(t)
+                    .lines()
+                    .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+                    .map(|v| (v["episode_id"].as_str().unwrap().to_string(), v))
+                    .collect()
+            };
+            let (m, n) = (by_id(&x), by_id(&y));
+            assert_eq!(m, n, "{f:?}: the same rollouts");
+            rollouts += m.len();
+            // 1 rank wrote houses 0, 1, 2 in turn; the merge appends rank 0's part (houses 0
+            // and 2), then rank 1's (house 1)
+            let houses = |t: &[u8]| -> Vec<String> {
+                let mut v: Vec<String> = vec![];
+                for l in String::from_utf8_lossy(t).lines() {
+                    let r: serde_json::Value = serde_json::from_str(l).unwrap();
+                    let h = r["scene_id"].as_str().unwrap().to_string();
+                    if v.last() != Some(&h) {
+                        v.push(h);
+                    }
+                }
+                v
+            };
+            let (one, two) = (houses(&x), houses(&y));
+            assert_eq!(one.len(), 3, "{one:?}");
+            assert_eq!(
+                two,
+                [one[0].clone(), one[2].clone(), one[1].clone()],
+                "rank 1 recorded house 1"
+            );
+        } else {
+            assert!(x == y, "{f:?} differs");
+        }
+    }
+    assert!(rollouts >= 4, "{rollouts} rollouts");
+}
+
 /// `cmd` on 1 rank and on 2 into `dir/1` and `dir/2`, each run `steps` steps: the logs (rank 0
 /// alone writes one) agree on `equal` exactly, on `close` within 1e-9 and on the loss within
 /// 1e-5, and the checkpoints as [`same_up_to_sum_order`] says. Returns both run directories.
@@ -171,6 +273,7 @@ fn one_against_two_ranks(
         cmd,
         1,
         cfg,
+        small_data(),
         &["--out", one.to_str().unwrap()],
         &[],
     ));
@@ -179,6 +282,7 @@ fn one_against_two_ranks(
         cmd,
         2,
         cfg,
+        small_data(),
         &["--out", two.to_str().unwrap()],
         &[],
     ));

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use stbooster::eval::record::Summary;
 use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
-use crate::common::{repo, small_data, tiny_config, weights};
+use crate::common::{repo, small_data, tiny_config, walk, weights};
 
 fn stbooster() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stbooster"))
@@ -1049,17 +1049,4 @@ fn a_feature_cache_of_another_data_set_is_refused_and_stale_rollouts_are_recorde
         .map(|p| std::fs::read_to_string(p).unwrap().lines().count())
         .sum();
     assert_eq!(lines, 2 * n, "each stale rollout recorded once more");
-}
-
-fn walk(dir: &Path) -> Vec<PathBuf> {
-    let mut out = vec![];
-    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-        let p = e.path();
-        if p.is_dir() {
-            out.extend(walk(&p));
-        } else {
-            out.push(p);
-        }
-    }
-    out
 }

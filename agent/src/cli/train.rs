@@ -157,6 +157,47 @@ fn bar(len: u64, what: &str, done: u64) -> ProgressBar {
     pb
 }
 
+/// Off a terminal the bar is hidden: a log line every 5% of `n` with the rate and the time
+/// left, both from the episodes done since the previous line (a resumed build passes its
+/// cached episodes at once, and a rate over them promises an end that never comes).
+struct EstimateLog {
+    what: String,
+    n: usize,
+    last: (usize, std::time::Instant),
+}
+
+impl EstimateLog {
+    fn new(what: &str, n: usize) -> EstimateLog {
+        EstimateLog {
+            what: what.to_string(),
+            n,
+            last: (0, std::time::Instant::now()),
+        }
+    }
+
+    fn at(&mut self, i: usize) {
+        let step = (self.n / 20).max(1);
+        if !i.is_multiple_of(step) || i >= self.n {
+            return;
+        }
+        let secs = self.last.1.elapsed().as_secs_f64().max(1e-9);
+        let rate = (i - self.last.0.min(i)) as f64 / secs;
+        self.last = (i, std::time::Instant::now());
+        if rate > 100.0 {
+            // read from the cache, not recorded: no estimate yet
+            tracing::info!("{}: {i}/{} episodes (cached)", self.what, self.n);
+            return;
+        }
+        let left = (self.n - i) as f64 / rate.max(1e-9);
+        tracing::info!(
+            "{}: {i}/{} episodes, {rate:.2}/s, about {:.0} min left",
+            self.what,
+            self.n,
+            (left / 60.0).ceil()
+        );
+    }
+}
+
 /// Progress: the bar on a terminal, a log line every `every` iterations otherwise.
 fn reporter<'a>(
     pb: &'a ProgressBar,
@@ -392,18 +433,14 @@ fn pretrain_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
     stbooster::train::node_aux::check_room_channel(&s.agent, &pc)?;
     if comm.writes() {
         record_run_args(&s.dir, "pretrain", &a, s.session.resume)?;
-    } else {
-        // rank 0 builds the feature cache first; the others then read it complete
-        comm.barrier();
     }
     let mut sim = BridgeSimulator::new(&s.cfg.sim, &s.data)?;
     let key = encoder_key(&s.agent, &s.cfg.sim)?;
     let cache = FeatureCache::with_dtype(&s.cfg.train.cache_dir, &key, s.cfg.train.cache_dtype);
     tracing::info!("feature cache {}", cache.root.display());
-    let mut rollouts = vec![];
+    let mut splits = vec![];
     for name in &pc.splits {
         let file = split(&s.data, name)?;
-        let eps = selected(&file, pc.episodes);
         let spec = RolloutSpec {
             split: name,
             source: s.cfg.eval.candidates,
@@ -412,32 +449,67 @@ fn pretrain_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
             max_actions: s.cfg.eval.max_actions,
             teacher_stop_m: s.cfg.eval.teacher_stop_m,
         };
-        let what = format!("{name}: teacher rollouts (cached once)");
+        splits.push((file, spec));
+    }
+    if comm.size() > 1 {
+        // every rank records the rollouts of its houses into its part file; then rank 0 merges
+        // the parts and every rank reads the whole cache
+        for (file, spec) in &splits {
+            let eps = selected(file, pc.episodes);
+            let mine = stbooster::train::rollout::part_of(&eps, comm.rank(), comm.size()).len();
+            let what = format!(
+                "{}: teacher rollouts (cached once), rank {} of {}",
+                spec.split,
+                comm.rank(),
+                comm.size()
+            );
+            let pb = bar(mine as u64, &what, 0);
+            let mut log = EstimateLog::new(&what, mine);
+            stbooster::train::rollout::build_rollouts_part(
+                &cache,
+                spec,
+                &eps,
+                &s.agent,
+                &mut sim,
+                (comm.rank(), comm.size()),
+                |i| {
+                    pb.set_position(i as u64);
+                    if pb.is_hidden() && comm.writes() {
+                        log.at(i);
+                    }
+                },
+            )?;
+            pb.finish_and_clear();
+        }
+        comm.barrier();
+        if comm.writes() {
+            for (_, spec) in &splits {
+                let n = cache.merge_parts(&spec.file())?;
+                tracing::info!("{}: {n} rollouts of the ranks' parts merged", spec.split);
+            }
+        }
+        comm.barrier();
+    }
+    let mut rollouts = vec![];
+    for (file, spec) in &splits {
+        let eps = selected(file, pc.episodes);
+        let what = format!("{}: teacher rollouts (cached once)", spec.split);
         let pb = bar(eps.len() as u64, &what, 0);
+        let mut log = EstimateLog::new(&what, eps.len());
         rollouts.extend(build_rollouts(
             &cache,
-            &spec,
+            spec,
             &eps,
             &s.agent,
             &mut sim,
             |i| {
                 pb.set_position(i as u64);
-                // off a terminal the bar is hidden: a log line every 5% with the estimate
-                let step = (eps.len() / 20).max(1);
-                if pb.is_hidden() && i % step == 0 && i < eps.len() {
-                    tracing::info!(
-                        "{what}: {i}/{} episodes, {:.2}/s, about {} min left",
-                        eps.len(),
-                        pb.per_sec(),
-                        pb.eta().as_secs().div_ceil(60)
-                    );
+                if pb.is_hidden() {
+                    log.at(i);
                 }
             },
         )?);
         pb.finish_and_clear();
-    }
-    if comm.writes() && comm.size() > 1 {
-        comm.barrier();
     }
     let decisions: usize = rollouts.iter().map(|r| r.steps.len()).sum();
     tracing::info!("{} rollouts, {decisions} decisions", rollouts.len());

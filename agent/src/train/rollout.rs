@@ -8,6 +8,8 @@
 //! panorama's encoded observation (pose quantised to 1 mm and 10⁻⁴ rad), `rollouts/<split>.jsonl`
 //! one line per episode (its decisions: pose, the predictor's candidates, the teacher's choice, the
 //! next reference waypoint), appended as each episode is recorded, so an interrupted build resumes.
+//! Several processes (MPI ranks) build one cache at once by houses ([`build_rollouts_part`]), each
+//! appending to its own `rollouts/v2/<split>.part<rank>.jsonl` until one merges them.
 //! The last decision of a rollout cut by the decision cap keeps the teacher's choice as its label
 //! (the agent is still made to stop, as DUET forces only the executed action); rollouts recorded
 //! before that rule, which labelled it STOP, live in `rollouts/<split>.jsonl` and are not read:
@@ -311,50 +313,124 @@ impl FeatureCache {
         })
     }
 
-    /// The rollouts recorded so far for `split`, by episode id.
-    pub fn rollouts(&self, split: &str) -> Result<BTreeMap<String, Rollout>> {
-        let path = self.rollouts_path(split);
-        let Ok(text) = std::fs::read_to_string(&path) else {
-            return Ok(BTreeMap::new());
-        };
-        // a torn last line (a killed build) is dropped and recorded again
-        Ok(text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<Rollout>(l).ok())
-            .map(|r| (r.episode_id.clone(), r))
-            .collect())
+    /// The file rank `rank` of a parallel build appends `split`'s rollouts to
+    /// (`rollouts/v2/<split>.part<rank>.jsonl`), until [`FeatureCache::merge_parts`].
+    pub fn part_path(&self, split: &str, rank: usize) -> PathBuf {
+        self.rollouts_path(split)
+            .with_file_name(format!("{split}.part{rank}.jsonl"))
     }
 
-    fn append(&self, split: &str, r: &Rollout) -> Result<()> {
-        let path = self.rollouts_path(split);
+    /// The part files of `split` left by a parallel build, in rank order.
+    fn part_paths(&self, split: &str) -> Vec<PathBuf> {
+        let main = self.rollouts_path(split);
+        let Some(dir) = main.parent() else {
+            return vec![];
+        };
+        let prefix = format!("{split}.part");
+        let mut parts: Vec<(usize, PathBuf)> = std::fs::read_dir(dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                let rank = name.strip_prefix(&prefix)?.strip_suffix(".jsonl")?;
+                Some((rank.parse().ok()?, e.path()))
+            })
+            .collect();
+        parts.sort();
+        parts.into_iter().map(|(_, p)| p).collect()
+    }
+
+    /// The rollouts recorded so far for `split`, by episode id: the split's file, then the
+    /// part files of a parallel build not yet merged (a later line wins).
+    pub fn rollouts(&self, split: &str) -> Result<BTreeMap<String, Rollout>> {
+        let mut out = BTreeMap::new();
+        for path in std::iter::once(self.rollouts_path(split)).chain(self.part_paths(split)) {
+            let Ok(text) = std::fs::read_to_string(&path) else {
+                continue;
+            };
+            // a torn last line (a killed build) is dropped and recorded again
+            out.extend(
+                text.lines()
+                    .filter_map(|l| serde_json::from_str::<Rollout>(l).ok())
+                    .map(|r| (r.episode_id.clone(), r)),
+            );
+        }
+        Ok(out)
+    }
+
+    /// Appends the part files of a parallel build to `split`'s file (whole lines; a torn last
+    /// line is dropped) and removes them. Run by one process after every rank finished its
+    /// part; a merge cut short leaves the part files, whose lines the next merge appends again
+    /// (a repeated line changes nothing: the later wins and is the same).
+    pub fn merge_parts(&self, split: &str) -> Result<usize> {
+        let mut merged = 0;
+        for part in self.part_paths(split) {
+            let text = std::fs::read_to_string(&part).map_err(|source| TrainError::Io {
+                path: part.clone(),
+                source,
+            })?;
+            let lines: Vec<&str> = text
+                .lines()
+                .filter(|l| serde_json::from_str::<Rollout>(l).is_ok())
+                .collect();
+            self.append_lines(&self.rollouts_path(split), &lines)?;
+            merged += lines.len();
+            std::fs::remove_file(&part).map_err(|source| TrainError::Io {
+                path: part.clone(),
+                source,
+            })?;
+        }
+        Ok(merged)
+    }
+
+    fn append(&self, path: &Path, r: &Rollout) -> Result<()> {
+        let line = serde_json::to_string(r)
+            .map_err(|e| TrainError::Invalid(format!("rollout {}: {e}", r.episode_id)))?;
+        self.append_lines(path, &[&line])
+    }
+
+    fn append_lines(&self, path: &Path, lines: &[&str]) -> Result<()> {
+        use std::io::{Read, Seek, SeekFrom};
         if let Some(d) = path.parent() {
             std::fs::create_dir_all(d).map_err(|source| TrainError::Io {
                 path: d.to_path_buf(),
                 source,
             })?;
         }
-        // make sure a torn line from a killed build does not glue onto this one
-        let torn = std::fs::read(&path)
-            .map(|b| !b.is_empty() && b.last() != Some(&b'\n'))
+        // make sure a torn line from a killed build does not glue onto this one (its last byte)
+        let torn = std::fs::File::open(path)
+            .and_then(|mut f| {
+                if f.seek(SeekFrom::End(0))? == 0 {
+                    return Ok(false);
+                }
+                f.seek(SeekFrom::End(-1))?;
+                let mut b = [0u8];
+                f.read_exact(&mut b)?;
+                Ok(b[0] != b'\n')
+            })
             .unwrap_or(false);
         let mut f = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(&path)
+            .open(path)
             .map_err(|source| TrainError::Io {
-                path: path.clone(),
+                path: path.to_path_buf(),
                 source,
             })?;
-        let line = serde_json::to_string(r)
-            .map_err(|e| TrainError::Invalid(format!("rollout {}: {e}", r.episode_id)))?;
         let io = |source| TrainError::Io {
-            path: path.clone(),
+            path: path.to_path_buf(),
             source,
         };
+        let mut text = String::new();
         if torn {
-            writeln!(f).map_err(io)?;
+            text.push('\n');
         }
-        writeln!(f, "{line}").map_err(io)?;
+        for l in lines {
+            text.push_str(l);
+            text.push('\n');
+        }
+        f.write_all(text.as_bytes()).map_err(io)?;
         f.flush().map_err(io)
     }
 }
@@ -380,7 +456,7 @@ pub struct RolloutSpec<'a> {
 }
 
 impl RolloutSpec<'_> {
-    fn file(&self) -> String {
+    pub fn file(&self) -> String {
         match self.source {
             CandidateSource::Predictor => self.split.to_string(),
             CandidateSource::Oracle => format!("{}-oracle", self.split),
@@ -397,10 +473,79 @@ pub fn build_rollouts(
     episodes: &[&Episode],
     agent: &Agent,
     sim: &mut dyn Simulator,
-    mut progress: impl FnMut(usize),
+    progress: impl FnMut(usize),
 ) -> Result<Vec<Rollout>> {
     let file = spec.file();
-    let mut have = cache.rollouts(&file)?;
+    let mut have = record_missing(
+        cache,
+        spec,
+        episodes,
+        agent,
+        sim,
+        &cache.rollouts_path(&file),
+        progress,
+    )?;
+    let wanted: HashSet<String> = episodes.iter().map(|e| e.episode_id.to_string()).collect();
+    let mut out: Vec<Rollout> = vec![];
+    for ep in episodes {
+        let id = ep.episode_id.to_string();
+        if let Some(mut r) = have.remove(&id).filter(|_| wanted.contains(&id)) {
+            r.split = spec.split.to_string();
+            out.push(r);
+        }
+    }
+    Ok(out)
+}
+
+/// The episodes of `episodes` that fall to rank `rank` of `size` in a parallel cache build:
+/// whole houses (numbered in their order of first appearance), house h to rank h mod size, so
+/// no two ranks ever render or write one scene's features.
+pub fn part_of<'a>(episodes: &[&'a Episode], rank: usize, size: usize) -> Vec<&'a Episode> {
+    let mut houses: BTreeMap<&str, usize> = BTreeMap::new();
+    episodes
+        .iter()
+        .filter(|e| {
+            let next = houses.len();
+            let h = *houses.entry(e.scene_id.as_str()).or_insert(next);
+            h % size.max(1) == rank
+        })
+        .copied()
+        .collect()
+}
+
+/// Rank `rank` of `size` records the rollouts the cache lacks of its houses' episodes
+/// ([`part_of`]), each with its own simulator, into its part file
+/// ([`FeatureCache::part_path`]); once every rank has finished, one process calls
+/// [`FeatureCache::merge_parts`] and [`build_rollouts`] then reads them all. The rollouts are
+/// the ones one process records: each is a function of its episode alone. Returns how many of
+/// this rank's episodes it covered; `progress` counts them.
+pub fn build_rollouts_part(
+    cache: &FeatureCache,
+    spec: &RolloutSpec,
+    episodes: &[&Episode],
+    agent: &Agent,
+    sim: &mut dyn Simulator,
+    (rank, size): (usize, usize),
+    progress: impl FnMut(usize),
+) -> Result<usize> {
+    let mine = part_of(episodes, rank, size);
+    let path = cache.part_path(&spec.file(), rank);
+    record_missing(cache, spec, &mine, agent, sim, &path, progress)?;
+    Ok(mine.len())
+}
+
+/// Records the rollouts of `episodes` the cache lacks, appending each to `path`; returns every
+/// rollout the cache holds for the split afterwards.
+fn record_missing(
+    cache: &FeatureCache,
+    spec: &RolloutSpec,
+    episodes: &[&Episode],
+    agent: &Agent,
+    sim: &mut dyn Simulator,
+    path: &Path,
+    mut progress: impl FnMut(usize),
+) -> Result<BTreeMap<String, Rollout>> {
+    let mut have = cache.rollouts(&spec.file())?;
     let mut pano = Panorama::new(sim.config());
     let mut graphs = ViewpointGraphs::new(spec.data);
     let mut checked: HashSet<String> = HashSet::new();
@@ -425,7 +570,7 @@ pub fn build_rollouts(
         }
         let r = record_rollout(cache, spec, ep, agent, sim, &mut pano, &mut graphs)
             .map_err(|e| TrainError::Invalid(format!("episode {id}: {e}")))?;
-        cache.append(&file, &r)?;
+        cache.append(path, &r)?;
         have.insert(id, r);
         progress(i + 1);
     }
@@ -435,16 +580,7 @@ pub fn build_rollouts(
             spec.split
         );
     }
-    let wanted: HashSet<String> = episodes.iter().map(|e| e.episode_id.to_string()).collect();
-    let mut out: Vec<Rollout> = vec![];
-    for ep in episodes {
-        let id = ep.episode_id.to_string();
-        if let Some(mut r) = have.remove(&id).filter(|_| wanted.contains(&id)) {
-            r.split = spec.split.to_string();
-            out.push(r);
-        }
-    }
-    Ok(out)
+    Ok(have)
 }
 
 fn record_rollout(
