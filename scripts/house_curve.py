@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""Issue 16's curve: SR against the number of train houses, one line per optimiser-step count,
+with each point's 95% Wilson interval over episodes, as a picture for docs/RESULTS.md.
+
+    scripts/house_curve.py --out docs/img/house-curve.png [--title T] \\
+        HOUSES:STEPS:SPLIT=RUN_DIR [HOUSES:STEPS:SPLIT=RUN_DIR ...]
+
+Each RUN_DIR is an `stbooster eval` output (its `episodes.jsonl`, read as
+scripts/results_table.py reads it). One panel per SPLIT (e.g. val_select, val_unseen), in the
+order first named; every point prints as a table row too, so the picture's numbers can be
+checked. Needs matplotlib (the setup's dev extras install it).
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from results_table import load, wilson
+
+
+def parse_point(text):
+    """`HOUSES:STEPS:SPLIT=DIR` → (houses, steps, split, dir), with a message naming the bad part."""
+    key, sep, d = text.partition("=")
+    parts = key.split(":")
+    if not sep or not d or len(parts) != 3:
+        raise ValueError(f"{text!r}: expected HOUSES:STEPS:SPLIT=RUN_DIR")
+    try:
+        houses, steps = int(parts[0]), int(parts[1])
+    except ValueError:
+        raise ValueError(f"{text!r}: HOUSES and STEPS must be integers") from None
+    if houses <= 0 or steps < 0:
+        raise ValueError(f"{text!r}: HOUSES must be > 0 and STEPS >= 0")
+    return houses, steps, parts[2], d
+
+
+def points(specs):
+    """(houses, steps, split, SR, low, high, episodes) for each spec, SR in percent."""
+    out = []
+    for houses, steps, split, d in specs:
+        recs = load(d)
+        k = sum(1 for r in recs if r["success"])
+        p, lo, hi = wilson(k, len(recs))
+        out.append((houses, steps, split, 100 * p, 100 * lo, 100 * hi, len(recs)))
+    return out
+
+
+def draw(pts, out, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    splits = list(dict.fromkeys(p[2] for p in pts))
+    fig, axes = plt.subplots(
+        1, len(splits), figsize=(4.2 * len(splits), 3.6), squeeze=False
+    )
+    for ax, split in zip(axes[0], splits, strict=True):
+        for steps in sorted({p[1] for p in pts if p[2] == split}):
+            line = sorted(p for p in pts if p[2] == split and p[1] == steps)
+            xs = [p[0] for p in line]
+            ys = [p[3] for p in line]
+            err = [[p[3] - p[4] for p in line], [p[5] - p[3] for p in line]]
+            ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=f"{steps} steps")
+        ax.set_xscale("log")
+        houses = sorted({p[0] for p in pts})
+        ax.set_xticks(houses, [str(h) for h in houses])
+        ax.minorticks_off()
+        ax.set_xlabel("train houses")
+        ax.set_ylabel("SR % (95% CI)")
+        ax.set_title(f"{split} ({line[0][6]} episodes)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="the picture (.png or .svg)")
+    ap.add_argument("--title", default="")
+    ap.add_argument("point", nargs="+", help="HOUSES:STEPS:SPLIT=RUN_DIR")
+    a = ap.parse_args(argv)
+    try:
+        specs = [parse_point(p) for p in a.point]
+    except ValueError as e:
+        ap.error(str(e))
+    pts = points(specs)
+    print("| split | train houses | steps | episodes | SR % [95% CI] |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for h, s, split, p, lo, hi, n in pts:
+        print(f"| {split} | {h} | {s} | {n} | {p:.1f} [{lo:.1f}, {hi:.1f}] |")
+    draw(pts, a.out, a.title)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
