@@ -514,6 +514,7 @@ pub fn run_eval(a: &EvalArgs) -> Result<stbooster::eval::record::Summary> {
             program: std::env::current_exe()?,
             args: ["eval-worker", "--log", "warn"].map(String::from).to_vec(),
             job: Some(serde_json::to_string(&job)?),
+            threads: stbooster::eval::workers::threads_per_worker(a.workers),
         };
         let ids: Vec<String> = todo.iter().map(|e| e.episode_id.to_string()).collect();
         let timeout = std::time::Duration::from_secs(a.episode_timeout_s);

@@ -101,6 +101,23 @@ pub struct WorkerCommand {
     /// The first line every started worker reads on its stdin, before any episode id (the
     /// evaluation's resolved job, as JSON on one line); a restarted worker gets it again.
     pub job: Option<String>,
+    /// `RAYON_NUM_THREADS` for each worker (the threads candle's kernels use); `None` leaves
+    /// the environment as it is. See [`threads_per_worker`].
+    pub threads: Option<usize>,
+}
+
+/// The threads each of `workers` workers gets: the machine's cores shared out, at least 1, or
+/// `None` where the user set `RAYON_NUM_THREADS` (their setting then reaches every worker).
+/// candle's second thread pays little at these sizes while the workers' renderers and
+/// thread pools contend for the cores: on the 2-core VM, 2 workers of 1 thread each evaluated
+/// 16 val_unseen episodes in 25.0 s against 41.2 s with 2 threads each, the same records
+/// (docs/PERFORMANCE.md).
+pub fn threads_per_worker(workers: usize) -> Option<usize> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return None;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    Some((cores / workers.max(1)).max(1))
 }
 
 /// What a worker slot reports for an episode.
@@ -123,6 +140,9 @@ struct Worker {
 impl Worker {
     fn spawn(cmd: &WorkerCommand, startup: Duration, slot: usize) -> Result<Worker> {
         let mut command = Command::new(&cmd.program);
+        if let Some(n) = cmd.threads {
+            command.env("RAYON_NUM_THREADS", n.to_string());
+        }
         command
             .args(&cmd.args)
             .stdin(Stdio::piped())
@@ -283,5 +303,23 @@ pub fn run_parallel<E: From<WorkerError>>(
     match first_err {
         Some(e) => Err(e.into()),
         None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::threads_per_worker;
+
+    #[test]
+    fn the_workers_share_the_cores_unless_the_user_set_the_threads() {
+        if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+            assert_eq!(threads_per_worker(2), None);
+            return;
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert_eq!(threads_per_worker(1), Some(cores));
+        assert_eq!(threads_per_worker(cores), Some(1));
+        assert_eq!(threads_per_worker(10 * cores), Some(1), "at least one");
+        assert_eq!(threads_per_worker(0), Some(cores));
     }
 }
