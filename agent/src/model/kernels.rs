@@ -173,7 +173,11 @@ dispatched! {
 }
 
 /// The contiguous `f32` data of a CPU storage under `layout`.
-fn f32_data<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+pub(crate) fn f32_data<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op}: f32 only, got {:?}", storage.dtype())
     };
@@ -221,6 +225,22 @@ where
             f(&rows, dr);
         }
     })
+}
+
+/// The largest absolute difference between two tensors of one shape (the tests' comparisons of
+/// a kernel against the ops it replaces).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 fn fused(t: &Tensor) -> bool {

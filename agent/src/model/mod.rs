@@ -4,6 +4,7 @@ pub mod agent;
 pub mod booster;
 pub mod cell2node;
 pub mod checkpoint;
+pub mod conv;
 pub mod gcmt;
 pub mod init;
 pub mod kernels;

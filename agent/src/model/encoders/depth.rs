@@ -12,7 +12,9 @@
 //! Input: `[n, 1, H', W']` depth in metres divided by 10 (so in `[0, 1]`); [`DepthEncoder::encode_metres`]
 //! takes the panorama layout `[n, H', W']` in metres.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
+
+use crate::model::conv::conv2d_nhwc;
 use candle_nn::{conv2d, linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -79,11 +81,19 @@ impl ResBlock {
     }
 }
 
-impl Module for ResBlock {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv2.forward(&self.conv1.forward(x)?.relu()?)?;
-        (y + self.shortcut.forward(x)?)?.relu()
+impl ResBlock {
+    /// NHWC in, NHWC out (the convolutions of [`conv2d_nhwc`]; the variables keep `Conv2d`'s
+    /// layout and names).
+    fn forward_nhwc(&self, x: &Tensor) -> Result<Tensor> {
+        let y = conv_nhwc(&self.conv1, x, 2, 1)?.relu()?;
+        let y = conv_nhwc(&self.conv2, &y, 1, 1)?;
+        (y + conv_nhwc(&self.shortcut, x, 2, 0)?)?.relu()
     }
+}
+
+/// `conv` over NHWC `x` with the given stride and padding.
+fn conv_nhwc(conv: &Conv2d, x: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
+    conv2d_nhwc(x, conv.weight(), conv.bias(), stride, pad)
 }
 
 /// The depth CNN, trainable.
@@ -140,7 +150,7 @@ impl DepthEncoder {
 
     /// The stem as a matrix product over non-overlapping `p×p` patches (what the `p×p`, stride-p
     /// convolution computes; its backward is far cheaper in this form): `[n, 1, H, W]` →
-    /// `[n, C, H/p, W/p]`, edge pixels beyond a whole patch dropped.
+    /// `[n, H/p, W/p, C]` (NHWC), edge pixels beyond a whole patch dropped.
     fn patchify(&self, x: &Tensor) -> Result<Tensor> {
         let (n, _, h, w) = x.dims4()?;
         let p = self.cfg.stem_patch.max(1);
@@ -158,7 +168,7 @@ impl DepthEncoder {
             Some(b) => y.broadcast_add(b)?,
             None => y,
         };
-        y.reshape((n, gh, gw, c))?.permute((0, 3, 1, 2))
+        y.reshape((n, gh, gw, c))
     }
 
     /// `depth`: `[n, 1, H', W']`, metres / 10.
@@ -167,14 +177,16 @@ impl DepthEncoder {
         if c != 1 {
             candle_core::bail!("depth input must be [n, 1, H, W], got {:?}", depth.dims());
         }
+        // NHWC from the stem on: each convolution's product is the next one's input
         let mut x = self.patchify(depth)?.relu()?;
         for b in &self.blocks {
-            x = b.forward(&x)?;
+            x = b.forward_nhwc(&x)?;
         }
-        let pooled = x.mean(D::Minus1)?.mean(D::Minus1)?;
+        let (n, h, w, c) = x.dims4()?;
+        let pooled = x.reshape((n, h * w, c))?.mean(1)?;
         Ok(DepthFeatures {
             global: self.proj.forward(&pooled)?,
-            map: x.permute((0, 2, 3, 1))?,
+            map: x,
         })
     }
 
@@ -189,18 +201,24 @@ impl DepthEncoder {
 mod tests {
     use super::super::test_util::assert_all_gradients;
     use super::*;
+    use crate::model::kernels::max_abs_diff;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    /// The default-sized encoder over `vm`'s fresh variables, on the CPU.
+    fn default_encoder(vm: &VarMap) -> DepthEncoder {
+        DepthEncoder::new(
+            VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu),
+            &Default::default(),
+        )
+        .unwrap()
+    }
 
     #[test]
     fn shapes_for_vln_ce_and_cpu_depth_sizes() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let enc = DepthEncoder::new(
-            VarBuilder::from_varmap(&vm, DType::F32, &dev),
-            &Default::default(),
-        )
-        .unwrap();
+        let enc = default_encoder(&vm);
         for (side, map) in [(256usize, 8usize), (128, 4), (90, 3)] {
             let d = Tensor::rand(0f32, 10.0, (2, side, side), &dev).unwrap();
             let f = enc.encode_metres(&d).unwrap();
@@ -214,22 +232,57 @@ mod tests {
     fn patchify_stem_equals_the_strided_convolution() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let enc = DepthEncoder::new(
-            VarBuilder::from_varmap(&vm, DType::F32, &dev),
-            &Default::default(),
-        )
-        .unwrap();
+        let enc = default_encoder(&vm);
         let x = Tensor::rand(0f32, 1.0, (2, 1, 18, 13), &dev).unwrap();
         let ours = enc.patchify(&x).unwrap();
-        let reference = enc.stem.forward(&x).unwrap();
-        assert_eq!(ours.dims(), &[2, 16, 4, 3]);
-        let d = (ours - reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+        let reference = enc.stem.forward(&x).unwrap().permute((0, 2, 3, 1)).unwrap();
+        assert_eq!(ours.dims(), &[2, 4, 3, 16]);
+        assert!(max_abs_diff(&ours, &reference) < 1e-5);
+    }
+
+    /// The encoder as it was before the NHWC convolutions (candle's NCHW `conv2d` layers).
+    fn nchw_reference(enc: &DepthEncoder, x: &Tensor) -> (Tensor, Tensor) {
+        let mut x = enc.stem.forward(x).unwrap().relu().unwrap();
+        for b in &enc.blocks {
+            let y = b.conv1.forward(&x).unwrap().relu().unwrap();
+            let y = b.conv2.forward(&y).unwrap();
+            x = (y + b.shortcut.forward(&x).unwrap())
+                .unwrap()
+                .relu()
+                .unwrap();
+        }
+        let pooled = x.mean(3).unwrap().mean(2).unwrap();
+        (
+            enc.proj.forward(&pooled).unwrap(),
+            x.permute((0, 2, 3, 1)).unwrap(),
+        )
+    }
+
+    #[test]
+    fn the_nhwc_encoder_equals_the_nchw_convolutions_with_their_gradients() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = default_encoder(&vm);
+        // even sides: candle's own conv2d backward gets the shape wrong for odd ones at stride 2
+        let x = Tensor::rand(0f32, 1.0, (3, 1, 64, 32), &dev).unwrap();
+        let ours = enc.forward(&x).unwrap();
+        let (global, map) = nchw_reference(&enc, &x);
+        assert_eq!(ours.map.dims(), map.dims());
+        assert!(max_abs_diff(&ours.global, &global) < 1e-5);
+        assert!(max_abs_diff(&ours.map, &map) < 1e-5);
+        let mix = Tensor::randn(0f32, 1.0, map.dims(), &dev).unwrap();
+        let loss = |g: &Tensor, m: &Tensor| {
+            (g.sqr().unwrap().sum_all().unwrap() + (m * &mix).unwrap().sum_all().unwrap())
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        let (go, gr) = (loss(&ours.global, &ours.map), loss(&global, &map));
+        for (name, v) in vm.data().lock().unwrap().iter() {
+            let (a, b) = (go.get(v).unwrap(), gr.get(v).unwrap());
+            let scale = max_abs_diff(b, &b.zeros_like().unwrap());
+            assert!(max_abs_diff(a, b) <= 1e-4 * (1.0 + scale), "{name}");
+        }
     }
 
     #[test]
@@ -252,11 +305,7 @@ mod tests {
     fn different_depth_gives_different_features() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let enc = DepthEncoder::new(
-            VarBuilder::from_varmap(&vm, DType::F32, &dev),
-            &Default::default(),
-        )
-        .unwrap();
+        let enc = default_encoder(&vm);
         let near = Tensor::full(1f32, (1, 64, 64), &dev).unwrap();
         let far = Tensor::full(8f32, (1, 64, 64), &dev).unwrap();
         let a = enc.encode_metres(&near).unwrap().global;

@@ -1,0 +1,365 @@
+//! Convolutions over NHWC maps as im2col + one matrix product, forward and backward (issue 17
+//! item 3): the depth encoder's 3×3 and 1×1 convolutions.
+//!
+//! candle's `conv2d` works on NCHW: it unfolds the input, multiplies, then transposes the result
+//! back to NCHW and copies it, and its backward goes through `conv_transpose2d`, a direct loop.
+//! Here the map stays NHWC from layer to layer, so the unfolded rows are contiguous runs of
+//! channels and the product's output already is the next layer's input: [`Im2col`] copies each
+//! output pixel's `k×k` window (taps in (row, column, channel) order, zeros outside), one
+//! product with the `[k·k·cin, cout]` weight matrix follows, and the weight's gradient is that
+//! product's own. The input's gradient is [`Col2im`], which gathers every input pixel's taps
+//! (no scattered adds, so the sum order is fixed and each pixel's value does not depend on
+//! how the rows are split over threads).
+//!
+//! Other dtypes and devices fall back to candle's `conv2d` around two transposes.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::kernels::f32_data;
+
+/// A square `k×k` window with stride `stride` and `pad` zeros on every side.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Window {
+    /// Output side for an input side `n`; `None` where the window does not fit once.
+    pub fn out(&self, n: usize) -> Option<usize> {
+        let s = self.stride.max(1);
+        (n + 2 * self.pad)
+            .checked_sub(self.k)
+            .map(|span| span / s + 1)
+    }
+
+    /// The input index of output `o`'s tap `t`, `None` in the padding.
+    #[inline(always)]
+    fn tap(&self, o: usize, t: usize, n: usize) -> Option<usize> {
+        (o * self.stride + t)
+            .checked_sub(self.pad)
+            .filter(|&i| i < n)
+    }
+
+    fn sizes(&self, h: usize, w: usize) -> Result<(usize, usize)> {
+        match (self.out(h), self.out(w)) {
+            (Some(ho), Some(wo)) if self.k > 0 && self.stride > 0 => Ok((ho, wo)),
+            _ => candle_core::bail!(
+                "a {k}×{k} window of stride {s} with padding {p} does not fit a {h}×{w} map",
+                k = self.k,
+                s = self.stride,
+                p = self.pad
+            ),
+        }
+    }
+}
+
+/// `[n, h, w, c]` → `[n, ho, wo, k·k·c]`: each output pixel's window, taps in (row, column,
+/// channel) order, zero in the padding.
+#[derive(Debug, Clone, Copy)]
+pub struct Im2col(pub Window);
+
+impl CustomOp1 for Im2col {
+    fn name(&self) -> &'static str {
+        "nhwc-im2col"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(storage, layout, self.name())?;
+        let (n, h, w, c) = layout.shape().dims4()?;
+        let win = self.0;
+        let (ho, wo) = win.sizes(h, w)?;
+        let k = win.k;
+        let taps = k * k * c;
+        let mut out = vec![0f32; n * ho * wo * taps];
+        if !out.is_empty() {
+            // one task per output row of one image
+            out.par_chunks_mut(wo * taps)
+                .enumerate()
+                .for_each(|(row, orow)| {
+                    let (ni, oy) = (row / ho, row % ho);
+                    for ky in 0..k {
+                        let Some(iy) = win.tap(oy, ky, h) else {
+                            continue;
+                        };
+                        let line = &x[(ni * h + iy) * w * c..][..w * c];
+                        for ox in 0..wo {
+                            let dst = &mut orow[ox * taps + ky * k * c..][..k * c];
+                            for kx in 0..k {
+                                if let Some(ix) = win.tap(ox, kx, w) {
+                                    dst[kx * c..(kx + 1) * c]
+                                        .copy_from_slice(&line[ix * c..(ix + 1) * c]);
+                                }
+                            }
+                        }
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, ho, wo, taps))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (_, h, w, _) = arg.dims4()?;
+        let back = Col2im {
+            window: self.0,
+            h,
+            w,
+        };
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&back)?))
+    }
+}
+
+/// The adjoint of [`Im2col`]: `[n, ho, wo, k·k·c]` → `[n, h, w, c]`, each input pixel the sum of
+/// the taps that copied it, gathered in (row, column) tap order.
+#[derive(Debug, Clone, Copy)]
+pub struct Col2im {
+    pub window: Window,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl CustomOp1 for Col2im {
+    fn name(&self) -> &'static str {
+        "nhwc-col2im"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_data(storage, layout, self.name())?;
+        let (n, ho, wo, taps) = layout.shape().dims4()?;
+        let win = self.window;
+        let (h, w, k, s, p) = (self.h, self.w, win.k, win.stride, win.pad);
+        if win.sizes(h, w)? != (ho, wo) || k == 0 || taps % (k * k) != 0 {
+            candle_core::bail!(
+                "col2im: a [{n}, {ho}, {wo}, {taps}] gradient does not come from a {k}×{k} \
+                 window over a {h}×{w} map"
+            );
+        }
+        let c = taps / (k * k);
+        // the outputs whose tap t reads input index i: o·s + t − p = i
+        let source = |i: usize, t: usize, outs: usize| -> Option<usize> {
+            let j = (i + p).checked_sub(t)?;
+            (j % s == 0 && j / s < outs).then_some(j / s)
+        };
+        let mut dx = vec![0f32; n * h * w * c];
+        if !dx.is_empty() {
+            dx.par_chunks_mut(w * c)
+                .enumerate()
+                .for_each(|(row, drow)| {
+                    let (ni, iy) = (row / h, row % h);
+                    for ky in 0..k {
+                        let Some(oy) = source(iy, ky, ho) else {
+                            continue;
+                        };
+                        let grow = &g[(ni * ho + oy) * wo * taps..][..wo * taps];
+                        for ix in 0..w {
+                            let d = &mut drow[ix * c..(ix + 1) * c];
+                            for kx in 0..k {
+                                if let Some(ox) = source(ix, kx, wo) {
+                                    let src = &grow[ox * taps + (ky * k + kx) * c..][..c];
+                                    for (a, &b) in d.iter_mut().zip(src) {
+                                        *a += b;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(dx), Shape::from((n, h, w, c))))
+    }
+}
+
+/// A convolution of NHWC `x` (`[n, h, w, cin]`) with a candle-layout `weight` (`[cout, cin, k,
+/// k]`) and optional `bias` (`[cout]`), `pad` zeros on every side: `[n, ho, wo, cout]`, with
+/// gradients for all three. im2col + one product on the CPU for `f32`; candle's `conv2d`
+/// elsewhere.
+pub fn conv2d_nhwc(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    let (n, h, w, c) = x.dims4()?;
+    let (cout, cin, kh, kw) = weight.dims4()?;
+    if cin != c || kh != kw {
+        candle_core::bail!(
+            "conv2d_nhwc: a {:?} weight over a map of {c} channels (square kernels only)",
+            weight.dims()
+        );
+    }
+    let win = Window { k: kh, stride, pad };
+    let (ho, wo) = win.sizes(h, w)?;
+    let fast = x.dtype() == DType::F32 && matches!(x.device(), Device::Cpu);
+    let y = if fast {
+        let cols = if kh == 1 && stride == 1 && pad == 0 {
+            x.clone()
+        } else {
+            x.contiguous()?.apply_op1(Im2col(win))?
+        };
+        // rows of the weight matrix in the (row, column, channel) tap order of the columns
+        let wmat = weight
+            .permute((2, 3, 1, 0))?
+            .reshape((kh * kw * cin, cout))?;
+        cols.reshape((n * ho * wo, kh * kw * cin))?
+            .matmul(&wmat)?
+            .reshape((n, ho, wo, cout))?
+    } else {
+        x.permute((0, 3, 1, 2))?
+            .contiguous()?
+            .conv2d(weight, pad, stride, 1, 1)?
+            .permute((0, 2, 3, 1))?
+    };
+    match bias {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::kernels::max_abs_diff;
+    use super::*;
+    use candle_core::Var;
+
+    /// The reference: candle's NCHW `conv2d` around two transposes.
+    fn reference(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize, pad: usize) -> Tensor {
+        x.permute((0, 3, 1, 2))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .conv2d(w, pad, stride, 1, 1)
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .broadcast_add(b)
+            .unwrap()
+    }
+
+    /// The depth encoder's shapes and the odd edges: 3×3 of stride 1 and 2 with padding 1, the
+    /// 1×1 stride-2 shortcut, odd sides, a 2×2 window without padding.
+    const CASES: [(usize, usize, usize, usize, usize, usize, usize); 6] = [
+        // (h, w, cin, cout, k, stride, pad)
+        (16, 16, 16, 32, 3, 2, 1),
+        (8, 8, 32, 32, 3, 1, 1),
+        (9, 7, 4, 6, 3, 2, 1),
+        (9, 7, 4, 6, 1, 2, 0),
+        (5, 6, 3, 5, 2, 1, 0),
+        (3, 3, 2, 3, 1, 1, 0),
+    ];
+
+    #[test]
+    fn equals_candles_convolution_forward_and_backward() {
+        let dev = Device::Cpu;
+        for (h, w, cin, cout, k, s, p) in CASES {
+            let x =
+                Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, h, w, cin), &dev).unwrap()).unwrap();
+            let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (cout, cin, k, k), &dev).unwrap())
+                .unwrap();
+            let b = Var::from_tensor(&Tensor::randn(0f32, 0.1, cout, &dev).unwrap()).unwrap();
+            let ours = conv2d_nhwc(&x, &wt, Some(&b), s, p).unwrap();
+            let theirs = reference(&x, &wt, &b, s, p);
+            let case = format!("{h}×{w}×{cin} → {cout}, k {k} s {s} p {p}");
+            assert_eq!(ours.dims(), theirs.dims(), "{case}");
+            assert!(max_abs_diff(&ours, &theirs) < 1e-5, "{case}");
+            // a loss that weighs every output differently, so each gradient is checked whole
+            let mix = Tensor::randn(0f32, 1.0, ours.dims(), &dev).unwrap();
+            let go = (&ours * &mix)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let gt = (&theirs * &mix)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            for (name, v) in [("input", &x), ("weight", &wt), ("bias", &b)] {
+                let (a, r) = (go.get(v).unwrap(), gt.get(v).unwrap());
+                assert!(max_abs_diff(a, r) < 1e-4, "{case}: the {name}'s gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn the_input_gradient_matches_finite_differences() {
+        let dev = Device::Cpu;
+        let (h, w, c) = (5, 4, 2);
+        let x0: Vec<f32> = (0..h * w * c)
+            .map(|i| ((i * 7 % 11) as f32 - 5.0) / 5.0)
+            .collect();
+        let wt = Tensor::randn(0f32, 0.5, (3, c, 3, 3), &dev).unwrap();
+        let mix = Tensor::randn(0f32, 1.0, (1, 3, 2, 3), &dev).unwrap();
+        let loss = |v: &[f32]| -> f32 {
+            let x = Tensor::from_slice(v, (1, h, w, c), &dev).unwrap();
+            let y = conv2d_nhwc(&x, &wt, None, 2, 1).unwrap();
+            (y.sqr().unwrap() * &mix)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let x = Var::from_slice(&x0, (1, h, w, c), &dev).unwrap();
+        let y = conv2d_nhwc(&x, &wt, None, 2, 1).unwrap();
+        let grads = (y.sqr().unwrap() * &mix)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g = grads
+            .get(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let eps = 1e-2f32;
+        for i in 0..x0.len() {
+            let (mut up, mut down) = (x0.clone(), x0.clone());
+            up[i] += eps;
+            down[i] -= eps;
+            let fd = (loss(&up) - loss(&down)) / (2.0 * eps);
+            assert!(
+                (fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()),
+                "element {i}: finite difference {fd}, gradient {}",
+                g[i]
+            );
+        }
+    }
+
+    #[test]
+    fn a_window_that_does_not_fit_is_an_error() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((1, 2, 2, 3), DType::F32, &dev).unwrap();
+        let wt = Tensor::zeros((4, 3, 3, 3), DType::F32, &dev).unwrap();
+        let err = conv2d_nhwc(&x, &wt, None, 1, 0).unwrap_err().to_string();
+        assert!(err.contains("does not fit a 2×2 map"), "{err}");
+        let wrong = Tensor::zeros((4, 5, 3, 3), DType::F32, &dev).unwrap();
+        assert!(conv2d_nhwc(&x, &wrong, None, 1, 1).is_err());
+        assert!(Window {
+            k: 3,
+            stride: 0,
+            pad: 1
+        }
+        .sizes(4, 4)
+        .is_err());
+    }
+
+    #[test]
+    fn a_strided_input_is_made_contiguous_first() {
+        let dev = Device::Cpu;
+        let nchw = Tensor::randn(0f32, 1.0, (2, 4, 6, 5), &dev).unwrap();
+        let x = nchw.permute((0, 2, 3, 1)).unwrap();
+        assert!(!x.is_contiguous());
+        let wt = Tensor::randn(0f32, 0.3, (3, 4, 3, 3), &dev).unwrap();
+        let b = Tensor::zeros(3, DType::F32, &dev).unwrap();
+        let ours = conv2d_nhwc(&x, &wt, Some(&b), 1, 1).unwrap();
+        assert!(max_abs_diff(&ours, &reference(&x, &wt, &b, 1, 1)) < 1e-5);
+    }
+}
