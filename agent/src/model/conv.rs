@@ -130,7 +130,7 @@ impl CustomOp1 for Col2im {
         let (n, ho, wo, taps) = layout.shape().dims4()?;
         let win = self.window;
         let (h, w, k, s, p) = (self.h, self.w, win.k, win.stride, win.pad);
-        if win.sizes(h, w)? != (ho, wo) || k == 0 || taps % (k * k) != 0 {
+        if win.sizes(h, w)? != (ho, wo) || taps % (k * k) != 0 {
             candle_core::bail!(
                 "col2im: a [{n}, {ho}, {wo}, {taps}] gradient does not come from a {k}×{k} \
                  window over a {h}×{w} map"

@@ -13,10 +13,10 @@
 //! takes the panorama layout `[n, H', W']` in metres.
 
 use candle_core::{Module, Result, Tensor};
-
-use crate::model::conv::conv2d_nhwc;
 use candle_nn::{conv2d, linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
+
+use crate::model::conv::conv2d_nhwc;
 
 /// Sizes of the depth encoder (`[depth_encoder]` in a config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
