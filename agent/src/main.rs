@@ -92,7 +92,30 @@ enum Command {
     EvalWorker,
 }
 
+/// glibc's allocator gives large freed buffers back to the kernel at once (an `mmap` per buffer
+/// above 128 KiB, until its threshold adapts, and a trim of the heap's top above 128 KiB free),
+/// so every one of the model's large tensors (weight gradients summed in the backward,
+/// activations, their copies) costs fresh pages that the kernel faults in and zeroes. Keeping
+/// freed memory in the process makes a training step ≈ 1.4× faster (docs/PERFORMANCE.md); the
+/// price is a resident size that stays at its peak. Skipped where the user tunes glibc's
+/// allocator themselves (`GLIBC_TUNABLES`).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        // SAFETY: mallopt only changes the allocator's parameters; called before any thread
+        // is started. Buffers up to 1 GiB come from the heap (the text encoder's word-embedding
+        // gradient is 47 MB), up to 2 GiB of it may stay free, and the heap grows 256 MiB at
+        // a time (address space: pages are faulted in only when used).
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+        }
+    }
+}
+
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
     tracing_subscriber::fmt()

@@ -193,7 +193,9 @@ fn time<T>(iters: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
 /// `params` parameters in BERT-sized matrices.
 fn bench_kernels(iters: usize, rounds: usize, params: usize) -> Result<()> {
     use candle_core::Var;
-    use stbooster::model::kernels::{gelu_erf, softmax_last_dim, softmax_last_dim_ops};
+    use stbooster::model::kernels::{
+        gelu_erf, layer_norm, layer_norm_ops, softmax_last_dim, softmax_last_dim_ops,
+    };
     use stbooster::train::optim::{AdamW, AdamWConfig};
     let dev = Device::Cpu;
     let ramp = |n: usize, s: f32| -> Vec<f32> {
@@ -203,6 +205,9 @@ fn bench_kernels(iters: usize, rounds: usize, params: usize) -> Result<()> {
     };
     let gx = Var::from_vec(ramp(121 * 1536, 3.0), (121, 1536), &dev)?;
     let sx = Var::from_vec(ramp(12 * 121 * 121, 8.0), (12, 121, 121), &dev)?;
+    let lx = Var::from_vec(ramp(121 * 384, 3.0), (121, 384), &dev)?;
+    let lw = Var::from_vec(ramp(384, 0.5), 384, &dev)?;
+    let lb = Var::from_vec(ramp(384, 0.1), 384, &dev)?;
     let fwd_bwd = |y: Tensor| -> Result<()> {
         let _ = y.sum_all()?.backward()?;
         Ok(())
@@ -244,6 +249,23 @@ fn bench_kernels(iters: usize, rounds: usize, params: usize) -> Result<()> {
             "softmax forward + backward, 12×121×121".into(),
             Box::new(|| fwd_bwd(softmax_last_dim(sx.as_tensor())?.context("not fused")?)),
             Box::new(|| fwd_bwd(softmax_last_dim_ops(sx.as_tensor())?)),
+        ),
+        (
+            "LayerNorm forward + backward, 121×384".into(),
+            Box::new(|| {
+                fwd_bwd(
+                    layer_norm(lx.as_tensor(), lw.as_tensor(), lb.as_tensor(), 1e-12)?
+                        .context("not fused")?,
+                )
+            }),
+            Box::new(|| {
+                fwd_bwd(layer_norm_ops(
+                    lx.as_tensor(),
+                    lw.as_tensor(),
+                    lb.as_tensor(),
+                    1e-12,
+                )?)
+            }),
         ),
         (
             format!(

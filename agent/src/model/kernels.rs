@@ -1,6 +1,6 @@
 //! Fused CPU kernels for the transformer layers' elementwise work (issue 17): GELU in its erf
-//! form and the softmax over the last dimension, each forward and backward as one pass over
-//! contiguous `f32` memory.
+//! form, the softmax over the last dimension and LayerNorm, each forward and backward as one
+//! pass over contiguous `f32` memory.
 //!
 //! candle computes `gelu_erf` one element at a time through a scalar `erf`, and its backward
 //! from eight tensor ops; the softmax the model needs gradients through was built from five ops
@@ -14,7 +14,9 @@
 //! Other dtypes and devices fall back to candle's own ops.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 /// Elements per rayon task for the elementwise kernels (below two of these: one thread).
@@ -126,6 +128,22 @@ fn lanes(xs: &[f32], init: f32, f: impl Fn(f32, f32) -> f32 + Copy) -> f32 {
     acc.iter().fold(init, |a, &x| f(a, x))
 }
 
+/// `Σ xᵢ²` over eight interleaved lanes, in the fixed order of [`lanes`].
+#[inline(always)]
+fn lanes_sum_sq(xs: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        for k in 0..8 {
+            acc[k] += c[k] * c[k];
+        }
+    }
+    for (k, &x) in chunks.remainder().iter().enumerate() {
+        acc[k] += x * x;
+    }
+    acc.iter().fold(0.0, |a, &x| a + x)
+}
+
 dispatched! {
     /// `dst[i] = gelu(src[i])`.
     fn gelu_slice(src: &[f32], dst: &mut [f32]) {
@@ -168,6 +186,70 @@ dispatched! {
         let dot = lanes(dst, 0.0, |s, x| s + x);
         for ((d, &y), &g) in dst.iter_mut().zip(y).zip(g) {
             *d = y * (g - dot);
+        }
+    }
+}
+
+dispatched! {
+    /// LayerNorm of one row: `dst = (x − μ) / √(σ² + eps) · w + b`, with the row's mean `μ`
+    /// and (biased) variance `σ²`.
+    fn layer_norm_row(x: &[f32], w: &[f32], b: &[f32], eps: f32, dst: &mut [f32]) {
+        let n = x.len() as f32;
+        let mean = lanes(x, 0.0, |s, v| s + v) / n;
+        for (d, &v) in dst.iter_mut().zip(x) {
+            *d = v - mean;
+        }
+        let var = lanes_sum_sq(dst) / n;
+        let sd = (var + eps).sqrt();
+        for ((d, &w), &b) in dst.iter_mut().zip(w).zip(b) {
+            *d = *d / sd * w + b;
+        }
+    }
+}
+
+dispatched! {
+    /// LayerNorm's backward for one row: `dx = (g − mean(g) − x̂ · mean(g ⊙ x̂)) / √(σ² + eps)`
+    /// with `g = dy ⊙ w` and `x̂` the normalised row, into `dx`; the row's shares of the
+    /// gain's and the bias's gradients (`dy ⊙ x̂`, `dy`) are added to `dw` and `db`.
+    fn layer_norm_bwd_row(
+        x: &[f32],
+        w: &[f32],
+        dy: &[f32],
+        eps: f32,
+        dx: &mut [f32],
+        dw: &mut [f32],
+        db: &mut [f32]
+    ) {
+        let n = x.len() as f32;
+        let mean = lanes(x, 0.0, |s, v| s + v) / n;
+        // x̂ into dx first
+        for (d, &v) in dx.iter_mut().zip(x) {
+            *d = v - mean;
+        }
+        let var = lanes_sum_sq(dx) / n;
+        let sd = (var + eps).sqrt();
+        for d in dx.iter_mut() {
+            *d /= sd;
+        }
+        let mut sg = [0f32; 8];
+        let mut sgx = [0f32; 8];
+        for (i, (((&xh, &w), &g), (dw, db))) in dx
+            .iter()
+            .zip(w)
+            .zip(dy)
+            .zip(dw.iter_mut().zip(db.iter_mut()))
+            .enumerate()
+        {
+            *dw += g * xh;
+            *db += g;
+            let gw = g * w;
+            sg[i % 8] += gw;
+            sgx[i % 8] += gw * xh;
+        }
+        let mg = sg.iter().fold(0.0, |a, &v| a + v) / n;
+        let mgx = sgx.iter().fold(0.0, |a, &v| a + v) / n;
+        for ((d, &w), &g) in dx.iter_mut().zip(w).zip(dy) {
+            *d = (g * w - mg - *d * mgx) / sd;
         }
     }
 }
@@ -349,6 +431,162 @@ const SOFTMAX: Fused = Fused {
     },
     from_input: false,
 };
+
+/// LayerNorm over the last dimension, `(x − μ) / √(σ² + eps) · w + b`, with the gradients of
+/// `x`, the gain `w` and the bias `b` (each `[h]`, `h` the last dimension).
+struct LayerNormOp {
+    eps: f32,
+}
+
+/// The rows of `x` and their length, after checking that `w` (and `b`) hold one value per column.
+fn ln_rows(x: &[f32], lx: &Layout, others: &[&[f32]], op: &str) -> Result<(usize, usize)> {
+    let h = lx.shape().dims().last().copied().unwrap_or(1);
+    if h == 0 || !x.len().is_multiple_of(h) {
+        candle_core::bail!("{op}: {} values do not make rows of {h}", x.len());
+    }
+    for o in others {
+        if o.len() != h {
+            candle_core::bail!("{op}: {} parameters for rows of {h}", o.len());
+        }
+    }
+    Ok((x.len() / h, h))
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(sx, lx, self.name())?;
+        let w = f32_data(sw, lw, self.name())?;
+        let b = f32_data(sb, lb, self.name())?;
+        let (_, h) = ln_rows(x, lx, &[w, b], self.name())?;
+        let eps = self.eps;
+        let y = map_rows(&[x], x.len(), h, |r, d| layer_norm_row(r[0], w, b, eps, d));
+        Ok((CpuStorage::F32(y), lx.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let h = w.elem_count();
+        let rows = x.elem_count() / h.max(1);
+        // one buffer: the rows of dx, then dw, then db
+        let packed = x.contiguous()?.apply_op3_no_bwd(
+            &w.contiguous()?,
+            &grad.contiguous()?,
+            &LayerNormBwd { eps: self.eps },
+        )?;
+        let dx = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
+        let dw = packed.narrow(0, rows, 1)?.reshape(w.shape())?;
+        let db = packed.narrow(0, rows + 1, 1)?.reshape(b.shape())?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// [`LayerNormOp`]'s backward: `(x, w, dy)` → `[rows + 2, h]` holding `dx`, `dw`, `db`. The
+/// gain's and bias's gradients are summed over fixed blocks of rows, then the blocks in order,
+/// so the bits do not depend on the number of threads.
+struct LayerNormBwd {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormBwd {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sg: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(sx, lx, self.name())?;
+        let w = f32_data(sw, lw, self.name())?;
+        let dy = f32_data(sg, lg, self.name())?;
+        let (rows, h) = ln_rows(x, lx, &[w], self.name())?;
+        if dy.len() != x.len() {
+            candle_core::bail!(
+                "{}: {} values, {} gradients",
+                self.name(),
+                x.len(),
+                dy.len()
+            );
+        }
+        let eps = self.eps;
+        let mut out = vec![0f32; (rows + 2) * h];
+        let (dx, tail) = out.split_at_mut(rows * h);
+        let piece = row_piece(h);
+        let block = |k: usize, d: &mut [f32]| -> Vec<f32> {
+            let mut p = vec![0f32; 2 * h];
+            let (pw, pb) = p.split_at_mut(h);
+            let lo = k * piece;
+            for (j, dr) in d.chunks_mut(h).enumerate() {
+                let o = lo + j * h;
+                layer_norm_bwd_row(&x[o..o + h], w, &dy[o..o + h], eps, dr, pw, pb);
+            }
+            p
+        };
+        let partials: Vec<Vec<f32>> = if dx.len() < 2 * piece {
+            vec![block(0, dx)]
+        } else {
+            dx.par_chunks_mut(piece)
+                .enumerate()
+                .map(|(k, d)| block(k, d))
+                .collect()
+        };
+        for p in &partials {
+            for (t, v) in tail.iter_mut().zip(p) {
+                *t += v;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((rows + 2, h))))
+    }
+}
+
+/// LayerNorm over the last dimension with gain `w` and bias `b` (`[h]` each) and the gradients
+/// of all three, fused on the CPU for `f32`; `None` where it does not apply (another dtype or
+/// device, or parameters of another shape), for the caller's own ops.
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Option<Tensor>> {
+    let h = x.dims().last().copied().unwrap_or(0);
+    if fused(x) && fused(w) && fused(b) && h > 0 && w.dims() == [h] && b.dims() == [h] {
+        Ok(Some(x.contiguous()?.apply_op3(
+            &w.contiguous()?,
+            &b.contiguous()?,
+            LayerNormOp { eps: eps as f32 },
+        )?))
+    } else {
+        Ok(None)
+    }
+}
+
+/// LayerNorm from primitive ops (the fused kernel's reference, and the form for other dtypes
+/// and devices).
+pub fn layer_norm_ops(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(candle_core::D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
+    let xn = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
+    xn.broadcast_mul(w)?.broadcast_add(b)
+}
 
 /// GELU in its erf form, `x·Φ(x)`, with its gradient; fused on the CPU for `f32` (within 10⁻⁶ of
 /// the exact function), candle's `gelu_erf` elsewhere.
@@ -632,5 +870,131 @@ mod tests {
         gelu_slice(&xs, &mut a);
         let b: Vec<f32> = xs.iter().map(|&x| gelu_one(x)).collect();
         assert_eq!(a, b);
+    }
+
+    /// A `[rows, h]` input, a gain and a bias for the LayerNorm tests.
+    fn ln_inputs(rows: usize, h: usize) -> (Var, Var, Var) {
+        let dev = Device::Cpu;
+        let x: Vec<f32> = (0..rows * h)
+            .map(|i| ((i * 7919 % 1009) as f32 / 504.5 - 1.0) * (1.0 + (i / h % 5) as f32))
+            .collect();
+        let w: Vec<f32> = (0..h).map(|i| 0.5 + (i * 31 % 17) as f32 / 17.0).collect();
+        let b: Vec<f32> = (0..h).map(|i| (i * 13 % 11) as f32 / 11.0 - 0.5).collect();
+        (
+            Var::from_vec(x, (rows, h), &dev).unwrap(),
+            Var::from_vec(w, h, &dev).unwrap(),
+            Var::from_vec(b, h, &dev).unwrap(),
+        )
+    }
+
+    /// The values of `LayerNorm(x)` and the gradients of `Σ c ⊙ LayerNorm(x)` with respect to
+    /// `x`, `w` and `b`, from the fused kernel or from the ops.
+    fn ln_run(x: &Var, w: &Var, b: &Var, fused: bool) -> [Vec<f32>; 4] {
+        let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
+        let y = if fused {
+            layer_norm(xt, wt, bt, 1e-12).unwrap().unwrap()
+        } else {
+            layer_norm_ops(xt, wt, bt, 1e-12).unwrap()
+        };
+        let n = y.elem_count();
+        let c: Vec<f32> = (0..n)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let c = Tensor::from_vec(c, y.shape(), &Device::Cpu).unwrap();
+        let g = y.mul(&c).unwrap().sum_all().unwrap().backward().unwrap();
+        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        [
+            flat(&y),
+            flat(g.get(xt).unwrap()),
+            flat(g.get(wt).unwrap()),
+            flat(g.get(bt).unwrap()),
+        ]
+    }
+
+    #[test]
+    fn layer_norm_equals_the_op_built_one_in_value_and_gradient() {
+        // a small one, the text encoder's rows, and one big enough for the parallel split
+        for (rows, h) in [(3, 7), (83, 384), (12 * 121, 384)] {
+            let (x, w, b) = ln_inputs(rows, h);
+            let ours = ln_run(&x, &w, &b, true);
+            let theirs = ln_run(&x, &w, &b, false);
+            for (k, what) in ["value", "dx", "dw", "db"].iter().enumerate() {
+                let scale = theirs[k].iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+                for (i, (p, q)) in ours[k].iter().zip(&theirs[k]).enumerate() {
+                    assert!(
+                        (p - q).abs() <= 2e-5 * scale,
+                        "{rows}×{h} {what}[{i}]: {p} vs {q}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_gradient_matches_finite_differences() {
+        let (rows, h) = (3, 6);
+        let (x, w, b) = ln_inputs(rows, h);
+        let [_, gx, gw, gb] = ln_run(&x, &w, &b, true);
+        let to64 = |v: &Var| -> Vec<f64> {
+            let f: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            f.into_iter().map(f64::from).collect()
+        };
+        let (x0, w0, b0) = (to64(&x), to64(&w), to64(&b));
+        // the loss of ln_run in f64
+        let loss = |x: &[f64], w: &[f64], b: &[f64]| -> f64 {
+            let mut total = 0.0;
+            for r in 0..rows {
+                let row = &x[r * h..(r + 1) * h];
+                let m = row.iter().sum::<f64>() / h as f64;
+                let v = row.iter().map(|a| (a - m) * (a - m)).sum::<f64>() / h as f64;
+                for j in 0..h {
+                    let i = r * h + j;
+                    let c = ((i * 37 % 23) as f64 - 11.0) / 7.0;
+                    total += c * ((row[j] - m) / (v + 1e-12).sqrt() * w[j] + b[j]);
+                }
+            }
+            total
+        };
+        let fd = |which: usize, i: usize| -> f64 {
+            let (mut a, mut z) = (
+                [x0.clone(), w0.clone(), b0.clone()],
+                [x0.clone(), w0.clone(), b0.clone()],
+            );
+            a[which][i] += 1e-6;
+            z[which][i] -= 1e-6;
+            (loss(&a[0], &a[1], &a[2]) - loss(&z[0], &z[1], &z[2])) / 2e-6
+        };
+        for (which, g) in [(0, &gx), (1, &gw), (2, &gb)] {
+            for (i, &gi) in g.iter().enumerate() {
+                let want = fd(which, i);
+                assert!(
+                    (gi as f64 - want).abs() < 1e-3 * want.abs().max(1.0),
+                    "input {which} [{i}]: {gi} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_bits_do_not_depend_on_the_threads() {
+        let (x, w, b) = ln_inputs(12 * 121, 384);
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| ln_run(&x, &w, &b, true))
+        };
+        assert_eq!(run(1), run(2));
+        // a row alone gives the row's bits of the whole
+        let all = run(2);
+        let xs: Vec<f32> = x.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let (wv, bv): (Vec<f32>, Vec<f32>) = (
+            w.as_tensor().to_vec1().unwrap(),
+            b.as_tensor().to_vec1().unwrap(),
+        );
+        let mut d = vec![0f32; 384];
+        layer_norm_row(&xs[500 * 384..501 * 384], &wv, &bv, 1e-12, &mut d);
+        assert_eq!(&d[..], &all[0][500 * 384..501 * 384]);
     }
 }

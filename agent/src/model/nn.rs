@@ -2,8 +2,9 @@
 //!
 //! candle's fused `layer_norm`, `softmax_last_dim` and `rms_norm` (and `candle_nn::LayerNorm` on
 //! contiguous input) return correct values but no gradient: `backward()` succeeds and the
-//! parameters behind them silently receive zeros. Every trainable path here uses the primitive
-//! compositions below instead; `tests::every_parameter_gets_a_gradient` guards it.
+//! parameters behind them silently receive zeros. Every trainable path here uses our own fused
+//! kernels with their backward ([`super::kernels`]: LayerNorm, softmax, GELU) or primitive
+//! compositions instead; `tests::every_parameter_gets_a_gradient` guards it.
 //!
 //! Weight names follow Hugging Face's BERT layout (`attention.self.query`, `LayerNorm`, …) so that
 //! pretrained text encoders load into the same modules.
@@ -139,13 +140,13 @@ impl Dropout {
     }
 }
 
-/// Layer normalisation over the last dimension, from primitive ops.
+/// Layer normalisation over the last dimension with the gradients of `x`, the gain and the bias:
+/// the fused kernel ([`super::kernels::layer_norm`]) on the CPU, primitive ops elsewhere.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    let xn = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
-    xn.broadcast_mul(weight)?.broadcast_add(bias)
+    match super::kernels::layer_norm(x, weight, bias, eps)? {
+        Some(y) => Ok(y),
+        None => super::kernels::layer_norm_ops(x, weight, bias, eps),
+    }
 }
 
 /// Softmax over `dim`: the fused kernel over the last dimension on the CPU
