@@ -452,6 +452,16 @@ fn ln_rows(x: &[f32], lx: &Layout, others: &[&[f32]], op: &str) -> Result<(usize
     Ok((x.len() / h, h))
 }
 
+/// The contiguous `f32` data of a LayerNorm kernel's three inputs.
+fn ln_inputs<'a>(inputs: [(&'a CpuStorage, &Layout); 3], op: &str) -> Result<[&'a [f32]; 3]> {
+    let [a, b, c] = inputs;
+    Ok([
+        f32_data(a.0, a.1, op)?,
+        f32_data(b.0, b.1, op)?,
+        f32_data(c.0, c.1, op)?,
+    ])
+}
+
 impl CustomOp3 for LayerNormOp {
     fn name(&self) -> &'static str {
         "fused-layer-norm"
@@ -466,9 +476,7 @@ impl CustomOp3 for LayerNormOp {
         sb: &CpuStorage,
         lb: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_data(sx, lx, self.name())?;
-        let w = f32_data(sw, lw, self.name())?;
-        let b = f32_data(sb, lb, self.name())?;
+        let [x, w, b] = ln_inputs([(sx, lx), (sw, lw), (sb, lb)], self.name())?;
         let (_, h) = ln_rows(x, lx, &[w, b], self.name())?;
         let eps = self.eps;
         let y = map_rows(&[x], x.len(), h, |r, d| layer_norm_row(r[0], w, b, eps, d));
@@ -519,9 +527,7 @@ impl CustomOp3 for LayerNormBwd {
         sg: &CpuStorage,
         lg: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_data(sx, lx, self.name())?;
-        let w = f32_data(sw, lw, self.name())?;
-        let dy = f32_data(sg, lg, self.name())?;
+        let [x, w, dy] = ln_inputs([(sx, lx), (sw, lw), (sg, lg)], self.name())?;
         let (rows, h) = ln_rows(x, lx, &[w], self.name())?;
         if dy.len() != x.len() {
             candle_core::bail!(
