@@ -9,7 +9,9 @@
 use std::collections::HashMap;
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::nn::{linear, Linear};
 use serde::{Deserialize, Serialize};
 use stbooster_sim::Pose;
 

@@ -59,11 +59,11 @@ impl LanguageLayer {
 /// results summed (DUET sums its global and local passes).
 #[derive(Debug, Clone)]
 pub struct MlmHead {
-    dense: candle_nn::Linear,
+    dense: crate::model::nn::Linear,
     ln: crate::model::nn::LayerNorm,
     bias: Tensor,
     /// `maps` with `model.hidden` ≠ the text encoder's size: back to the word embeddings' size.
-    to_text: Option<candle_nn::Linear>,
+    to_text: Option<crate::model::nn::Linear>,
     graph_layers: Vec<LanguageLayer>,
     grid_layers: Vec<LanguageLayer>,
 }
@@ -86,11 +86,11 @@ impl MlmHead {
                 .collect()
         };
         Ok(MlmHead {
-            dense: candle_nn::linear(h, h, vb.pp("dense"))?,
+            dense: crate::model::nn::linear(h, h, vb.pp("dense"))?,
             ln: crate::model::nn::LayerNorm::new(vb.pp("ln"), h, bert.layer_norm_eps)?,
             bias: vb.get_with_hints(bert.vocab_size, "bias", candle_nn::Init::Const(0.0))?,
             to_text: if maps && model.hidden != h {
-                Some(candle_nn::linear(model.hidden, h, vb.pp("to_text"))?)
+                Some(crate::model::nn::linear(model.hidden, h, vb.pp("to_text"))?)
             } else {
                 None
             },
@@ -139,13 +139,13 @@ impl MlmHead {
 /// landmark grounding: "near a landmark the instruction names").
 #[derive(Debug, Clone)]
 pub struct NodeHead {
-    linear: candle_nn::Linear,
+    linear: crate::model::nn::Linear,
 }
 
 impl NodeHead {
     pub fn new(vb: VarBuilder, hidden: usize) -> candle_core::Result<Self> {
         Ok(NodeHead {
-            linear: candle_nn::linear(hidden, 1, vb.pp("linear"))?,
+            linear: crate::model::nn::linear(hidden, 1, vb.pp("linear"))?,
         })
     }
 

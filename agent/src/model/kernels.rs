@@ -1,6 +1,7 @@
 //! Fused CPU kernels for the transformer layers' elementwise work (issue 17): GELU in its erf
 //! form, the softmax over the last dimension and LayerNorm, each forward and backward as one
-//! pass over contiguous `f32` memory.
+//! pass over contiguous `f32` memory; and a linear map's product with a backward that keeps
+//! the weight's gradient in the weight's layout.
 //!
 //! candle computes `gelu_erf` one element at a time through a scalar `erf`, and its backward
 //! from eight tensor ops; the softmax the model needs gradients through was built from five ops
@@ -594,6 +595,124 @@ pub fn layer_norm_ops(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Te
     xn.broadcast_mul(w)?.broadcast_add(b)
 }
 
+/// `y = x · wᵀ` over the last dimension of `x` (`[…, in]`, contiguous) with `w: [out, in]`
+/// (contiguous): the product candle's `x.matmul(&w.t())` computes, with the same call into
+/// `gemm` (the same bits), and a backward that gives `w`'s gradient in `w`'s own layout,
+/// `dyᵀ · x`. candle's autograd of `x.matmul(&w.t())` computes it transposed, `xᵀ · dy`, adds it
+/// to a fresh zero tensor for the `w.t()` node, and then adds that node's transposed view to
+/// `w`'s gradient element by element through strides, at every use of the weight.
+struct LinearOp;
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(sx, lx, self.name())?;
+        let w = f32_data(sw, lw, self.name())?;
+        let (k, n) = match (lx.dims().last(), lw.dims()) {
+            (Some(&k), &[n, wk]) if k == wk && k > 0 => (k, n),
+            _ => candle_core::bail!(
+                "linear: input {:?} against weight {:?}",
+                lx.dims(),
+                lw.dims()
+            ),
+        };
+        let m = x.len() / k;
+        let mut dst = vec![0f32; m * n];
+        let threads = rayon::current_num_threads();
+        let parallelism = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        if m > 0 && n > 0 {
+            // SAFETY: dst holds m·n values written with row stride n; x holds m rows of k
+            // (row stride k); w holds n rows of k, read as the k×n matrix wᵀ (row stride 1,
+            // column stride k). Every index stays inside the three slices.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    x.as_ptr(),
+                    1,
+                    k as isize,
+                    w.as_ptr(),
+                    k as isize,
+                    1,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                );
+            }
+        }
+        let mut dims = lx.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = n;
+        }
+        Ok((CpuStorage::F32(dst), Shape::from(dims)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, k) = w.dims2()?;
+        let m = x.elem_count() / k.max(1);
+        let g = grad.detach().contiguous()?.reshape((m, n))?;
+        let dx = g.matmul(&w.detach())?.reshape(x.shape())?;
+        let dw = g.t()?.matmul(&x.detach().reshape((m, k))?)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// `x · wᵀ` over the last dimension of `x`, for `w: [out, in]` (a linear map's product), with
+/// its gradients; [`LinearOp`] on the CPU for `f32`, candle's `matmul` elsewhere.
+pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let k = x.dims().last().copied().unwrap_or(0);
+    if fused(x) && fused(w) && w.rank() == 2 && w.dim(1)? == k && k > 0 {
+        x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp)
+    } else {
+        linear_ops(x, w)
+    }
+}
+
+/// `x · wᵀ` from candle's `matmul` (the kernel's reference and the form elsewhere): the
+/// leading dimensions of `x` flattened into rows, as `candle_nn::Linear` does.
+pub fn linear_ops(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims();
+    if dims.len() <= 2 {
+        return x.matmul(&w.t()?);
+    }
+    let k = dims[dims.len() - 1];
+    let rows = x.elem_count() / k.max(1);
+    let mut out = dims.to_vec();
+    let last = out.len() - 1;
+    out[last] = w.dim(0)?;
+    x.contiguous()?
+        .reshape((rows, k))?
+        .matmul(&w.t()?)?
+        .reshape(out)
+}
+
 /// GELU in its erf form, `x·Φ(x)`, with its gradient; fused on the CPU for `f32` (within 10⁻⁶ of
 /// the exact function), candle's `gelu_erf` elsewhere.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
@@ -1002,5 +1121,64 @@ mod tests {
         let mut d = vec![0f32; 384];
         layer_norm_row(&xs[500 * 384..501 * 384], &wv, &bv, 1e-12, &mut d);
         assert_eq!(&d[..], &all[0][500 * 384..501 * 384]);
+    }
+
+    #[test]
+    fn linear_equals_candles_product_in_value_and_gradient() {
+        let dev = Device::Cpu;
+        // a 2-D and a 3-D input, a weight used twice (its gradients summed), and a size past
+        // gemm's threading threshold
+        for (lead, k, n) in [
+            (vec![5usize], 7usize, 3usize),
+            (vec![2, 11], 384, 96),
+            (vec![1, 121], 384, 1536),
+        ] {
+            let rows: usize = lead.iter().product();
+            let ramp = |len: usize, s: f32| -> Vec<f32> {
+                (0..len)
+                    .map(|i| ((i * 7919 % 1009) as f32 / 504.5 - 1.0) * s)
+                    .collect()
+            };
+            let mut xd = lead.clone();
+            xd.push(k);
+            let x = Var::from_vec(ramp(rows * k, 1.0), xd.as_slice(), &dev).unwrap();
+            let w = Var::from_vec(ramp(n * k, 0.1), (n, k), &dev).unwrap();
+            let c: Vec<f32> = ramp(rows * n, 2.0);
+            let run = |f: fn(&Tensor, &Tensor) -> Result<Tensor>| -> [Vec<f32>; 3] {
+                let y = f(x.as_tensor(), w.as_tensor()).unwrap();
+                let y2 = f(x.as_tensor(), w.as_tensor()).unwrap();
+                let ct = Tensor::from_vec(c.clone(), y.shape(), &dev).unwrap();
+                let loss = (y.mul(&ct).unwrap().sum_all().unwrap()
+                    + y2.sqr().unwrap().sum_all().unwrap())
+                .unwrap();
+                let g = loss.backward().unwrap();
+                let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+                [
+                    flat(&y),
+                    flat(g.get(x.as_tensor()).unwrap()),
+                    flat(g.get(w.as_tensor()).unwrap()),
+                ]
+            };
+            let ours = run(linear);
+            let theirs = run(linear_ops);
+            // the forward is the same call into gemm: the same bits
+            assert_eq!(ours[0], theirs[0], "{lead:?}×{k}→{n} value");
+            for (kind, what) in [(1, "dx"), (2, "dw")] {
+                let scale = theirs[kind]
+                    .iter()
+                    .fold(0f32, |m, v| m.max(v.abs()))
+                    .max(1.0);
+                for (i, (p, q)) in ours[kind].iter().zip(&theirs[kind]).enumerate() {
+                    assert!(
+                        (p - q).abs() <= 1e-5 * scale,
+                        "{lead:?}×{k}→{n} {what}[{i}]: {p} vs {q}"
+                    );
+                }
+            }
+        }
+        // a weight that does not match the input is an error, not a panic
+        let x = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
+        assert!(linear(&x, &w).is_err());
     }
 }

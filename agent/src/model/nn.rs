@@ -19,12 +19,66 @@
 use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Embedding, Init, Linear, VarBuilder};
+use candle_nn::{Embedding, Init, VarBuilder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// BERT's `initializer_range`: the σ of every from-scratch transformer weight and embedding.
 pub const BERT_INIT_STD: f64 = 0.02;
+
+/// A linear map `y = x · Wᵀ + b` over the last dimension: `candle_nn::Linear`'s variables
+/// (`weight: [out, in]`, `bias: [out]`), names and use, with its product as
+/// [`super::kernels::linear`], whose backward gives the weight's gradient in the weight's own
+/// layout (candle's autograd of `x.matmul(&w.t())` adds a transposed copy at each use).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Linear { weight, bias }
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = super::kernels::linear(x, &self.weight)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}
+
+/// A linear map initialised as `candle_nn::linear` does (the same draws from a seeded builder):
+/// the weight Kaiming-normal, the bias uniform in ±1/√in.
+pub fn linear(din: usize, dout: usize, vb: VarBuilder) -> Result<Linear> {
+    let w = vb.get_with_hints(
+        (dout, din),
+        "weight",
+        candle_nn::init::DEFAULT_KAIMING_NORMAL,
+    )?;
+    let bound = 1.0 / (din as f64).sqrt();
+    let b = vb.get_with_hints(
+        dout,
+        "bias",
+        Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
+    Ok(Linear::new(w, Some(b)))
+}
 
 /// A linear map `din → dout` with BERT's init (weight `N(0, 0.02²)`, bias 0), HF names.
 pub fn bert_linear(din: usize, dout: usize, vb: VarBuilder) -> Result<Linear> {
@@ -204,7 +258,7 @@ pub struct LinearLn {
 impl LinearLn {
     pub fn new(vb: VarBuilder, din: usize, dout: usize, eps: f64) -> Result<Self> {
         Ok(LinearLn {
-            lin: candle_nn::linear(din, dout, vb.pp("linear"))?,
+            lin: linear(din, dout, vb.pp("linear"))?,
             ln: LayerNorm::new(vb.pp("layer_norm"), dout, eps)?,
         })
     }
@@ -456,9 +510,9 @@ pub struct Head {
 impl Head {
     pub fn new(vb: VarBuilder, din: usize, dhid: usize, dout: usize, eps: f64) -> Result<Self> {
         Ok(Head {
-            l1: candle_nn::linear(din, dhid, vb.pp("0"))?,
+            l1: linear(din, dhid, vb.pp("0"))?,
             ln: LayerNorm::new(vb.pp("2"), dhid, eps)?,
-            l2: candle_nn::linear(dhid, dout, vb.pp("3"))?,
+            l2: linear(dhid, dout, vb.pp("3"))?,
         })
     }
 }

@@ -17,7 +17,9 @@
 //!   words change them, so the policy's use of them is a use of the instruction.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::nn::{linear, Linear};
 use stbooster_scenes::catalogue::RoomKind;
 
 use super::frame::ego_to_world;

@@ -16,7 +16,9 @@
 //! panorama turned by one view turns the heatmap by 10 angle bins.
 
 use candle_core::{bail, Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::nn::{linear, Linear};
 use serde::{Deserialize, Serialize};
 use stbooster_sim::VIEWS;
 

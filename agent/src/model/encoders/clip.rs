@@ -18,7 +18,9 @@
 use std::path::Path;
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+
+use crate::model::nn::{linear, Linear};
 use serde::{Deserialize, Serialize};
 
 use super::{build_frozen, EncoderError, Normalisation, RgbDims, RgbEncoder, RgbFeatures};

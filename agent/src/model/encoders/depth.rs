@@ -13,7 +13,9 @@
 //! takes the panorama layout `[n, H', W']` in metres.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{conv2d, linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{conv2d, Conv2d, Conv2dConfig, VarBuilder};
+
+use crate::model::nn::{linear, Linear};
 use serde::{Deserialize, Serialize};
 
 use crate::model::conv::conv2d_nhwc;
