@@ -595,13 +595,87 @@ pub fn layer_norm_ops(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Te
     xn.broadcast_mul(w)?.broadcast_add(b)
 }
 
-/// `y = x · wᵀ` over the last dimension of `x` (`[…, in]`, contiguous) with `w: [out, in]`
-/// (contiguous): the product candle's `x.matmul(&w.t())` computes, with the same call into
-/// `gemm` (the same bits), and a backward that gives `w`'s gradient in `w`'s own layout,
-/// `dyᵀ · x`. candle's autograd of `x.matmul(&w.t())` computes it transposed, `xᵀ · dy`, adds it
-/// to a fresh zero tensor for the `w.t()` node, and then adds that node's transposed view to
-/// `w`'s gradient element by element through strides, at every use of the weight.
+/// `x · wᵀ` for `x` of `m` rows of `k` and `w: [n, k]` (both contiguous): the call into `gemm`
+/// that candle's `x.matmul(&w.t())` makes, so the same bits.
+fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
+    let mut dst = vec![0f32; m * n];
+    let threads = rayon::current_num_threads();
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    if m > 0 && n > 0 && k > 0 && x.len() >= m * k && w.len() >= n * k {
+        // SAFETY: dst holds m·n values written with row stride n; x holds m rows of k (row
+        // stride k); w holds n rows of k, read as the k×n matrix wᵀ (row stride 1, column
+        // stride k). Every index stays inside the three slices (checked just above).
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                x.as_ptr(),
+                1,
+                k as isize,
+                w.as_ptr(),
+                k as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism,
+            );
+        }
+    }
+    dst
+}
+
+/// A linear map over the last dimension of `x` (`[…, in]`, contiguous) with `w: [out, in]` and,
+/// with `bias`, `b: [out]`: `y = x · wᵀ (+ b)`, the values candle's `x.matmul(&w.t())` and
+/// `broadcast_add(b)` give (the same call into `gemm`, the same adds). The backward gives
+/// `w`'s gradient in `w`'s own layout, `dyᵀ · x`, and `b`'s as the column sums of `dy` in
+/// row order (candle's order). candle's autograd of the op-built form computes `xᵀ · dy`, adds
+/// it to a fresh zero tensor for the `w.t()` node and then that node's transposed view to
+/// `w`'s gradient element by element through strides, at every use of the weight; and the
+/// bias's broadcast adds an activation-sized zero tensor and a strided reduction.
 struct LinearOp;
+
+/// The sizes `(m, n, k)` of a linear map's product: `x`'s rows, `w`'s rows, their common width.
+fn linear_sizes(x: &[f32], lx: &Layout, lw: &Layout) -> Result<(usize, usize, usize)> {
+    match (lx.dims().last(), lw.dims()) {
+        (Some(&k), &[n, wk]) if k == wk && k > 0 => Ok((x.len() / k, n, k)),
+        _ => candle_core::bail!(
+            "linear: input {:?} against weight {:?}",
+            lx.dims(),
+            lw.dims()
+        ),
+    }
+}
+
+/// `x`'s shape with its last dimension `n`.
+fn linear_shape(lx: &Layout, n: usize) -> Shape {
+    let mut dims = lx.dims().to_vec();
+    if let Some(last) = dims.last_mut() {
+        *last = n;
+    }
+    Shape::from(dims)
+}
+
+/// The gradients of `x` and `w` from `dy` (`[m, n]` as `grad`).
+fn linear_grads(x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let (n, k) = w.dims2()?;
+    let m = x.elem_count() / k.max(1);
+    let g = grad.detach().contiguous()?.reshape((m, n))?;
+    let dx = g.matmul(&w.detach())?.reshape(x.shape())?;
+    let dw = g.t()?.matmul(&x.detach().reshape((m, k))?)?;
+    Ok((dx, dw, g))
+}
 
 impl CustomOp2 for LinearOp {
     fn name(&self) -> &'static str {
@@ -617,55 +691,9 @@ impl CustomOp2 for LinearOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_data(sx, lx, self.name())?;
         let w = f32_data(sw, lw, self.name())?;
-        let (k, n) = match (lx.dims().last(), lw.dims()) {
-            (Some(&k), &[n, wk]) if k == wk && k > 0 => (k, n),
-            _ => candle_core::bail!(
-                "linear: input {:?} against weight {:?}",
-                lx.dims(),
-                lw.dims()
-            ),
-        };
-        let m = x.len() / k;
-        let mut dst = vec![0f32; m * n];
-        let threads = rayon::current_num_threads();
-        let parallelism = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
-        };
-        if m > 0 && n > 0 {
-            // SAFETY: dst holds m·n values written with row stride n; x holds m rows of k
-            // (row stride k); w holds n rows of k, read as the k×n matrix wᵀ (row stride 1,
-            // column stride k). Every index stays inside the three slices.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    k,
-                    dst.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    x.as_ptr(),
-                    1,
-                    k as isize,
-                    w.as_ptr(),
-                    k as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-            }
-        }
-        let mut dims = lx.dims().to_vec();
-        if let Some(last) = dims.last_mut() {
-            *last = n;
-        }
-        Ok((CpuStorage::F32(dst), Shape::from(dims)))
+        let (m, n, k) = linear_sizes(x, lx, lw)?;
+        let y = product_xwt(x, w, m, n, k);
+        Ok((CpuStorage::F32(y), linear_shape(lx, n)))
     }
 
     fn bwd(
@@ -675,42 +703,120 @@ impl CustomOp2 for LinearOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (n, k) = w.dims2()?;
-        let m = x.elem_count() / k.max(1);
-        let g = grad.detach().contiguous()?.reshape((m, n))?;
-        let dx = g.matmul(&w.detach())?.reshape(x.shape())?;
-        let dw = g.t()?.matmul(&x.detach().reshape((m, k))?)?;
+        let (dx, dw, _) = linear_grads(x, w, grad)?;
         Ok((Some(dx), Some(dw)))
     }
 }
 
-/// `x · wᵀ` over the last dimension of `x`, for `w: [out, in]` (a linear map's product), with
-/// its gradients; [`LinearOp`] on the CPU for `f32`, candle's `matmul` elsewhere.
-pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    let k = x.dims().last().copied().unwrap_or(0);
-    if fused(x) && fused(w) && w.rank() == 2 && w.dim(1)? == k && k > 0 {
-        x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp)
-    } else {
-        linear_ops(x, w)
+/// [`LinearOp`] with its bias.
+struct LinearBiasOp;
+
+impl CustomOp3 for LinearBiasOp {
+    fn name(&self) -> &'static str {
+        "linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(sx, lx, self.name())?;
+        let w = f32_data(sw, lw, self.name())?;
+        let b = f32_data(sb, lb, self.name())?;
+        let (m, n, k) = linear_sizes(x, lx, lw)?;
+        if b.len() != n {
+            candle_core::bail!("linear: bias {:?} for {n} outputs", lb.dims());
+        }
+        let mut y = product_xwt(x, w, m, n, k);
+        for row in y.chunks_mut(n) {
+            for (v, &bj) in row.iter_mut().zip(b) {
+                *v += bj;
+            }
+        }
+        Ok((CpuStorage::F32(y), linear_shape(lx, n)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, g) = linear_grads(x, w, grad)?;
+        let db = g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
+        Ok((Some(dx), Some(dw), Some(db)))
     }
 }
 
-/// `x · wᵀ` from candle's `matmul` (the kernel's reference and the form elsewhere): the
-/// leading dimensions of `x` flattened into rows, as `candle_nn::Linear` does.
-pub fn linear_ops(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    let dims = x.dims();
-    if dims.len() <= 2 {
-        return x.matmul(&w.t()?);
+/// The column sums of an `[m, n]` matrix, row after row from zero (the order of candle's sum
+/// over the first dimension).
+struct ColumnSums;
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "column-sums"
     }
-    let k = dims[dims.len() - 1];
-    let rows = x.elem_count() / k.max(1);
-    let mut out = dims.to_vec();
-    let last = out.len() - 1;
-    out[last] = w.dim(0)?;
-    x.contiguous()?
-        .reshape((rows, k))?
-        .matmul(&w.t()?)?
-        .reshape(out)
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_data(s, l, self.name())?;
+        let n = match l.dims() {
+            &[_, n] if n > 0 => n,
+            d => candle_core::bail!("column sums of a {d:?} tensor"),
+        };
+        let mut acc = vec![0f32; n];
+        for row in g.chunks_exact(n) {
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v;
+            }
+        }
+        Ok((CpuStorage::F32(acc), Shape::from(n)))
+    }
+}
+
+/// `x · wᵀ (+ b)` over the last dimension of `x`, for `w: [out, in]` and `b: [out]` (a linear
+/// map), with its gradients: [`LinearOp`] / [`LinearBiasOp`] on the CPU for `f32`, candle's
+/// ops elsewhere ([`linear_ops`]).
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let k = x.dims().last().copied().unwrap_or(0);
+    let fits = fused(x) && fused(w) && w.rank() == 2 && w.dim(1)? == k && k > 0;
+    match b {
+        Some(b) if fits && fused(b) && b.dims() == [w.dim(0)?] => {
+            x.contiguous()?
+                .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearBiasOp)
+        }
+        None if fits => x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp),
+        _ => linear_ops(x, w, b),
+    }
+}
+
+/// `x · wᵀ (+ b)` from candle's ops (the kernels' reference and the form elsewhere): the
+/// leading dimensions of `x` flattened into rows, as `candle_nn::Linear` does.
+pub fn linear_ops(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims();
+    let y = if dims.len() <= 2 {
+        x.matmul(&w.t()?)?
+    } else {
+        let k = dims[dims.len() - 1];
+        let rows = x.elem_count() / k.max(1);
+        let mut out = dims.to_vec();
+        let last = out.len() - 1;
+        out[last] = w.dim(0)?;
+        x.contiguous()?
+            .reshape((rows, k))?
+            .matmul(&w.t()?)?
+            .reshape(out)?
+    };
+    match b {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
 }
 
 /// GELU in its erf form, `x·Φ(x)`, with its gradient; fused on the CPU for `f32` (within 10⁻⁶ of
@@ -1127,7 +1233,7 @@ mod tests {
     fn linear_equals_candles_product_in_value_and_gradient() {
         let dev = Device::Cpu;
         // a 2-D and a 3-D input, a weight used twice (its gradients summed), and a size past
-        // gemm's threading threshold
+        // gemm's threading threshold; with and without a bias
         for (lead, k, n) in [
             (vec![5usize], 7usize, 3usize),
             (vec![2, 11], 384, 96),
@@ -1143,42 +1249,55 @@ mod tests {
             xd.push(k);
             let x = Var::from_vec(ramp(rows * k, 1.0), xd.as_slice(), &dev).unwrap();
             let w = Var::from_vec(ramp(n * k, 0.1), (n, k), &dev).unwrap();
+            let bias = Var::from_vec(ramp(n, 0.5), n, &dev).unwrap();
             let c: Vec<f32> = ramp(rows * n, 2.0);
-            let run = |f: fn(&Tensor, &Tensor) -> Result<Tensor>| -> [Vec<f32>; 3] {
-                let y = f(x.as_tensor(), w.as_tensor()).unwrap();
-                let y2 = f(x.as_tensor(), w.as_tensor()).unwrap();
+            type Product = fn(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>;
+            let run = |f: Product, with_bias: bool| -> Vec<Vec<f32>> {
+                let b = with_bias.then(|| bias.as_tensor());
+                let y = f(x.as_tensor(), w.as_tensor(), b).unwrap();
+                let y2 = f(x.as_tensor(), w.as_tensor(), b).unwrap();
                 let ct = Tensor::from_vec(c.clone(), y.shape(), &dev).unwrap();
                 let loss = (y.mul(&ct).unwrap().sum_all().unwrap()
                     + y2.sqr().unwrap().sum_all().unwrap())
                 .unwrap();
                 let g = loss.backward().unwrap();
                 let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-                [
+                let mut out = vec![
                     flat(&y),
                     flat(g.get(x.as_tensor()).unwrap()),
                     flat(g.get(w.as_tensor()).unwrap()),
-                ]
+                ];
+                if with_bias {
+                    out.push(flat(g.get(bias.as_tensor()).unwrap()));
+                }
+                out
             };
-            let ours = run(linear);
-            let theirs = run(linear_ops);
-            // the forward is the same call into gemm: the same bits
-            assert_eq!(ours[0], theirs[0], "{lead:?}×{k}→{n} value");
-            for (kind, what) in [(1, "dx"), (2, "dw")] {
-                let scale = theirs[kind]
-                    .iter()
-                    .fold(0f32, |m, v| m.max(v.abs()))
-                    .max(1.0);
-                for (i, (p, q)) in ours[kind].iter().zip(&theirs[kind]).enumerate() {
-                    assert!(
-                        (p - q).abs() <= 1e-5 * scale,
-                        "{lead:?}×{k}→{n} {what}[{i}]: {p} vs {q}"
-                    );
+            for with_bias in [false, true] {
+                let ours = run(linear, with_bias);
+                let theirs = run(linear_ops, with_bias);
+                let case = format!("{lead:?}×{k}→{n}, bias {with_bias}");
+                // the forward is the same call into gemm and the same adds: the same bits
+                assert_eq!(ours[0], theirs[0], "{case}: value");
+                for (kind, what) in ["", "dx", "dw", "db"].iter().enumerate().skip(1) {
+                    let Some(want) = theirs.get(kind) else {
+                        continue;
+                    };
+                    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+                    for (i, (p, q)) in ours[kind].iter().zip(want).enumerate() {
+                        assert!(
+                            (p - q).abs() <= 1e-5 * scale,
+                            "{case}: {what}[{i}]: {p} vs {q}"
+                        );
+                    }
                 }
             }
         }
-        // a weight that does not match the input is an error, not a panic
+        // a weight or a bias that does not match the input is an error, not a panic
         let x = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
         let w = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
-        assert!(linear(&x, &w).is_err());
+        assert!(linear(&x, &w, None).is_err());
+        let w = Tensor::zeros((4, 3), DType::F32, &dev).unwrap();
+        let b = Tensor::zeros(5, DType::F32, &dev).unwrap();
+        assert!(linear(&x, &w, Some(&b)).is_err());
     }
 }

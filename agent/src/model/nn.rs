@@ -27,9 +27,9 @@ use rand_chacha::ChaCha8Rng;
 pub const BERT_INIT_STD: f64 = 0.02;
 
 /// A linear map `y = x · Wᵀ + b` over the last dimension: `candle_nn::Linear`'s variables
-/// (`weight: [out, in]`, `bias: [out]`), names and use, with its product as
-/// [`super::kernels::linear`], whose backward gives the weight's gradient in the weight's own
-/// layout (candle's autograd of `x.matmul(&w.t())` adds a transposed copy at each use).
+/// (`weight: [out, in]`, `bias: [out]`), names and use, as one kernel with its backward
+/// ([`super::kernels::linear`]: the same values, and the weight's gradient in the weight's own
+/// layout, where candle's autograd of `x.matmul(&w.t())` adds a transposed copy at each use).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
@@ -52,11 +52,7 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = super::kernels::linear(x, &self.weight)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
+        super::kernels::linear(x, &self.weight, self.bias.as_ref())
     }
 }
 
