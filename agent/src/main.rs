@@ -96,8 +96,9 @@ enum Command {
 /// above 128 KiB, until its threshold adapts, and a trim of the heap's top above 128 KiB free),
 /// so every one of the model's large tensors (weight gradients summed in the backward,
 /// activations, their copies) costs fresh pages that the kernel faults in and zeroes. Keeping
-/// freed memory in the process makes a training step ≈ 1.4× faster (docs/PERFORMANCE.md); the
-/// price is a resident size that stays at its peak. Skipped where the user tunes glibc's
+/// freed memory in the process made a pretraining step ≈ 3.5% faster, and `bench-model`'s
+/// training step, which also trains the text encoder (a 47 MB word-embedding gradient), 1.1–1.4×
+/// (docs/PERFORMANCE.md); the price is a resident size that stays at its peak. Skipped where the user tunes glibc's
 /// allocator themselves (`GLIBC_TUNABLES`).
 fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

@@ -616,6 +616,35 @@ mod tests {
     }
 
     #[test]
+    fn our_linear_draws_what_candles_linear_draws_and_computes_the_same() {
+        let dev = Device::Cpu;
+        let build = |ours: bool| {
+            let vm = VarMap::new();
+            let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &dev);
+            let (w, b) = if ours {
+                let l = linear(24, 9, vb.pp("l")).unwrap();
+                (l.weight().clone(), l.bias().unwrap().clone())
+            } else {
+                let l = candle_nn::linear(24, 9, vb.pp("l")).unwrap();
+                (l.weight().clone(), l.bias().unwrap().clone())
+            };
+            (w, b)
+        };
+        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        let (wa, ba) = build(true);
+        let (wb, bb) = build(false);
+        let xa = Tensor::randn(0f32, 1.0, (2, 3, 24), &dev).unwrap();
+        assert_eq!(flat(&wa), flat(&wb));
+        assert_eq!(flat(&ba), flat(&bb));
+        // the same input through both modules: the same bits
+        let ours = Linear::new(wa.clone(), Some(ba.clone()))
+            .forward(&xa)
+            .unwrap();
+        let theirs = candle_nn::Linear::new(wa, Some(ba)).forward(&xa).unwrap();
+        assert_eq!(flat(&ours), flat(&theirs));
+    }
+
+    #[test]
     fn every_parameter_gets_a_gradient() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
