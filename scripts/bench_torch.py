@@ -661,8 +661,10 @@ def build(torch, cfg, bert, n_ghosts, sdpa):
                     rows.append(cells[src])
             return torch.stack(rows, 0), current
 
-        def forward(self, st, text_tokens, text_mask01, nodes, cells):
-            """booster.rs pass: text layers, MGAF (mgaf.rs), the policy's heads and HFFN."""
+        def encode_text(self, text_tokens, text_mask01):
+            """booster.rs encode_text: the projection and the trainable text layers, and the
+            additive mask (once per episode in a decision, Memory's cache; every pass in the
+            training step, which calls StBooster::pass)."""
             t = (
                 self.text_proj(text_tokens)
                 if self.text_proj is not None
@@ -671,6 +673,17 @@ def build(torch, cfg, bert, n_ghosts, sdpa):
             tmask = additive_mask(text_mask01)
             for layer in self.text_layers:
                 t = layer(t, tmask)
+            return t, tmask
+
+        def forward(self, st, text_tokens, text_mask01, nodes, cells):
+            """booster.rs pass: text layers, MGAF (mgaf.rs), the policy's heads and HFFN."""
+            return self.forward_encoded(
+                st, self.encode_text(text_tokens, text_mask01), nodes, cells
+            )
+
+        def forward_encoded(self, st, encoded, nodes, cells):
+            """booster.rs pass_encoded: MGAF, the policy's heads and HFFN on encoded text."""
+            t, tmask = encoded
             g, mm = nodes, cells
             bias = ((st["distances"] / 30.0) * self.dist_w + self.dist_b).unsqueeze(
                 1
@@ -888,6 +901,11 @@ def main():
     # step's backward runs through it; its forward is not part of the step (retain_graph below)
     depth_feat = depth_enc(depth_m)
 
+    # bench.rs times a decision after three earlier ones of the episode, so the instruction's
+    # text layers ran at the first and every timed pass reads Memory's encoding
+    with torch.inference_mode():
+        encoded = net.encode_text(text, mask01)
+
     def decide(gah_on):
         """booster.rs decide_with: perceive, then one pass (GAH off) or two (stage 1, the GAH's
         fusion with P_t and NMS in Rust, not replicated, then stage 2 on the same graph)."""
@@ -897,7 +915,7 @@ def main():
         for _ in range(2 if gah_on else 1):
             net.room_probs(rgb_global)  # update(): the room head's view probabilities
             nodes, cells = net.pass_inputs(st, views, raw_cells)
-            out = net(st, text, mask01, nodes, cells)
+            out = net.forward_encoded(st, encoded, nodes, cells)
         fused, gamma, _gah = out
         return torch.softmax(fused, -1)[0].item(), gamma[0].item()
 

@@ -116,7 +116,19 @@ pub struct Memory {
     pub step: usize,
     /// Cell2Node's `n'` of each visited node, kept from the step it was made.
     pub cell_features: HashMap<NodeId, Vec<f32>>,
+    /// The instructions' tokens after the trainable text layers, computed at the episode's
+    /// first pass under each instruction ([`StBooster::encode_text`]) and read by every later
+    /// pass of the episode, as DUET and ETPNav encode the instruction once per episode.
+    text: TextCache,
 }
+
+/// [`Memory`]'s encoded instructions, by the identity of the [`EncodedText`]'s token tensor
+/// (its clones share it; a tensor's id is never reused). An episode's weights do not change
+/// before its last pass (training steps the optimiser after whole episodes), so an entry stays
+/// the value the pass would compute, and in training one graph node that every decision's loss
+/// reaches.
+#[derive(Debug, Clone, Default)]
+struct TextCache(Vec<(candle_core::TensorId, Tensor, Tensor)>);
 
 /// What a decision chose.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -300,6 +312,7 @@ impl StBooster {
             grid: GridMap::new(self.cfg.grid.clone(), self.cfg.rgb_patch_dim),
             step: 0,
             cell_features: HashMap::new(),
+            text: TextCache::default(),
         }
     }
 
@@ -407,9 +420,34 @@ impl StBooster {
         Ok((t, mask))
     }
 
-    /// One ST-Booster call on the inputs [`StBooster::pass_inputs`] built from the maps.
+    /// `text` after the trainable text layers, from `mem` when an earlier pass of the episode
+    /// encoded it, else encoded now and kept there.
+    pub fn episode_text(&self, mem: &mut Memory, text: &EncodedText) -> Result<(Tensor, Tensor)> {
+        let id = text.tokens.id();
+        if let Some((_, t, m)) = mem.text.0.iter().find(|(i, _, _)| *i == id) {
+            return Ok((t.clone(), m.clone()));
+        }
+        let (t, m) = self.encode_text(text)?;
+        mem.text.0.push((id, t.clone(), m.clone()));
+        Ok((t, m))
+    }
+
+    /// One ST-Booster call on the inputs [`StBooster::pass_inputs`] built from the maps, the
+    /// instruction encoded for this pass alone.
     pub fn pass(&self, inp: PassInputs, text: &EncodedText) -> Result<PassOutput> {
-        let (text_t, text_mask) = self.encode_text(text)?;
+        let encoded = self.encode_text(text)?;
+        self.pass_encoded(inp, text, encoded)
+    }
+
+    /// [`StBooster::pass`] on `text`'s tokens already through the text layers (`encoded`:
+    /// [`StBooster::encode_text`]'s or [`StBooster::episode_text`]'s).
+    pub fn pass_encoded(
+        &self,
+        inp: PassInputs,
+        text: &EncodedText,
+        encoded: (Tensor, Tensor),
+    ) -> Result<PassOutput> {
+        let (text_t, text_mask) = encoded;
         let semantic = if self.semantic_room.is_some() {
             let n = inp.tokens.len();
             let z: Vec<f32> = inp
@@ -703,7 +741,8 @@ impl StBooster {
         )?;
         let mut outs = Vec::with_capacity(texts.len());
         for text in texts {
-            outs.push(self.pass(inp.clone(), text)?);
+            let encoded = self.episode_text(mem, text)?;
+            outs.push(self.pass_encoded(inp.clone(), text, encoded)?);
         }
         if let Some(c) = outs
             .first()
@@ -763,7 +802,8 @@ impl StBooster {
         let (fused, gah_map) = if gah != GahMode::Off {
             let (mut t1, mut g1) = (mem.topo.clone(), mem.grid.clone());
             let (cur1, cands1) = self.update(&mut t1, &mut g1, obs, &views_v, &w, step)?;
-            let s1 = self.pass(
+            let encoded = self.episode_text(mem, text)?;
+            let s1 = self.pass_encoded(
                 self.pass_inputs(
                     &t1,
                     &g1,
@@ -775,6 +815,7 @@ impl StBooster {
                     &views,
                 )?,
                 text,
+                encoded,
             )?;
             let mut h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
             if let GahMode::Noise(seed) = gah {
@@ -1208,6 +1249,83 @@ mod tests {
 
     /// `model.text_layers`: the layers read the instruction's tokens under its mask (a padded
     /// token changes nothing) and change what the cross-modal layers see; 0 is the identity.
+    #[test]
+    fn an_episode_encodes_each_instruction_once_and_decides_as_if_every_pass_encoded_it() {
+        let dev = Device::Cpu;
+        let mut cfg = ModelConfig::tiny();
+        cfg.text_layers = 1;
+        let vm = VarMap::new();
+        let net = StBooster::new(
+            crate::model::init::seeded_builder(&vm, 3, DType::F32, &dev),
+            &cfg,
+        )
+        .unwrap();
+        let t = text(&cfg);
+        let other = text(&cfg);
+        let poses = [(0.0, 0.0, 0.0), (0.0, -1.5, 0.3), (0.4, -2.5, 0.6)];
+        // each decision under `texts(k)`, the losses summed: the fused logits, the cache's
+        // entries and the text layer's gradient
+        let run = |texts: &dyn Fn(usize) -> EncodedText| {
+            let mut mem = net.memory();
+            let mut logits = vec![];
+            let mut loss = Tensor::zeros((), DType::F32, &dev).unwrap();
+            for (k, &(x, z, h)) in poses.iter().enumerate() {
+                let (_, out) = net
+                    .decide(
+                        &mut mem,
+                        &texts(k),
+                        &obs(x, z, h, k as u64, &cfg),
+                        GahMode::Fused,
+                    )
+                    .unwrap();
+                logits.push(out.logits.fused.to_vec1::<f32>().unwrap());
+                loss = (loss + out.logits.fused.sqr().unwrap().sum_all().unwrap()).unwrap();
+            }
+            let grads = loss.backward().unwrap();
+            let data = vm.data().lock().unwrap();
+            let w = data
+                .iter()
+                .filter(|(n, _)| n.starts_with("text_layers.0."))
+                .map(|(n, v)| {
+                    let g = grads.get(v.as_tensor()).expect(n);
+                    (
+                        n.clone(),
+                        g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    )
+                })
+                .collect::<std::collections::BTreeMap<_, _>>();
+            (logits, mem.text.0.len(), w)
+        };
+        // one instruction tensor for the episode: encoded at the first pass, then read
+        let (cached, entries, g_cached) = run(&|_| t.clone());
+        assert_eq!(entries, 1);
+        // a copy per decision (a new tensor, so never found): every pass encodes afresh
+        let (fresh, entries, g_fresh) = run(&|_| EncodedText {
+            tokens: t.tokens.copy().unwrap(),
+            ..t.clone()
+        });
+        assert_eq!(entries, 3, "each copy is its own entry");
+        assert_eq!(cached, fresh, "the same logits, bit for bit");
+        assert!(!g_cached.is_empty());
+        for (n, a) in &g_cached {
+            let b = &g_fresh[n];
+            let scale = b.iter().fold(1e-6f32, |m, x| m.max(x.abs()));
+            let worst = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(worst <= 1e-5 * scale, "{n}: {worst} against {scale}");
+        }
+        // another instruction in the same episode is its own entry, not the first's
+        let mut mem = net.memory();
+        let o = obs(0.0, 0.0, 0.0, 0, &cfg);
+        let outs = net.decide_each(&mut mem, &[&t, &other], &o, &[]).unwrap();
+        assert_eq!(mem.text.0.len(), 2);
+        let mut solo = net.memory();
+        let alone = net.decide_each(&mut solo, &[&other], &o, &[]).unwrap();
+        assert_eq!(
+            outs[1].logits.fused.to_vec1::<f32>().unwrap(),
+            alone[0].logits.fused.to_vec1::<f32>().unwrap()
+        );
+    }
+
     #[test]
     fn text_layers_transform_the_tokens_under_the_mask() {
         let dev = Device::Cpu;
