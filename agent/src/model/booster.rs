@@ -19,7 +19,7 @@ use super::cell2node::CellSource;
 use super::frame::{ego_to_world, world_to_ego};
 use super::gah::{fuse, polar_resample, GahGrid, Hffn};
 use super::grid_map::GridMap;
-use super::mgaf::{Mgaf, MgafInputs, MgafOutputs};
+use super::mgaf::{Mgaf, MgafInputs, MgafOutputs, TextKeys};
 use super::nn::{additive_mask, softmax, BertLayer, Dropout, LinearLn};
 use super::node2cell::node_to_cell_weights;
 use super::pano::PanoEncoder;
@@ -128,7 +128,17 @@ pub struct Memory {
 /// the value the pass would compute, and in training one graph node that every decision's loss
 /// reaches.
 #[derive(Debug, Clone, Default)]
-struct TextCache(Vec<(candle_core::TensorId, Tensor, Tensor)>);
+struct TextCache(Vec<(candle_core::TensorId, InstructionEncoding)>);
+
+/// An instruction as every pass reads it: its tokens after the trainable text layers
+/// ([`StBooster::encode_text`]), their additive mask, and their keys and values in each of
+/// TCMT's and GCMT's cross-attention layers.
+#[derive(Debug, Clone)]
+pub struct InstructionEncoding {
+    pub tokens: Tensor,
+    pub mask: Tensor,
+    pub keys: TextKeys,
+}
 
 /// What a decision chose.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -420,34 +430,45 @@ impl StBooster {
         Ok((t, mask))
     }
 
-    /// `text` after the trainable text layers, from `mem` when an earlier pass of the episode
-    /// encoded it, else encoded now and kept there.
-    pub fn episode_text(&self, mem: &mut Memory, text: &EncodedText) -> Result<(Tensor, Tensor)> {
+    /// `text` as a pass reads it ([`InstructionEncoding`]).
+    pub fn encode_instruction(&self, text: &EncodedText) -> Result<InstructionEncoding> {
+        let (tokens, mask) = self.encode_text(text)?;
+        let keys = self.mgaf.text_keys(&tokens)?;
+        Ok(InstructionEncoding { tokens, mask, keys })
+    }
+
+    /// `text` as a pass reads it, from `mem` when an earlier pass of the episode encoded it,
+    /// else encoded now and kept there.
+    pub fn episode_text(
+        &self,
+        mem: &mut Memory,
+        text: &EncodedText,
+    ) -> Result<InstructionEncoding> {
         let id = text.tokens.id();
-        if let Some((_, t, m)) = mem.text.0.iter().find(|(i, _, _)| *i == id) {
-            return Ok((t.clone(), m.clone()));
+        if let Some((_, e)) = mem.text.0.iter().find(|(i, _)| *i == id) {
+            return Ok(e.clone());
         }
-        let (t, m) = self.encode_text(text)?;
-        mem.text.0.push((id, t.clone(), m.clone()));
-        Ok((t, m))
+        let e = self.encode_instruction(text)?;
+        mem.text.0.push((id, e.clone()));
+        Ok(e)
     }
 
     /// One ST-Booster call on the inputs [`StBooster::pass_inputs`] built from the maps, the
     /// instruction encoded for this pass alone.
     pub fn pass(&self, inp: PassInputs, text: &EncodedText) -> Result<PassOutput> {
-        let encoded = self.encode_text(text)?;
-        self.pass_encoded(inp, text, encoded)
+        let encoded = self.encode_instruction(text)?;
+        self.pass_encoded(inp, text, &encoded)
     }
 
-    /// [`StBooster::pass`] on `text`'s tokens already through the text layers (`encoded`:
-    /// [`StBooster::encode_text`]'s or [`StBooster::episode_text`]'s).
+    /// [`StBooster::pass`] on `text` already encoded (`encoded`: [`StBooster::encode_instruction`]'s
+    /// or [`StBooster::episode_text`]'s).
     pub fn pass_encoded(
         &self,
         inp: PassInputs,
         text: &EncodedText,
-        encoded: (Tensor, Tensor),
+        encoded: &InstructionEncoding,
     ) -> Result<PassOutput> {
-        let (text_t, text_mask) = encoded;
+        let (text_t, text_mask) = (encoded.tokens.clone(), encoded.mask.clone());
         let semantic = if self.semantic_room.is_some() {
             let n = inp.tokens.len();
             let z: Vec<f32> = inp
@@ -477,6 +498,7 @@ impl StBooster {
             node_to_cell: inp.node_to_cell,
             text: text_t,
             text_mask: Some(text_mask),
+            text_keys: Some(&encoded.keys),
         })?;
         let logits = self.policy.forward(&mgaf.graph, &mgaf.grid, &inp.layout)?;
         let gah = self.hffn.forward(&mgaf.grid)?;
@@ -742,7 +764,7 @@ impl StBooster {
         let mut outs = Vec::with_capacity(texts.len());
         for text in texts {
             let encoded = self.episode_text(mem, text)?;
-            outs.push(self.pass_encoded(inp.clone(), text, encoded)?);
+            outs.push(self.pass_encoded(inp.clone(), text, &encoded)?);
         }
         if let Some(c) = outs
             .first()
@@ -815,7 +837,7 @@ impl StBooster {
                     &views,
                 )?,
                 text,
-                encoded,
+                &encoded,
             )?;
             let mut h: Vec<f32> = s1.gah.flatten_all()?.to_vec1()?;
             if let GahMode::Noise(seed) = gah {

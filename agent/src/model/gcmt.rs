@@ -6,7 +6,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
-use super::nn::{bert_embedding, CrossModalLayer, Dropout, LinearLn};
+use super::nn::{bert_embedding, CrossModalLayer, Dropout, Keys, LinearLn};
 use super::ModelConfig;
 
 /// CE: cell embedding.
@@ -61,16 +61,38 @@ impl Gcmt {
         &self.layers
     }
 
-    /// `cells: [b, C, h]` (after CE), `text: [b, L, h]` → `[b, C, h]`.
+    /// Every layer's cross-attention keys and values of `text: [b, L, h]`.
+    pub fn text_keys(&self, text: &Tensor) -> Result<Vec<Keys>> {
+        self.layers.iter().map(|l| l.text_keys(text)).collect()
+    }
+
+    /// `cells: [b, C, h]` (after CE), `text: [b, L, h]` → `[b, C, h]`. `keys`: the text's keys
+    /// and values per layer ([`Gcmt::text_keys`] of `text`), else projected here.
     pub fn forward(
         &self,
         cells: &Tensor,
         text: &Tensor,
         text_mask: Option<&Tensor>,
+        keys: Option<&[Keys]>,
     ) -> Result<Tensor> {
+        let own;
+        let keys = match keys {
+            Some(k) => k,
+            None => {
+                own = self.text_keys(text)?;
+                &own
+            }
+        };
+        if keys.len() != self.layers.len() {
+            candle_core::bail!(
+                "gcmt: {} layers but text keys for {}",
+                self.layers.len(),
+                keys.len()
+            );
+        }
         let mut x = cells.clone();
-        for l in &self.layers {
-            x = l.forward(&x, text, text_mask, None)?;
+        for (l, k) in self.layers.iter().zip(keys) {
+            x = l.forward_keyed(&x, k, text_mask, None)?;
         }
         Ok(x)
     }

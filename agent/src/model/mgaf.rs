@@ -18,7 +18,7 @@ use candle_nn::VarBuilder;
 
 use super::cell2node::{Cell2Node, CellSource};
 use super::gcmt::{CellEmbedding, Gcmt};
-use super::nn::{Dropout, LinearLn};
+use super::nn::{Dropout, Keys, LinearLn};
 use super::tcmt::{NodeEmbedding, Tcmt};
 use super::ModelConfig;
 
@@ -47,9 +47,20 @@ pub struct MgafInputs<'a> {
     /// Instruction `[1, L, h]` and its additive mask `[1, 1, 1, L]`.
     pub text: Tensor,
     pub text_mask: Option<Tensor>,
+    /// TCMT's and GCMT's cross-attention keys and values of `text` ([`Mgaf::text_keys`]),
+    /// else projected in this pass.
+    pub text_keys: Option<&'a TextKeys>,
     /// The room channel's node features `[1, N, semantic::FEATURES]` (`model.semantic_rooms`),
     /// added by NE.
     pub semantic: Option<Tensor>,
+}
+
+/// The instruction's keys and values in every cross-attention layer of TCMT and GCMT (the same
+/// in every pass: the passes share the layers).
+#[derive(Debug, Clone)]
+pub struct TextKeys {
+    tcmt: Vec<Keys>,
+    gcmt: Vec<Keys>,
 }
 
 /// What it gives back.
@@ -94,6 +105,14 @@ impl Mgaf {
         })
     }
 
+    /// The cross-attention keys and values of `text: [1, L, h]` for [`MgafInputs::text_keys`].
+    pub fn text_keys(&self, text: &Tensor) -> Result<TextKeys> {
+        Ok(TextKeys {
+            tcmt: self.tcmt.text_keys(text)?,
+            gcmt: self.gcmt.text_keys(text)?,
+        })
+    }
+
     pub fn cell2node(&self) -> &Cell2Node {
         &self.cell2node
     }
@@ -132,16 +151,26 @@ impl Mgaf {
             } else {
                 gf
             };
-            let g_tilde =
-                self.tcmt
-                    .forward(&gf, &x.text, x.text_mask.as_ref(), &x.distances, None)?;
+            let g_tilde = self.tcmt.forward(
+                &gf,
+                &x.text,
+                x.text_mask.as_ref(),
+                &x.distances,
+                None,
+                x.text_keys.map(|k| k.tcmt.as_slice()),
+            )?;
             // 4. GCMT
             let me = if pass == 0 {
                 self.ce.forward(&m, &x.cell_positions, x.nav)?
             } else {
                 m.clone()
             };
-            let m_tilde = self.gcmt.forward(&me, &x.text, x.text_mask.as_ref())?;
+            let m_tilde = self.gcmt.forward(
+                &me,
+                &x.text,
+                x.text_mask.as_ref(),
+                x.text_keys.map(|k| k.gcmt.as_slice()),
+            )?;
             // 5. Node2Cell + MF
             m = if self.fuse {
                 let projected = x.node_to_cell.matmul(&g_tilde.squeeze(0)?)?.unsqueeze(0)?;

@@ -310,20 +310,41 @@ impl Attention {
     /// `[b, heads, nq, nk]` (a key mask is `0` / `-1e4`, a graph bias real values).
     /// Returns `[b, nq, h]`.
     pub fn forward(&self, q: &Tensor, kv: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        self.forward_keyed(q, &self.keys_values(kv)?, bias)
+    }
+
+    /// The keys and values of `kv: [b, nk, d]`, split into heads (`[b, heads, nk, h/heads]`
+    /// each): what [`Attention::forward_keyed`] reads, so that a sequence attended to by many
+    /// queries (an episode's instruction) is projected once.
+    pub fn keys_values(&self, kv: &Tensor) -> Result<Keys> {
+        Ok(Keys {
+            k: self.split(&self.key.forward(kv)?)?,
+            v: self.split(&self.value.forward(kv)?)?,
+        })
+    }
+
+    /// [`Attention::forward`] on keys and values from [`Attention::keys_values`].
+    pub fn forward_keyed(&self, q: &Tensor, keys: &Keys, bias: Option<&Tensor>) -> Result<Tensor> {
         let (b, nq, _) = q.dims3()?;
         let qh = self.split(&self.query.forward(q)?)?;
-        let kh = self.split(&self.key.forward(kv)?)?;
-        let vh = self.split(&self.value.forward(kv)?)?;
+        let (kh, vh) = (&keys.k, &keys.v);
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let mut logits = (qh.matmul(&kh.t()?)? * scale)?;
         if let Some(bias) = bias {
             logits = logits.broadcast_add(bias)?;
         }
         let att = self.dropout.apply(&softmax(&logits, D::Minus1)?)?;
-        att.matmul(&vh)?
+        att.matmul(vh)?
             .transpose(1, 2)?
             .reshape((b, nq, self.heads * self.head_dim))
     }
+}
+
+/// An attention layer's keys and values of one key sequence, split into heads.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    k: Tensor,
+    v: Tensor,
 }
 
 /// Attention + output dense + dropout + residual LayerNorm (`attention.self` /
@@ -354,7 +375,14 @@ impl AttentionBlock {
     }
 
     pub fn forward(&self, x: &Tensor, kv: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-        let a = self.dense.forward(&self.attn.forward(x, kv, bias)?)?;
+        self.forward_keyed(x, &self.attn.keys_values(kv)?, bias)
+    }
+
+    /// [`AttentionBlock::forward`] on keys and values from [`Attention::keys_values`].
+    pub fn forward_keyed(&self, x: &Tensor, keys: &Keys, bias: Option<&Tensor>) -> Result<Tensor> {
+        let a = self
+            .dense
+            .forward(&self.attn.forward_keyed(x, keys, bias)?)?;
         self.ln.forward(&(self.dropout.apply(&a)? + x)?)
     }
 }
@@ -478,7 +506,24 @@ impl CrossModalLayer {
         text_mask: Option<&Tensor>,
         self_bias: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let x = self.cross.forward(x, text, text_mask)?;
+        self.forward_keyed(x, &self.text_keys(text)?, text_mask, self_bias)
+    }
+
+    /// The cross-attention's keys and values of `text: [b, l, h]`.
+    pub fn text_keys(&self, text: &Tensor) -> Result<Keys> {
+        self.cross.attn.keys_values(text)
+    }
+
+    /// [`CrossModalLayer::forward`] on the text's keys and values from
+    /// [`CrossModalLayer::text_keys`].
+    pub fn forward_keyed(
+        &self,
+        x: &Tensor,
+        text: &Keys,
+        text_mask: Option<&Tensor>,
+        self_bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let x = self.cross.forward_keyed(x, text, text_mask)?;
         let x = self.self_attn.forward(&x, &x, self_bias)?;
         self.ffn.forward(&x)
     }

@@ -6,7 +6,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
-use super::nn::{bert_embedding, CrossModalLayer, Dropout, LinearLn};
+use super::nn::{bert_embedding, CrossModalLayer, Dropout, Keys, LinearLn};
 use super::ModelConfig;
 
 /// NE: node embedding = features + step embedding + LN(Linear(7-d position feature)).
@@ -104,8 +104,14 @@ impl Tcmt {
             .unsqueeze(1)
     }
 
+    /// Every layer's cross-attention keys and values of `text: [b, L, h]`.
+    pub fn text_keys(&self, text: &Tensor) -> Result<Vec<Keys>> {
+        self.layers.iter().map(|l| l.text_keys(text)).collect()
+    }
+
     /// `nodes: [b, N, h]` (after NE), `text: [b, L, h]`, `text_mask` additive `[b, 1, 1, L]`,
-    /// `dist: [b, N, N]`, `node_mask` additive `[b, 1, 1, N]` → `[b, N, h]`.
+    /// `dist: [b, N, N]`, `node_mask` additive `[b, 1, 1, N]` → `[b, N, h]`. `keys`: the text's
+    /// keys and values per layer ([`Tcmt::text_keys`] of `text`), else projected here.
     pub fn forward(
         &self,
         nodes: &Tensor,
@@ -113,14 +119,30 @@ impl Tcmt {
         text_mask: Option<&Tensor>,
         dist: &Tensor,
         node_mask: Option<&Tensor>,
+        keys: Option<&[Keys]>,
     ) -> Result<Tensor> {
         let mut bias = self.graph_bias(dist)?;
         if let Some(m) = node_mask {
             bias = bias.broadcast_add(m)?;
         }
+        let own;
+        let keys = match keys {
+            Some(k) => k,
+            None => {
+                own = self.text_keys(text)?;
+                &own
+            }
+        };
+        if keys.len() != self.layers.len() {
+            candle_core::bail!(
+                "tcmt: {} layers but text keys for {}",
+                self.layers.len(),
+                keys.len()
+            );
+        }
         let mut x = nodes.clone();
-        for l in &self.layers {
-            x = l.forward(&x, text, text_mask, Some(&bias))?;
+        for (l, k) in self.layers.iter().zip(keys) {
+            x = l.forward_keyed(&x, k, text_mask, Some(&bias))?;
         }
         Ok(x)
     }
