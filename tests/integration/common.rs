@@ -180,3 +180,46 @@ pub fn walk(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+/// Two checkpoints of one run made by different numbers of ranks (MPI's or `--ranks`): every variable whose
+/// gradient is above rounding has the same weights within 1e-6 and the same first moments within
+/// 1e-4 of their largest; the others' gradients are 0 in exact arithmetic (an attention key's
+/// bias, a bias under a softmax), rounding noise that Adam scales to steps of the learning rate's
+/// size whatever the order of its sums.
+pub fn same_up_to_sum_order(one: &Path, two: &Path) {
+    let (a, b) = (weights(one), weights(two));
+    let get = |t: &[(String, Vec<f32>)], n: &str| t.iter().find(|x| x.0 == n).map(|x| x.1.clone());
+    let amax = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    let dmax = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .fold(0.0f32, |m, (p, q)| m.max((p - q).abs()))
+    };
+    let (mut checked, mut noise) = (0, 0);
+    let (mut worst_w, mut worst_m) = (0.0f32, 0.0f32);
+    for (name, x) in a.iter().filter(|t| !t.0.starts_with("optim.")) {
+        let y = get(&b, name).unwrap();
+        let Some(m1) = get(&a, &format!("optim.m.{name}")) else {
+            assert_eq!(x, &y, "{name}: not trained, unchanged");
+            continue;
+        };
+        let m2 = get(&b, &format!("optim.m.{name}")).unwrap();
+        if amax(&m1) <= 1e-8 {
+            noise += 1;
+            continue;
+        }
+        checked += 1;
+        worst_w = worst_w.max(dmax(x, &y));
+        worst_m = worst_m.max(dmax(&m1, &m2) / amax(&m1));
+    }
+    eprintln!("{checked} variables checked, {noise} at rounding; weights within {worst_w:e}, moments within {worst_m:e}");
+    assert!(
+        checked >= 100 && noise * 4 <= checked,
+        "{checked} variables checked, {noise} at rounding"
+    );
+    assert!(worst_w <= 1e-6, "weights differ by {worst_w}");
+    assert!(
+        worst_m <= 1e-4,
+        "first moments differ by {worst_m} of their largest"
+    );
+}

@@ -13,7 +13,7 @@ use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
 use stbooster_scenes::generate::{generate, GenerateOptions};
 
-use crate::common::{small_data, small_options, tiny_config, walk, weights};
+use crate::common::{same_up_to_sum_order, small_data, small_options, tiny_config, walk, weights};
 
 /// The MPI build, or `None` (a message says the tests skip) where it was not built.
 fn mpi_bin() -> Option<PathBuf> {
@@ -308,49 +308,6 @@ fn one_against_two_ranks(
     (one, two)
 }
 
-/// Two checkpoints of one run made by different numbers of ranks: every variable whose
-/// gradient is above rounding has the same weights within 1e-6 and the same first moments within
-/// 1e-4 of their largest; the others' gradients are 0 in exact arithmetic (an attention key's
-/// bias, a bias under a softmax), rounding noise that Adam scales to steps of the learning rate's
-/// size whatever the order of its sums.
-fn same_up_to_sum_order(one: &Path, two: &Path) {
-    let (a, b) = (weights(one), weights(two));
-    let get = |t: &[(String, Vec<f32>)], n: &str| t.iter().find(|x| x.0 == n).map(|x| x.1.clone());
-    let amax = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-    let dmax = |x: &[f32], y: &[f32]| {
-        x.iter()
-            .zip(y)
-            .fold(0.0f32, |m, (p, q)| m.max((p - q).abs()))
-    };
-    let (mut checked, mut noise) = (0, 0);
-    let (mut worst_w, mut worst_m) = (0.0f32, 0.0f32);
-    for (name, x) in a.iter().filter(|t| !t.0.starts_with("optim.")) {
-        let y = get(&b, name).unwrap();
-        let Some(m1) = get(&a, &format!("optim.m.{name}")) else {
-            assert_eq!(x, &y, "{name}: not trained, unchanged");
-            continue;
-        };
-        let m2 = get(&b, &format!("optim.m.{name}")).unwrap();
-        if amax(&m1) <= 1e-8 {
-            noise += 1;
-            continue;
-        }
-        checked += 1;
-        worst_w = worst_w.max(dmax(x, &y));
-        worst_m = worst_m.max(dmax(&m1, &m2) / amax(&m1));
-    }
-    eprintln!("{checked} variables checked, {noise} at rounding; weights within {worst_w:e}, moments within {worst_m:e}");
-    assert!(
-        checked >= 100 && noise * 4 <= checked,
-        "{checked} variables checked, {noise} at rounding"
-    );
-    assert!(worst_w <= 1e-6, "weights differ by {worst_w}");
-    assert!(
-        worst_m <= 1e-4,
-        "first moments differ by {worst_m} of their largest"
-    );
-}
-
 const FINETUNE: &str = r#"
 [eval]
 candidates = "oracle"
@@ -390,6 +347,64 @@ fn two_ranks_fine_tune_the_weights_of_one() {
         ],
         &[],
     );
+}
+
+/// `--ranks 2` (two threads of one process, the plain binary, no MPI) against `mpirun -np 2`:
+/// the same log and the same checkpoint bit for bit, in pretraining and in fine-tuning (each
+/// thread rank its own simulator): the same slots, and a sum of two that adds the same two
+/// numbers.
+#[test]
+fn thread_ranks_train_and_fine_tune_the_bits_of_mpi_ranks() {
+    let Some(bin) = mpi_bin() else { return };
+    let d = tempfile::tempdir().unwrap();
+    for (cmd, extra) in [("pretrain", TRAIN), ("finetune", FINETUNE)] {
+        let dir = d.path().join(cmd);
+        std::fs::create_dir_all(&dir).unwrap();
+        let cfg = tiny_config(&dir, extra);
+        let (m, t) = (dir.join("mpi"), dir.join("threads"));
+        ok(&mpirun_cmd(
+            &bin,
+            cmd,
+            2,
+            &cfg,
+            small_data(),
+            &["--out", m.to_str().unwrap()],
+            &[],
+        ));
+        ok(&Command::new(env!("CARGO_BIN_EXE_stbooster"))
+            .arg(cmd)
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--data")
+            .arg(small_data())
+            .args([
+                "--ranks",
+                "2",
+                "--out",
+                t.to_str().unwrap(),
+                "--log",
+                "warn",
+            ])
+            .output()
+            .unwrap());
+        let strip = |p: &Path| -> Vec<serde_json::Value> {
+            read_log(&p.join(LOG))
+                .unwrap()
+                .into_iter()
+                .map(|mut r| {
+                    // the timings (forward_s, it_s, …)
+                    r.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_s"));
+                    r
+                })
+                .collect()
+        };
+        assert_eq!(strip(&m), strip(&t), "{cmd}: the logs");
+        assert_eq!(
+            weights(&m.join(CHECKPOINT)),
+            weights(&t.join(CHECKPOINT)),
+            "{cmd}: thread ranks give the MPI ranks' checkpoint"
+        );
+    }
 }
 
 /// A rank killed (SIGKILL) at the fourth step's sums, and ranks whose loss is NaN in the fourth

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use stbooster::eval::record::Summary;
 use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
-use crate::common::{repo, small_data, tiny_config, walk, weights};
+use crate::common::{repo, same_up_to_sum_order, small_data, tiny_config, walk, weights};
 
 fn stbooster() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stbooster"))
@@ -1049,4 +1049,83 @@ fn a_feature_cache_of_another_data_set_is_refused_and_stale_rollouts_are_recorde
         .map(|p| std::fs::read_to_string(p).unwrap().lines().count())
         .sum();
     assert_eq!(lines, 2 * n, "each stale rollout recorded once more");
+}
+
+const RANKS: &str = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 4
+lr = 1e-3
+warmup = 1
+checkpoint_every = 2
+batch = 4
+rollout_streams = true
+mlm = 0.0
+hsap = 1.0
+gahp = 0.0
+gahp_with_hsap = 1.0
+train_text = false
+"#;
+
+/// `--ranks 2`, the step's rollouts split over two threads of one process: the same rollouts
+/// and tasks as one rank, the loss within 1e-5, the weights as [`same_up_to_sum_order`] says;
+/// stopped at 2 and resumed it equals the uninterrupted run bit for bit; and without
+/// per-rollout streams it is refused, naming the setting.
+#[test]
+fn thread_ranks_train_the_weights_of_one_rank_and_resume_exactly() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(d.path(), RANKS);
+    let dir = |n: &str| d.path().join(n);
+    let path = |n: &str| dir(n).to_str().unwrap().to_string();
+    ok(&run("pretrain", &cfg, &["--out", &path("one")]));
+    ok(&run(
+        "pretrain",
+        &cfg,
+        &["--ranks", "2", "--out", &path("two")],
+    ));
+    let (l1, l2) = (
+        read_log(&dir("one").join(LOG)).unwrap(),
+        read_log(&dir("two").join(LOG)).unwrap(),
+    );
+    assert_eq!((l1.len(), l2.len()), (4, 4), "rank 0 alone writes the log");
+    for (a, b) in l1.iter().zip(&l2) {
+        for k in ["episode", "n_hsap", "batch", "iteration"] {
+            assert_eq!(a[k], b[k], "{k}");
+        }
+        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "loss {x} vs {y}");
+    }
+    same_up_to_sum_order(&dir("one").join(CHECKPOINT), &dir("two").join(CHECKPOINT));
+    ok(&run(
+        "pretrain",
+        &cfg,
+        &["--ranks", "2", "--out", &path("cut"), "--stop-at", "2"],
+    ));
+    ok(&run(
+        "pretrain",
+        &cfg,
+        &["--ranks", "2", "--resume", &path("cut")],
+    ));
+    assert_eq!(
+        weights(&dir("cut").join(CHECKPOINT)),
+        weights(&dir("two").join(CHECKPOINT)),
+        "a resumed 2-rank run equals the uninterrupted one"
+    );
+    let o = run(
+        "pretrain",
+        &cfg,
+        &[
+            "--ranks",
+            "2",
+            "--out",
+            &path("refused"),
+            "--set",
+            "train.pretrain.rollout_streams=false",
+        ],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("rollout_streams = true"), "{err}");
 }

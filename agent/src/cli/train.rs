@@ -20,7 +20,7 @@ use stbooster_simbridge::BridgeSimulator;
 
 use super::load_agent;
 
-#[derive(Args, Debug)]
+#[derive(Args, Debug, Clone)]
 pub struct TrainArgs {
     /// Config file (default: configs/cpu.toml).
     #[arg(long)]
@@ -56,6 +56,12 @@ pub struct TrainArgs {
     /// `--set model.gah_use=also_finetune`, `--set train.pretrain.gahp=0`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Data-parallel ranks as threads of this process, one core each (pretrain and finetune):
+    /// what `mpirun -np R` runs, without MPI; the step's rollouts split over them, the
+    /// gradients summed. Needs `rollout_streams = true`. Not recorded with the run: a run may
+    /// resume on another number of ranks (the weights then differ in the order of the sums).
+    #[arg(long, value_name = "R", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub ranks: u16,
 }
 
 struct Setup {
@@ -238,6 +244,12 @@ fn finish(agent: &Agent, dir: &Path) -> Result<()> {
 pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
     use stbooster::train::waypoints::{evaluate, load_graphs, train_waypoints};
     one_process_only("train-waypoints")?;
+    if a.ranks > 1 {
+        bail!(
+            "train-waypoints --ranks {}: only pretrain and finetune share their steps among ranks",
+            a.ranks
+        );
+    }
     let mut s = setup(&a, "waypoints")?;
     if let Some(n) = a.iterations {
         s.cfg.train.waypoints.iterations = n;
@@ -384,10 +396,96 @@ pub fn pretrain(a: TrainArgs) -> Result<ExitCode> {
     #[cfg(feature = "mpi")]
     {
         if let Some(mpi) = stbooster::train::collective::Mpi::init() {
-            return ranked(&mpi, || pretrain_ranked(a, &mpi));
+            if mpi.size() > 1 || a.ranks <= 1 {
+                not_both(&a, mpi.size())?;
+                return ranked(&mpi, || pretrain_ranked(a, &mpi));
+            }
         }
     }
-    pretrain_ranked(a, &stbooster::train::collective::Local)
+    thread_ranks(a, pretrain_ranked)
+}
+
+/// `--ranks R` inside an MPI job of several ranks: refused (one or the other).
+#[cfg(feature = "mpi")]
+fn not_both(a: &TrainArgs, mpi_ranks: usize) -> Result<()> {
+    if a.ranks > 1 && mpi_ranks > 1 {
+        bail!(
+            "--ranks {} inside an MPI job of {mpi_ranks} ranks: use one or the other (`mpirun -np R` or `--ranks R`)",
+            a.ranks
+        );
+    }
+    Ok(())
+}
+
+/// Runs `body` as `--ranks` ranks ([`Threads`]), each a thread with a one-thread pool of its
+/// own, or in this thread alone ([`Local`]) for 1. An error or a panic on any rank of several
+/// ends the process (the others would wait in the next sum); rank 0's result is the command's.
+fn thread_ranks(
+    a: TrainArgs,
+    body: fn(TrainArgs, &dyn Collective) -> Result<ExitCode>,
+) -> Result<ExitCode> {
+    use stbooster::train::collective::{Local, Threads};
+    if a.ranks <= 1 {
+        return body(a, &Local);
+    }
+    // candle's matrix products split over RAYON_NUM_THREADS threads: one, as each rank is one
+    // (set before any other thread of this process reads the environment)
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    let ranks = Threads::group(a.ranks as usize);
+    let results: Vec<Result<ExitCode>> = std::thread::scope(|s| {
+        let handles: Vec<_> = ranks
+            .iter()
+            .map(|c| {
+                let a = a.clone();
+                std::thread::Builder::new()
+                    .name(format!("rank-{}", c.rank()))
+                    .spawn_scoped(s, move || one_rank(a, c, body))
+            })
+            .collect::<std::io::Result<_>>()
+            .unwrap_or_else(|e| {
+                eprintln!("error: starting the rank threads: {e}");
+                std::process::exit(1)
+            });
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a rank thread panicked")))
+            })
+            .collect()
+    });
+    results
+        .into_iter()
+        .next()
+        .unwrap_or_else(|| Err(anyhow::anyhow!("no ranks")))
+}
+
+/// One thread rank: `body` in a one-thread pool; its error or panic ends every rank.
+fn one_rank(
+    a: TrainArgs,
+    c: &stbooster::train::collective::Threads,
+    body: fn(TrainArgs, &dyn Collective) -> Result<ExitCode>,
+) -> Result<ExitCode> {
+    let rank = c.rank();
+    let run = || -> Result<ExitCode> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(move |_| format!("rank-{rank}-pool"))
+            .build()
+            .context("a rank's thread pool")?;
+        pool.install(|| body(a, c))
+    };
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
+        Ok(Ok(code)) => Ok(code),
+        Ok(Err(e)) => {
+            eprintln!("error (rank {rank}): {}", super::error_chain(&e));
+            c.abort(1)
+        }
+        Err(_) => {
+            eprintln!("error (rank {rank}): the rank panicked");
+            c.abort(101)
+        }
+    }
 }
 
 /// Runs one rank's `body`; an error on a rank of several ends the whole job (the other ranks
@@ -585,10 +683,13 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
     #[cfg(feature = "mpi")]
     {
         if let Some(mpi) = stbooster::train::collective::Mpi::init() {
-            return ranked(&mpi, || finetune_ranked(a, &mpi));
+            if mpi.size() > 1 || a.ranks <= 1 {
+                not_both(&a, mpi.size())?;
+                return ranked(&mpi, || finetune_ranked(a, &mpi));
+            }
         }
     }
-    finetune_ranked(a, &stbooster::train::collective::Local)
+    thread_ranks(a, finetune_ranked)
 }
 
 fn finetune_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
