@@ -3,10 +3,12 @@
 with each point's 95% Wilson interval over episodes, as a picture for docs/RESULTS.md.
 
     scripts/house_curve.py --out docs/img/house-curve.png [--title T] \\
-        HOUSES:STEPS:SPLIT=RUN_DIR [HOUSES:STEPS:SPLIT=RUN_DIR ...]
+        HOUSES:STEPS:SPLIT[:SERIES]=RUN_DIR [HOUSES:STEPS:SPLIT[:SERIES]=K/N ...]
 
 Each RUN_DIR is an `stbooster eval` output (its `episodes.jsonl`, read as
-scripts/results_table.py reads it). One panel per SPLIT (e.g. val_select, val_unseen), in the
+scripts/results_table.py reads it); `K/N` instead gives a point by its counts (K successes of N
+episodes), for a run whose output is gone but whose numbers were recorded. SERIES, when given,
+draws its points as a line of their own (e.g. another number of paths per house). One panel per SPLIT (e.g. val_select, val_unseen), in the
 order first named; every point prints as a table row too, so the picture's numbers can be
 checked. Needs matplotlib (the setup's dev extras install it).
 """
@@ -21,28 +23,43 @@ from results_table import load, wilson
 
 
 def parse_point(text):
-    """`HOUSES:STEPS:SPLIT=DIR` → (houses, steps, split, dir), with a message naming the bad part."""
+    """`HOUSES:STEPS:SPLIT[:SERIES]=DIR` → (houses, steps, split, dir, series), with a message
+    naming the bad part."""
     key, sep, d = text.partition("=")
     parts = key.split(":")
-    if not sep or not d or len(parts) != 3:
-        raise ValueError(f"{text!r}: expected HOUSES:STEPS:SPLIT=RUN_DIR")
+    if not sep or not d or len(parts) not in (3, 4):
+        raise ValueError(
+            f"{text!r}: expected HOUSES:STEPS:SPLIT[:SERIES]=RUN_DIR or =K/N"
+        )
     try:
         houses, steps = int(parts[0]), int(parts[1])
     except ValueError:
         raise ValueError(f"{text!r}: HOUSES and STEPS must be integers") from None
     if houses <= 0 or steps < 0:
         raise ValueError(f"{text!r}: HOUSES must be > 0 and STEPS >= 0")
-    return houses, steps, parts[2], d
+    return houses, steps, parts[2], d, parts[3] if len(parts) == 4 else ""
+
+
+def counts(d):
+    """`K/N` → (K, N); None for anything else (a run directory)."""
+    k, sep, n = d.partition("/")
+    if sep and k.isdigit() and n.isdigit():
+        if int(n) == 0 or int(k) > int(n):
+            raise ValueError(f"{d!r}: K/N needs 0 <= K <= N and N > 0")
+        return int(k), int(n)
+    return None
 
 
 def points(specs):
-    """(houses, steps, split, SR, low, high, episodes) for each spec, SR in percent."""
+    """(houses, steps, split, SR, low, high, episodes, series) for each spec, SR in percent."""
     out = []
-    for houses, steps, split, d in specs:
-        recs = load(d)
-        k = sum(1 for r in recs if r["success"])
-        p, lo, hi = wilson(k, len(recs))
-        out.append((houses, steps, split, 100 * p, 100 * lo, 100 * hi, len(recs)))
+    for houses, steps, split, d, series in specs:
+        kn = counts(d)
+        if kn is None:
+            recs = load(d)
+            kn = (sum(1 for r in recs if r["success"]), len(recs))
+        p, lo, hi = wilson(*kn)
+        out.append((houses, steps, split, 100 * p, 100 * lo, 100 * hi, kn[1], series))
     return out
 
 
@@ -57,12 +74,23 @@ def draw(pts, out, title):
         1, len(splits), figsize=(4.2 * len(splits), 3.6), squeeze=False
     )
     for ax, split in zip(axes[0], splits, strict=True):
-        for steps in sorted({p[1] for p in pts if p[2] == split}):
-            line = sorted(p for p in pts if p[2] == split and p[1] == steps)
+        for series, steps in sorted({(p[7], p[1]) for p in pts if p[2] == split}):
+            line = sorted(
+                p for p in pts if p[2] == split and p[1] == steps and p[7] == series
+            )
             xs = [p[0] for p in line]
             ys = [p[3] for p in line]
             err = [[p[3] - p[4] for p in line], [p[5] - p[3] for p in line]]
-            ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=f"{steps} steps")
+            label = f"{steps} steps" + (f", {series}" if series else "")
+            ax.errorbar(
+                xs,
+                ys,
+                yerr=err,
+                marker="s" if series else "o",
+                linestyle="--" if series else "-",
+                capsize=3,
+                label=label,
+            )
         ax.set_xscale("log")
         houses = sorted({p[0] for p in pts})
         ax.set_xticks(houses, [str(h) for h in houses])
@@ -72,7 +100,7 @@ def draw(pts, out, title):
         ax.set_title(f"{split} ({line[0][6]} episodes)")
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
+        ax.legend(loc="lower right", fontsize="small")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -84,17 +112,24 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="the picture (.png or .svg)")
     ap.add_argument("--title", default="")
-    ap.add_argument("point", nargs="+", help="HOUSES:STEPS:SPLIT=RUN_DIR")
+    ap.add_argument(
+        "point", nargs="+", help="HOUSES:STEPS:SPLIT[:SERIES]=RUN_DIR or =K/N"
+    )
     a = ap.parse_args(argv)
     try:
         specs = [parse_point(p) for p in a.point]
     except ValueError as e:
         ap.error(str(e))
-    pts = points(specs)
-    print("| split | train houses | steps | episodes | SR % [95% CI] |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for h, s, split, p, lo, hi, n in pts:
-        print(f"| {split} | {h} | {s} | {n} | {p:.1f} [{lo:.1f}, {hi:.1f}] |")
+    try:
+        pts = points(specs)
+    except ValueError as e:
+        ap.error(str(e))
+    print("| split | train houses | steps | series | episodes | SR % [95% CI] |")
+    print("| --- | ---: | ---: | --- | ---: | ---: |")
+    for h, s, split, p, lo, hi, n, series in pts:
+        print(
+            f"| {split} | {h} | {s} | {series} | {n} | {p:.1f} [{lo:.1f}, {hi:.1f}] |"
+        )
     draw(pts, a.out, a.title)
     print(f"wrote {a.out}")
 
