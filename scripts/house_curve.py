@@ -70,15 +70,22 @@ def draw(pts, out, title):
     import matplotlib.pyplot as plt
 
     splits = list(dict.fromkeys(p[2] for p in pts))
+    # one colour per step count in every panel and series; a series' points sit a little to
+    # the right of the main line's, so that points at the same houses do not hide each other
+    colours = {
+        s: plt.get_cmap("tab10")(i) for i, s in enumerate(sorted({p[1] for p in pts}))
+    }
+    series_names = [x for x in dict.fromkeys(p[7] for p in pts) if x]
     fig, axes = plt.subplots(
-        1, len(splits), figsize=(4.2 * len(splits), 3.6), squeeze=False
+        1, len(splits), figsize=(4.6 * len(splits), 4.4), squeeze=False
     )
     for ax, split in zip(axes[0], splits, strict=True):
         for series, steps in sorted({(p[7], p[1]) for p in pts if p[2] == split}):
             line = sorted(
                 p for p in pts if p[2] == split and p[1] == steps and p[7] == series
             )
-            xs = [p[0] for p in line]
+            shift = 1.0 + 0.07 * (series_names.index(series) + 1) if series else 1.0
+            xs = [p[0] * shift for p in line]
             ys = [p[3] for p in line]
             err = [[p[3] - p[4] for p in line], [p[5] - p[3] for p in line]]
             label = f"{steps} steps" + (f", {series}" if series else "")
@@ -86,6 +93,7 @@ def draw(pts, out, title):
                 xs,
                 ys,
                 yerr=err,
+                color=colours[steps],
                 marker="s" if series else "o",
                 linestyle="--" if series else "-",
                 capsize=3,
@@ -100,7 +108,13 @@ def draw(pts, out, title):
         ax.set_title(f"{split} ({line[0][6]} episodes)")
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize="small")
+        ax.legend(
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.16),
+            ncol=2,
+            fontsize="small",
+            frameon=False,
+        )
     if title:
         fig.suptitle(title)
     fig.tight_layout()
