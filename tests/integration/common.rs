@@ -223,3 +223,23 @@ pub fn same_up_to_sum_order(one: &Path, two: &Path) {
         "first moments differ by {worst_m} of their largest"
     );
 }
+
+/// The data-parallel tests' pretraining: 4 steps of 4 rollouts with per-rollout streams, HSAP
+/// with GAHP from its pass (MPI ranks in `mpi.rs`, thread ranks in `train.rs`).
+pub const DATA_PARALLEL: &str = r#"
+[eval]
+candidates = "oracle"
+
+[train.pretrain]
+iterations = 4
+lr = 1e-3
+warmup = 1
+checkpoint_every = 2
+batch = 4
+rollout_streams = true
+mlm = 0.0
+hsap = 1.0
+gahp = 0.0
+gahp_with_hsap = 1.0
+train_text = false
+"#;

@@ -13,7 +13,10 @@ use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
 use stbooster_scenes::generate::{generate, GenerateOptions};
 
-use crate::common::{same_up_to_sum_order, small_data, small_options, tiny_config, walk, weights};
+use crate::common::{
+    same_up_to_sum_order, small_data, small_options, tiny_config, walk, weights,
+    DATA_PARALLEL as TRAIN,
+};
 
 /// The MPI build, or `None` (a message says the tests skip) where it was not built.
 fn mpi_bin() -> Option<PathBuf> {
@@ -37,24 +40,6 @@ fn mpi_bin() -> Option<PathBuf> {
         }
     }
 }
-
-const TRAIN: &str = r#"
-[eval]
-candidates = "oracle"
-
-[train.pretrain]
-iterations = 4
-lr = 1e-3
-warmup = 1
-checkpoint_every = 2
-batch = 4
-rollout_streams = true
-mlm = 0.0
-hsap = 1.0
-gahp = 0.0
-gahp_with_hsap = 1.0
-train_text = false
-"#;
 
 fn config(dir: &Path) -> PathBuf {
     tiny_config(dir, TRAIN)

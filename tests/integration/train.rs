@@ -10,7 +10,9 @@ use std::time::{Duration, Instant};
 use stbooster::eval::record::Summary;
 use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
-use crate::common::{repo, same_up_to_sum_order, small_data, tiny_config, walk, weights};
+use crate::common::{
+    repo, same_up_to_sum_order, small_data, tiny_config, walk, weights, DATA_PARALLEL,
+};
 
 fn stbooster() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stbooster"))
@@ -1051,24 +1053,6 @@ fn a_feature_cache_of_another_data_set_is_refused_and_stale_rollouts_are_recorde
     assert_eq!(lines, 2 * n, "each stale rollout recorded once more");
 }
 
-const RANKS: &str = r#"
-[eval]
-candidates = "oracle"
-
-[train.pretrain]
-iterations = 4
-lr = 1e-3
-warmup = 1
-checkpoint_every = 2
-batch = 4
-rollout_streams = true
-mlm = 0.0
-hsap = 1.0
-gahp = 0.0
-gahp_with_hsap = 1.0
-train_text = false
-"#;
-
 /// `--ranks 2`, the step's rollouts split over two threads of one process: the same rollouts
 /// and tasks as one rank, the loss within 1e-5, the weights as [`same_up_to_sum_order`] says;
 /// stopped at 2 and resumed it equals the uninterrupted run bit for bit; and without
@@ -1076,7 +1060,7 @@ train_text = false
 #[test]
 fn thread_ranks_train_the_weights_of_one_rank_and_resume_exactly() {
     let d = tempfile::tempdir().unwrap();
-    let cfg = tiny_config(d.path(), RANKS);
+    let cfg = tiny_config(d.path(), DATA_PARALLEL);
     let dir = |n: &str| d.path().join(n);
     let path = |n: &str| dir(n).to_str().unwrap().to_string();
     ok(&run("pretrain", &cfg, &["--out", &path("one")]));

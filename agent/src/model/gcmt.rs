@@ -6,7 +6,9 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
-use super::nn::{bert_embedding, CrossModalLayer, Dropout, Keys, LinearLn};
+use super::nn::{
+    bert_embedding, cross_modal_stack, stack_text_keys, CrossModalLayer, Dropout, Keys, LinearLn,
+};
 use super::ModelConfig;
 
 /// CE: cell embedding.
@@ -63,7 +65,7 @@ impl Gcmt {
 
     /// Every layer's cross-attention keys and values of `text: [b, L, h]`.
     pub fn text_keys(&self, text: &Tensor) -> Result<Vec<Keys>> {
-        self.layers.iter().map(|l| l.text_keys(text)).collect()
+        stack_text_keys(&self.layers, text)
     }
 
     /// `cells: [b, C, h]` (after CE), `text: [b, L, h]` → `[b, C, h]`. `keys`: the text's keys
@@ -75,25 +77,6 @@ impl Gcmt {
         text_mask: Option<&Tensor>,
         keys: Option<&[Keys]>,
     ) -> Result<Tensor> {
-        let own;
-        let keys = match keys {
-            Some(k) => k,
-            None => {
-                own = self.text_keys(text)?;
-                &own
-            }
-        };
-        if keys.len() != self.layers.len() {
-            candle_core::bail!(
-                "gcmt: {} layers but text keys for {}",
-                self.layers.len(),
-                keys.len()
-            );
-        }
-        let mut x = cells.clone();
-        for (l, k) in self.layers.iter().zip(keys) {
-            x = l.forward_keyed(&x, k, text_mask, None)?;
-        }
-        Ok(x)
+        cross_modal_stack("gcmt", &self.layers, cells, text, text_mask, keys, None)
     }
 }

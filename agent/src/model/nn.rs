@@ -540,6 +540,45 @@ impl CrossModalLayer {
     }
 }
 
+/// A stack of [`CrossModalLayer`]s (TCMT's, GCMT's): the text's keys and values per layer.
+pub fn stack_text_keys(layers: &[CrossModalLayer], text: &Tensor) -> Result<Vec<Keys>> {
+    layers.iter().map(|l| l.text_keys(text)).collect()
+}
+
+/// `x` through a stack of [`CrossModalLayer`]s attending to `text`, on the text's keys and values
+/// per layer when given ([`stack_text_keys`], computed once per episode), else projected here;
+/// `name` names the stack in the error for keys of another depth.
+pub fn cross_modal_stack(
+    name: &str,
+    layers: &[CrossModalLayer],
+    x: &Tensor,
+    text: &Tensor,
+    text_mask: Option<&Tensor>,
+    keys: Option<&[Keys]>,
+    self_bias: Option<&Tensor>,
+) -> Result<Tensor> {
+    let own;
+    let keys = match keys {
+        Some(k) => k,
+        None => {
+            own = stack_text_keys(layers, text)?;
+            &own
+        }
+    };
+    if keys.len() != layers.len() {
+        candle_core::bail!(
+            "{name}: {} layers but text keys for {}",
+            layers.len(),
+            keys.len()
+        );
+    }
+    let mut x = x.clone();
+    for (l, k) in layers.iter().zip(keys) {
+        x = l.forward_keyed(&x, k, text_mask, self_bias)?;
+    }
+    Ok(x)
+}
+
 /// A two-layer MLP head `Linear → ReLU → LN → Linear` (ETPNav's `ClsPrediction`).
 #[derive(Debug, Clone)]
 pub struct Head {

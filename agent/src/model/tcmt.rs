@@ -6,7 +6,9 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
-use super::nn::{bert_embedding, CrossModalLayer, Dropout, Keys, LinearLn};
+use super::nn::{
+    bert_embedding, cross_modal_stack, stack_text_keys, CrossModalLayer, Dropout, Keys, LinearLn,
+};
 use super::ModelConfig;
 
 /// NE: node embedding = features + step embedding + LN(Linear(7-d position feature)).
@@ -106,7 +108,7 @@ impl Tcmt {
 
     /// Every layer's cross-attention keys and values of `text: [b, L, h]`.
     pub fn text_keys(&self, text: &Tensor) -> Result<Vec<Keys>> {
-        self.layers.iter().map(|l| l.text_keys(text)).collect()
+        stack_text_keys(&self.layers, text)
     }
 
     /// `nodes: [b, N, h]` (after NE), `text: [b, L, h]`, `text_mask` additive `[b, 1, 1, L]`,
@@ -125,25 +127,14 @@ impl Tcmt {
         if let Some(m) = node_mask {
             bias = bias.broadcast_add(m)?;
         }
-        let own;
-        let keys = match keys {
-            Some(k) => k,
-            None => {
-                own = self.text_keys(text)?;
-                &own
-            }
-        };
-        if keys.len() != self.layers.len() {
-            candle_core::bail!(
-                "tcmt: {} layers but text keys for {}",
-                self.layers.len(),
-                keys.len()
-            );
-        }
-        let mut x = nodes.clone();
-        for (l, k) in self.layers.iter().zip(keys) {
-            x = l.forward_keyed(&x, k, text_mask, Some(&bias))?;
-        }
-        Ok(x)
+        cross_modal_stack(
+            "tcmt",
+            &self.layers,
+            nodes,
+            text,
+            text_mask,
+            keys,
+            Some(&bias),
+        )
     }
 }
