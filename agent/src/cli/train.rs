@@ -56,7 +56,7 @@ pub struct TrainArgs {
     /// `--set model.gah_use=also_finetune`, `--set train.pretrain.gahp=0`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Data-parallel ranks as threads of this process, one core each (pretrain and finetune):
+    /// Data-parallel ranks as threads of this process, one core each (pretrain only for now):
     /// what `mpirun -np R` runs, without MPI; the step's rollouts split over them, the
     /// gradients summed. Needs `rollout_streams = true`. Not recorded with the run: a run may
     /// resume on another number of ranks (the weights then differ in the order of the sums).
@@ -688,6 +688,14 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
                 return ranked(&mpi, || finetune_ranked(a, &mpi));
             }
         }
+    }
+    if a.ranks > 1 {
+        // a 2-thread fine-tuning run once ended in a heap corruption as it exited (its files
+        // written): the simulators' teardown across threads is not safe yet
+        bail!(
+            "finetune --ranks {}: thread ranks are for pretraining only for now; run fine-tuning's ranks over MPI (`mpirun -np R`)",
+            a.ranks
+        );
     }
     thread_ranks(a, finetune_ranked)
 }
