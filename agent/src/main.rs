@@ -115,8 +115,23 @@ fn keep_freed_memory() {
     }
 }
 
+/// numpy's OpenBLAS (the embedded interpreter's) starts a pool of BLAS threads from whichever
+/// thread first imports numpy, and joins them in a library destructor at exit. With `--ranks`
+/// that thread is a rank's, gone by then, and the pool's exit raced it: 2 of 25 runs of
+/// `pretrain --ranks 2` on a loaded machine ended in glibc's "double free or corruption" as a
+/// BLAS thread freed its thread-specific data in `blas_shutdown`, after the files were written
+/// (gdb); with one BLAS thread, none of 40. The bridge does no linear algebra worth a thread (array
+/// copies, 4×4 poses), so OpenBLAS gets one thread, no pool, unless the user sets its count.
+fn one_blas_thread() {
+    if std::env::var_os("OPENBLAS_NUM_THREADS").is_none() {
+        // before any thread of this process exists, so nothing reads the environment meanwhile
+        std::env::set_var("OPENBLAS_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
+    one_blas_thread();
     let cli = Cli::parse();
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
     tracing_subscriber::fmt()

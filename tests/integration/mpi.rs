@@ -335,15 +335,14 @@ fn two_ranks_fine_tune_the_weights_of_one() {
 }
 
 /// `--ranks 2` (two threads of one process, the plain binary, no MPI) against `mpirun -np 2`:
-/// the same log and the same checkpoint bit for bit in pretraining (each thread rank its own
-/// simulator building the cache): the same slots, and a sum of two that adds the same two
-/// numbers. Fine-tuning refuses thread ranks for now.
+/// the same log and the same checkpoint bit for bit, in pretraining and in fine-tuning (each
+/// thread rank its own simulator): the same slots, and a sum of two that adds the same two
+/// numbers.
 #[test]
-fn thread_ranks_train_the_bits_of_mpi_ranks_and_fine_tuning_refuses_them() {
+fn thread_ranks_train_and_fine_tune_the_bits_of_mpi_ranks() {
     let Some(bin) = mpi_bin() else { return };
     let d = tempfile::tempdir().unwrap();
-    {
-        let (cmd, extra) = ("pretrain", TRAIN);
+    for (cmd, extra) in [("pretrain", TRAIN), ("finetune", FINETUNE)] {
         let dir = d.path().join(cmd);
         std::fs::create_dir_all(&dir).unwrap();
         let cfg = tiny_config(&dir, extra);
@@ -391,28 +390,6 @@ fn thread_ranks_train_the_bits_of_mpi_ranks_and_fine_tuning_refuses_them() {
             "{cmd}: thread ranks give the MPI ranks' checkpoint"
         );
     }
-    // fine-tuning's thread ranks are refused for now (a run once corrupted its heap as it exited)
-    let cfg = tiny_config(d.path(), FINETUNE);
-    let o = Command::new(env!("CARGO_BIN_EXE_stbooster"))
-        .arg("finetune")
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--data")
-        .arg(small_data())
-        .args([
-            "--ranks",
-            "2",
-            "--out",
-            d.path().join("ft").to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(!o.status.success());
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("pretraining only"),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
 }
 
 /// A rank killed (SIGKILL) at the fourth step's sums, and ranks whose loss is NaN in the fourth

@@ -56,7 +56,7 @@ pub struct TrainArgs {
     /// `--set model.gah_use=also_finetune`, `--set train.pretrain.gahp=0`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Data-parallel ranks as threads of this process, one core each (pretrain only for now):
+    /// Data-parallel ranks as threads of this process, one core each (pretrain and finetune):
     /// what `mpirun -np R` runs, without MPI; the step's rollouts split over them, the
     /// gradients summed. Needs `rollout_streams = true`. Not recorded with the run: a run may
     /// resume on another number of ranks (the weights then differ in the order of the sums).
@@ -431,6 +431,9 @@ fn thread_ranks(
     // candle's matrix products split over RAYON_NUM_THREADS threads: one, as each rank is one
     // (set before any other thread of this process reads the environment)
     std::env::set_var("RAYON_NUM_THREADS", "1");
+    // and numpy's OpenBLAS no pool of its own, whatever the user set: a pool started from a
+    // rank's thread raced its exit (main.rs, `one_blas_thread`)
+    std::env::set_var("OPENBLAS_NUM_THREADS", "1");
     let ranks = Threads::group(a.ranks as usize);
     let results: Vec<Result<ExitCode>> = std::thread::scope(|s| {
         let handles: Vec<_> = ranks
@@ -688,14 +691,6 @@ pub fn finetune(a: TrainArgs) -> Result<ExitCode> {
                 return ranked(&mpi, || finetune_ranked(a, &mpi));
             }
         }
-    }
-    if a.ranks > 1 {
-        // a 2-thread fine-tuning run once ended in a heap corruption as it exited (its files
-        // written): the simulators' teardown across threads is not safe yet
-        bail!(
-            "finetune --ranks {}: thread ranks are for pretraining only for now; run fine-tuning's ranks over MPI (`mpirun -np R`)",
-            a.ranks
-        );
     }
     thread_ranks(a, finetune_ranked)
 }
