@@ -79,6 +79,19 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Average the weights of several checkpoints of one config (their uniform mean, variable by
+    /// variable): a run's last stops, to smooth the swings between them. Writes a full F32
+    /// model checkpoint (`export-checkpoint` makes it compact).
+    AverageCheckpoints {
+        /// Config file (default: configs/cpu.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The checkpoints, model or training ones of that config (two or more).
+        #[arg(long = "from", num_args = 2.., required = true)]
+        from: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Redraw a training run's plots (`DIR/plots/*.png`) from its `train.jsonl` (a run that was
     /// stopped draws none itself).
     Plot {
@@ -162,6 +175,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::InitCheckpoint { config, out } => train::init_checkpoint(config, &out),
         Command::ExportCheckpoint { config, from, out } => {
             train::export_checkpoint(config, &from, &out)
+        }
+        Command::AverageCheckpoints { config, from, out } => {
+            train::average_checkpoints(config, &from, &out)
         }
         Command::Plot { run } => train::plot(&run),
         Command::TrainWaypoints(a) => train::train_waypoints(a),

@@ -113,6 +113,64 @@ fn checkpoints_round_trip_bit_identically_and_refuse_other_configs() {
     );
 }
 
+/// `average-checkpoints`: the mean of two checkpoints' weights, variable by variable; the
+/// mean of a file with itself is that file, byte for byte; a missing file is named.
+#[test]
+fn averaged_checkpoints_are_the_mean_of_their_weights() {
+    let cfg = tiny();
+    let dir = tempfile::tempdir().unwrap();
+    let a = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
+    let p1 = dir.path().join("a.safetensors");
+    a.save_checkpoint(&p1).unwrap();
+    let values = |agent: &Agent| -> std::collections::BTreeMap<String, Vec<f32>> {
+        let data = agent.vars.data().lock().unwrap();
+        data.iter()
+            .map(|(n, v)| {
+                let t = v.as_tensor().flatten_all().unwrap();
+                (n.clone(), t.to_vec1::<f32>().unwrap())
+            })
+            .collect()
+    };
+    let before = values(&a);
+    {
+        // the policy's weights moved by +1, the text encoder's left as they were
+        let data = a.vars.data().lock().unwrap();
+        for (n, v) in data.iter().filter(|(n, _)| n.starts_with("booster.")) {
+            let moved = (v.as_tensor() + 1.0).unwrap();
+            v.set(&moved).unwrap_or_else(|e| panic!("{n}: {e}"));
+        }
+    }
+    let p2 = dir.path().join("b.safetensors");
+    a.save_checkpoint(&p2).unwrap();
+    let c = Agent::new(&cfg.model, &cfg.encoders, &Device::Cpu).unwrap();
+    c.load_average(&[p1.clone(), p2.clone()]).unwrap();
+    let mean = values(&c);
+    let mut policy = 0;
+    for (n, v0) in &before {
+        let m = &mean[n];
+        if n.starts_with("booster.") {
+            policy += 1;
+            for (x, y) in v0.iter().zip(m) {
+                assert!(
+                    (y - (x + 0.5)).abs() <= 1e-6 * (1.0 + x.abs()),
+                    "{n}: {x} -> {y}"
+                );
+            }
+        } else {
+            assert_eq!(v0, m, "{n}: equal in both files, so unchanged");
+        }
+    }
+    assert!(policy > 10, "{policy} policy variables");
+    // a file averaged with itself is that file
+    c.load_average(&[p1.clone(), p1.clone()]).unwrap();
+    let p3 = dir.path().join("c.safetensors");
+    c.save_checkpoint(&p3).unwrap();
+    assert_eq!(std::fs::read(&p1).unwrap(), std::fs::read(&p3).unwrap());
+    let missing = dir.path().join("missing.safetensors");
+    let err = c.load_average(&[p1, missing]).unwrap_err().to_string();
+    assert!(err.contains("missing.safetensors"), "{err}");
+}
+
 /// `model.mlm_context = "maps"` (the paper's Eq. MLM): the masked words are predicted from the
 /// fused graph and grid. The prediction changes with the maps, MLM's gradient reaches the
 /// cross-attention that navigation uses (shared, LXMERT's design), a checkpoint trained without

@@ -1,5 +1,6 @@
 //! The training commands' front end: `train-waypoints`, `pretrain`, `finetune`,
-//! `probe-instruction`, and the checkpoint commands `init-checkpoint`, `export-checkpoint`, `plot`.
+//! `probe-instruction`, and the checkpoint commands `init-checkpoint`, `export-checkpoint`,
+//! `average-checkpoints`, `plot`.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -900,6 +901,39 @@ pub fn init_checkpoint(config: Option<PathBuf>, out: &Path) -> Result<ExitCode> 
         "wrote {} ({:.1} M trainable values, untrained ST-Booster)",
         out.display(),
         n as f64 / 1e6
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `average-checkpoints`: the uniform mean of several checkpoints' weights, saved as a full
+/// model checkpoint of the config.
+pub fn average_checkpoints(
+    config: Option<PathBuf>,
+    from: &[PathBuf],
+    out: &Path,
+) -> Result<ExitCode> {
+    if from.len() < 2 {
+        bail!(
+            "--from: averaging needs two checkpoints or more, got {}",
+            from.len()
+        );
+    }
+    let agent = load_agent(config.as_deref())?;
+    let from: Vec<PathBuf> = from.iter().map(|p| resolve(p)).collect();
+    agent
+        .load_average(&from)
+        .context("average-checkpoints --from")?;
+    agent
+        .save_checkpoint(out)
+        .with_context(|| format!("--out {}", out.display()))?;
+    println!(
+        "wrote {}: the mean of {} checkpoints ({})",
+        out.display(),
+        from.len(),
+        from.iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     Ok(ExitCode::SUCCESS)
 }

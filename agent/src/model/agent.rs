@@ -331,6 +331,62 @@ impl Agent {
         )?)
     }
 
+    /// Loads the uniform mean of several checkpoints' weights, variable by variable (each file
+    /// checked as [`Self::load_checkpoint`] checks one), summed in f64 in the order given and
+    /// rounded once to f32: the stops of one run averaged, as fairseq's
+    /// `average_checkpoints.py` does, to smooth the swings between them. A variable equal in
+    /// every file (a frozen encoder) keeps its value bit for bit. Needs at least one path.
+    pub fn load_average(&self, paths: &[PathBuf]) -> Result<()> {
+        if paths.is_empty() {
+            return Err(AgentError::Mismatch {
+                field: "checkpoints".into(),
+                value: 0,
+                message: "averaging needs at least one".into(),
+            });
+        }
+        let snapshot = || -> Result<Vec<(String, Vec<f32>)>> {
+            let data = self.vars.data().lock().map_err(|_| {
+                AgentError::Candle(candle_core::Error::Msg("the variables' lock".into()))
+            })?;
+            let mut v: Vec<(String, Vec<f32>)> = vec![];
+            for (n, t) in data.iter() {
+                v.push((n.clone(), t.as_tensor().flatten_all()?.to_vec1()?));
+            }
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            Ok(v)
+        };
+        let mut sums: Vec<(String, Vec<f64>)> = vec![];
+        for (i, path) in paths.iter().enumerate() {
+            self.load_checkpoint(path)?;
+            let snap = snapshot()?;
+            if i == 0 {
+                sums = snap
+                    .into_iter()
+                    .map(|(n, v)| (n, v.into_iter().map(f64::from).collect()))
+                    .collect();
+            } else {
+                for ((_, acc), (_, v)) in sums.iter_mut().zip(snap) {
+                    for (a, x) in acc.iter_mut().zip(v) {
+                        *a += f64::from(x);
+                    }
+                }
+            }
+        }
+        let n = paths.len() as f64;
+        let data = self.vars.data().lock().map_err(|_| {
+            AgentError::Candle(candle_core::Error::Msg("the variables' lock".into()))
+        })?;
+        for (name, acc) in sums {
+            let Some(var) = data.get(&name) else {
+                continue;
+            };
+            let mean: Vec<f32> = acc.into_iter().map(|s| (s / n) as f32).collect();
+            let t = Tensor::from_vec(mean, var.as_tensor().shape(), &self.device)?;
+            var.set(&t)?;
+        }
+        Ok(())
+    }
+
     /// Loads the weights a training run starts from (`--init`): as [`Self::load_checkpoint`],
     /// and the ablation switches (`model.ablation`) may differ too, so that every variant of the
     /// ablation starts from the same trained waypoint predictor or pretraining; so may
