@@ -228,12 +228,17 @@ fn reporter<'a>(
     }
 }
 
-fn finish(agent: &Agent, dir: &Path) -> Result<()> {
+fn finish(agent: &Agent, dir: &Path, tr: &stbooster::train::state::Trainer) -> Result<()> {
     let model = export_weights(agent, dir)?;
+    let ema = tr.export_ema(&agent.vars)?;
     let plots = write_plots(dir)?;
     println!(
-        "wrote {} (weights), {} (weights + optimiser + RNG: --resume {}), {} plots in {}",
+        "wrote {}{} (weights), {} (weights + optimiser + RNG: --resume {}), {} plots in {}",
         model.display(),
+        ema.map_or(String::new(), |p| format!(
+            ", {} (their moving average)",
+            p.display()
+        )),
         dir.join(CHECKPOINT).display(),
         dir.display(),
         plots.len(),
@@ -304,7 +309,7 @@ pub fn train_waypoints(a: TrainArgs) -> Result<ExitCode> {
         after.candidates_per_viewpoint
     );
     say_stopped(&s, tr.iteration, s.cfg.train.waypoints.iterations);
-    finish(&s.agent, &s.dir)?;
+    finish(&s.agent, &s.dir, &tr)?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -659,7 +664,7 @@ fn pretrain_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
         tr.elapsed_s()
     );
     say_stopped(&s, tr.iteration, s.cfg.train.pretrain.iterations);
-    finish(&s.agent, &s.dir)?;
+    finish(&s.agent, &s.dir, &tr)?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -785,7 +790,7 @@ fn finetune_ranked(a: TrainArgs, comm: &dyn Collective) -> Result<ExitCode> {
             .map_or("—".to_string(), |v| v.to_string())
     );
     say_stopped(&s, tr.iteration, s.cfg.train.finetune.iterations);
-    finish(&s.agent, &s.dir)?;
+    finish(&s.agent, &s.dir, &tr)?;
     if tr.iteration == 0 {
         bail!("finetune: no iteration ran");
     }

@@ -140,6 +140,33 @@ pub fn save_with(
     write_tensors(all, Dtype::F32, meta, path)
 }
 
+/// [`save`] with the values of some variables replaced (`replace`, by name: a moving average of
+/// the trained ones), atomically. A name that is not a variable of `vars` is an error.
+pub fn save_replacing(
+    vars: &VarMap,
+    replace: &[(String, Tensor)],
+    config_json: &str,
+    path: &Path,
+) -> Result<()> {
+    let mut all = var_tensors(vars, &[], path)?;
+    for (name, t) in replace {
+        let slot =
+            all.iter_mut()
+                .find(|(n, _)| n == name)
+                .ok_or_else(|| CheckpointError::Missing {
+                    path: path.to_path_buf(),
+                    tensor: name.clone(),
+                })?;
+        slot.1 = t.clone();
+    }
+    write_tensors(
+        all,
+        Dtype::F32,
+        vec![(CONFIG_KEY.to_string(), config_json.to_string())],
+        path,
+    )
+}
+
 /// The variables of `vars` outside the `omit` prefixes, by name.
 fn var_tensors(vars: &VarMap, omit: &[String], path: &Path) -> Result<Vec<(String, Tensor)>> {
     let data = vars.data().lock().map_err(|_| CheckpointError::Tensor {

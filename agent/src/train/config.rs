@@ -36,6 +36,13 @@ pub struct TrainConfig {
     /// Weight of the experts' own cross-entropies added to HSAP's fused one (0: the fused loss
     /// alone, as SPEC §4 states HSAP; DUET's pretraining sums all three).
     pub expert_loss: f64,
+    /// Polyak averaging of the trained weights in `pretrain` and `finetune`: the decay of their
+    /// exponential moving average, written beside the raw weights as `ema.safetensors` (and
+    /// kept in the training checkpoint, so a resumed run continues it exactly); 0 (the default)
+    /// keeps none; left out of a config's JSON when 0, so the runs made before it resume. Not
+    /// in the paper (docs/DESIGN.md "Training").
+    #[serde(skip_serializing_if = "is_zero")]
+    pub ema_decay: f64,
     pub waypoints: WaypointTrainConfig,
     pub pretrain: PretrainConfig,
     pub finetune: FinetuneConfig,
@@ -51,6 +58,7 @@ impl Default for TrainConfig {
             feat_dropout: 0.0,
             env_dropout: 0.0,
             expert_loss: 0.0,
+            ema_decay: 0.0,
             waypoints: WaypointTrainConfig::default(),
             pretrain: PretrainConfig::default(),
             finetune: FinetuneConfig::default(),
@@ -71,6 +79,12 @@ impl TrainConfig {
             return Err(format!(
                 "train.env_dropout = {} must be in [0, 1)",
                 self.env_dropout
+            ));
+        }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return Err(format!(
+                "train.ema_decay = {} must be in [0, 1) (0: no moving average)",
+                self.ema_decay
             ));
         }
         if !(self.expert_loss >= 0.0 && self.expert_loss.is_finite()) {
@@ -249,6 +263,10 @@ pub struct PretrainConfig {
     #[serde(skip_serializing_if = "is_false")]
     pub rollout_streams: bool,
     pub seed: u64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 fn is_false(b: &bool) -> bool {

@@ -373,7 +373,8 @@ pub fn finetune(
         },
         &agent.vars,
         policy_vars(agent, fc.train_text),
-    )?;
+    )?
+    .with_ema(tcfg.ema_decay)?;
     let mut pano = Panorama::new(sim.config());
     let data = run.data.as_path();
     let mut graphs = ViewpointGraphs::new(data);

@@ -485,7 +485,8 @@ pub fn pretrain(
         },
         &agent.vars,
         only(policy_vars(agent, pc.train_text), &pc.train_only)?,
-    )?;
+    )?
+    .with_ema(tcfg.ema_decay)?;
     let partners = if pc.contrast > 0.0 {
         let p = contrast_partners(rollouts);
         if let Some(i) = p.iter().position(|p| p.is_empty()) {

@@ -26,6 +26,8 @@ pub const TRAIN_KEY: &str = "stbooster.train";
 /// File names inside a run directory.
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 pub const LOG: &str = "train.jsonl";
+/// The moving average's weights (`train.ema_decay`), a model checkpoint.
+pub const EMA_FILE: &str = "ema.safetensors";
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -285,7 +287,24 @@ pub struct Trainer {
     /// `train.jsonl`, appended to; `None` on a replica.
     log: Option<std::fs::File>,
     pub started: Instant,
+    /// The exponential moving average of the trainable weights ([`Trainer::with_ema`]).
+    ema: Option<Ema>,
 }
+
+/// Polyak averaging: `shadow ← d·shadow + (1 − d)·w` after the `t`-th optimiser step, with
+/// `d = min(decay, t / (t + 1))`: the plain mean of every weight so far (the starting ones
+/// included) until that reaches the decay (t = 49 at 0.98), an exponential average over about
+/// `1 / (1 − decay)` steps after. Training reads only the raw weights; the average is saved
+/// beside them.
+#[derive(Debug)]
+struct Ema {
+    decay: f64,
+    /// In the order of [`Trainer::vars`].
+    shadow: Vec<Tensor>,
+}
+
+/// Name prefix of the moving average's tensors in a training checkpoint.
+const EMA_PREFIX: &str = "ema.";
 
 /// One session of a run: new or resumed, and where it stops.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -411,7 +430,88 @@ impl Trainer {
             stop_at: spec.session.stop_at,
             log,
             started: Instant::now(),
+            ema: None,
         })
+    }
+
+    /// Keeps an exponential moving average of the trainable weights (`train.ema_decay`; 0 keeps
+    /// none): from the weights as they are on a fresh run, from the checkpoint's `ema.*`
+    /// tensors on a resumed one (iteration > 0), so that a resumed run's average is the one an
+    /// uninterrupted run has, bit for bit.
+    pub fn with_ema(mut self, decay: f64) -> Result<Trainer> {
+        if decay == 0.0 {
+            return Ok(self);
+        }
+        if !(0.0..1.0).contains(&decay) {
+            return Err(TrainError::Invalid(format!(
+                "train.ema_decay = {decay} must be in [0, 1)"
+            )));
+        }
+        let shadow = if self.iteration == 0 {
+            self.vars
+                .iter()
+                .map(|(_, v)| v.as_tensor().copy())
+                .collect::<candle_core::Result<Vec<_>>>()?
+        } else {
+            let ck = self.dir.join(CHECKPOINT);
+            let mut stored = checkpoint::read_prefixed(&ck, EMA_PREFIX)?;
+            let mut shadow = Vec::with_capacity(self.vars.len());
+            for (name, v) in &self.vars {
+                let t = stored.remove(name).ok_or_else(|| {
+                    TrainError::Invalid(format!(
+                        "{}: no `{EMA_PREFIX}{name}`: the run was checkpointed without train.ema_decay, so its average cannot be continued (resume it without the setting, or start a new run)",
+                        ck.display()
+                    ))
+                })?;
+                if t.dims() != v.as_tensor().dims() {
+                    return Err(TrainError::Invalid(format!(
+                        "{}: `{EMA_PREFIX}{name}` has shape {:?}, the weight {:?}",
+                        ck.display(),
+                        t.dims(),
+                        v.as_tensor().dims()
+                    )));
+                }
+                shadow.push(t);
+            }
+            shadow
+        };
+        self.ema = Some(Ema { decay, shadow });
+        Ok(self)
+    }
+
+    /// The moving average's weights by name (`None` without [`Trainer::with_ema`]).
+    pub fn ema_weights(&self) -> Option<Vec<(String, Tensor)>> {
+        self.ema.as_ref().map(|e| {
+            self.vars
+                .iter()
+                .zip(&e.shadow)
+                .map(|((n, _), t)| (n.clone(), t.clone()))
+                .collect()
+        })
+    }
+
+    /// Writes `DIR/ema.safetensors`: every weight of `all`, the trainable ones replaced by their
+    /// moving average (a model checkpoint, as `model.safetensors`), atomically; nothing without
+    /// an average or on a replica. Returns the path written.
+    pub fn export_ema(&self, all: &VarMap) -> Result<Option<PathBuf>> {
+        let (Some(w), true) = (self.ema_weights(), self.writes()) else {
+            return Ok(None);
+        };
+        let p = self.dir.join(EMA_FILE);
+        checkpoint::save_replacing(all, &w, &self.config_json, &p)?;
+        Ok(Some(p))
+    }
+
+    fn update_ema(&mut self) -> Result<()> {
+        let Some(e) = self.ema.as_mut() else {
+            return Ok(());
+        };
+        let t = self.iteration as f64;
+        let d = e.decay.min(t / (t + 1.0));
+        for ((_, v), s) in self.vars.iter().zip(e.shadow.iter_mut()) {
+            *s = ((&*s * d)? + (v.as_tensor() * (1.0 - d))?)?;
+        }
+        Ok(())
     }
 
     /// Whether a loop over a run of `total` iterations goes on: neither at its end nor where
@@ -473,6 +573,7 @@ impl Trainer {
         let t = Instant::now();
         self.opt.step(&grads, lr)?;
         self.iteration += 1;
+        self.update_ema()?;
         Ok(StepStats {
             loss: b.loss,
             grad_norm: norm,
@@ -513,12 +614,15 @@ impl Trainer {
             rng: RngState::of(&self.rng),
             extra: self.extra.clone(),
         };
-        let extra: Vec<(String, Tensor)> = self
+        let mut extra: Vec<(String, Tensor)> = self
             .opt
             .state_tensors()
             .into_iter()
             .map(|(k, t)| (format!("optim.{k}"), t))
             .collect();
+        if let Some(w) = self.ema_weights() {
+            extra.extend(w.into_iter().map(|(k, t)| (format!("{EMA_PREFIX}{k}"), t)));
+        }
         let meta_json = serde_json::to_string(&meta)
             .map_err(|e| TrainError::Invalid(format!("training state: {e}")))?;
         checkpoint::save_with(
@@ -683,6 +787,123 @@ mod tests {
                     .unwrap()
             })
             .collect()
+    }
+
+    /// `run` with a moving average of decay 0.8 (the plain mean for 4 steps, then exponential): the raw weights after each step of this
+    /// session, the average at its end, and the file it exported.
+    fn run_ema(dir: &Path, iters: u64, resume: bool) -> (Vec<Vec<f32>>, Vec<f32>, PathBuf) {
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        let lin = linear(3, 1, vb.pp("head")).unwrap();
+        let vars = select_vars(&vm, &["head"], &[]);
+        let mut spec = plain_spec(dir, 10);
+        spec.session = Session {
+            resume,
+            stop_at: (iters < 10).then_some(iters),
+            replica: false,
+        };
+        let flat = |ts: Vec<Tensor>| -> Vec<f32> {
+            ts.iter()
+                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let mut tr = Trainer::open(spec, &vm, vars)
+            .unwrap()
+            .with_ema(0.8)
+            .unwrap();
+        let mut raw = vec![];
+        if !resume {
+            raw.push(flat(
+                tr.vars.iter().map(|(_, v)| v.as_tensor().clone()).collect(),
+            ));
+        }
+        while tr.running(10) {
+            let x: Vec<f32> = (0..6).map(|_| tr.rng.gen_range(-1.0..1.0)).collect();
+            let x = Tensor::from_vec(x, (2, 3), &Device::Cpu).unwrap();
+            let loss = (lin.forward(&x).unwrap() - 1.0)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap();
+            tr.step(&loss, "b").unwrap();
+            raw.push(flat(
+                tr.vars.iter().map(|(_, v)| v.as_tensor().clone()).collect(),
+            ));
+            if tr.checkpoint_due(2, 10) {
+                tr.checkpoint(&vm).unwrap();
+            }
+        }
+        let ema = flat(
+            tr.ema_weights()
+                .unwrap()
+                .into_iter()
+                .map(|(_, t)| t)
+                .collect(),
+        );
+        let file = tr.export_ema(&vm).unwrap().unwrap();
+        (raw, ema, file)
+    }
+
+    /// `train.ema_decay`: the average follows `s ← d·s + (1 − d)·w` with `d = min(decay, t /
+    /// (t + 1))` from the starting weights (their plain mean while that is below the decay); it is written as a model checkpoint of the
+    /// averaged values; a run stopped at 4 and resumed ends with the same average bit for bit; a
+    /// decay outside [0, 1) is refused, and a run checkpointed without an average cannot
+    /// continue one.
+    #[test]
+    fn the_moving_average_follows_its_recurrence_and_resumes_exactly() {
+        let d = tempfile::tempdir().unwrap();
+        let (raw, ema, file) = run_ema(&d.path().join("whole"), 10, false);
+        assert_eq!(raw.len(), 11);
+        let mut want = raw[0].clone();
+        for (t, w) in raw.iter().enumerate().skip(1) {
+            let dt = 0.8f64.min(t as f64 / (t as f64 + 1.0));
+            for (s, x) in want.iter_mut().zip(w) {
+                *s = *s * dt as f32 + x * (1.0 - dt) as f32;
+            }
+        }
+        for (a, b) in ema.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        assert_ne!(
+            &ema,
+            raw.last().unwrap(),
+            "the average is not the last weights"
+        );
+        // the file holds the averaged values (the same numbers, in the file's name order)
+        let mut stored: Vec<f32> = checkpoint::read_prefixed(&file, "head.")
+            .unwrap()
+            .values()
+            .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect();
+        let mut sorted = ema.clone();
+        stored.sort_by(f32::total_cmp);
+        sorted.sort_by(f32::total_cmp);
+        assert_eq!(stored, sorted);
+        // stopped at 4, resumed to the end: the same average, bit for bit
+        let split = d.path().join("split");
+        run_ema(&split, 4, false);
+        let (_, resumed, _) = run_ema(&split, 10, true);
+        assert_eq!(resumed, ema);
+        // a decay out of range; a run without an average resumed with one
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        linear(3, 1, vb.pp("head")).unwrap();
+        let fresh = Trainer::open(
+            plain_spec(&d.path().join("bad"), 10),
+            &vm,
+            select_vars(&vm, &["head"], &[]),
+        )
+        .unwrap();
+        let err = fresh.with_ema(1.0).unwrap_err();
+        assert!(err.to_string().contains("ema_decay = 1"), "{err}");
+        let plain = d.path().join("plain");
+        run(&plain, 4, false);
+        let mut spec = plain_spec(&plain, 10);
+        spec.session.resume = true;
+        let tr = Trainer::open(spec, &vm, select_vars(&vm, &["head"], &[])).unwrap();
+        let err = tr.with_ema(0.5).unwrap_err().to_string();
+        assert!(err.contains("no `ema.head."), "{err}");
     }
 
     /// A batch of two losses, weighted ½ each, steps exactly as the gradient of their mean,
