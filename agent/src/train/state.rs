@@ -450,7 +450,7 @@ impl Trainer {
         let shadow = if self.iteration == 0 {
             self.vars
                 .iter()
-                .map(|(_, v)| v.as_tensor().copy())
+                .map(|(_, v)| v.as_tensor().detach().copy().map(|t| t.detach()))
                 .collect::<candle_core::Result<Vec<_>>>()?
         } else {
             let ck = self.dir.join(CHECKPOINT);
@@ -508,8 +508,11 @@ impl Trainer {
         };
         let t = self.iteration as f64;
         let d = e.decay.min(t / (t + 1.0));
+        // detached: a result of a variable keeps the operation that made it (and through it
+        // every earlier average) for backpropagation, which held each step's copy of the
+        // weights alive (the first 1,000-house run with the average ran out of 24 GB by step 53)
         for ((_, v), s) in self.vars.iter().zip(e.shadow.iter_mut()) {
-            *s = ((&*s * d)? + (v.as_tensor() * (1.0 - d))?)?;
+            *s = ((&*s * d)? + (v.as_tensor().detach() * (1.0 - d))?)?.detach();
         }
         Ok(())
     }
@@ -791,7 +794,11 @@ mod tests {
 
     /// `run` with a moving average of decay 0.8 (the plain mean for 4 steps, then exponential): the raw weights after each step of this
     /// session, the average at its end, and the file it exported.
-    fn run_ema(dir: &Path, iters: u64, resume: bool) -> (Vec<Vec<f32>>, Vec<f32>, PathBuf) {
+    fn run_ema(
+        dir: &Path,
+        iters: u64,
+        resume: bool,
+    ) -> (Vec<Vec<f32>>, Vec<f32>, PathBuf, Vec<bool>) {
         let vm = VarMap::new();
         let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
         let lin = linear(3, 1, vb.pp("head")).unwrap();
@@ -841,8 +848,14 @@ mod tests {
                 .map(|(_, t)| t)
                 .collect(),
         );
+        let tracks = tr
+            .ema_weights()
+            .unwrap()
+            .iter()
+            .map(|(_, t)| t.track_op())
+            .collect();
         let file = tr.export_ema(&vm).unwrap().unwrap();
-        (raw, ema, file)
+        (raw, ema, file, tracks)
     }
 
     /// `train.ema_decay`: the average follows `s ← d·s + (1 − d)·w` with `d = min(decay, t /
@@ -853,7 +866,7 @@ mod tests {
     #[test]
     fn the_moving_average_follows_its_recurrence_and_resumes_exactly() {
         let d = tempfile::tempdir().unwrap();
-        let (raw, ema, file) = run_ema(&d.path().join("whole"), 10, false);
+        let (raw, ema, file, tr_tracks) = run_ema(&d.path().join("whole"), 10, false);
         assert_eq!(raw.len(), 11);
         let mut want = raw[0].clone();
         for (t, w) in raw.iter().enumerate().skip(1) {
@@ -870,6 +883,10 @@ mod tests {
             raw.last().unwrap(),
             "the average is not the last weights"
         );
+        assert!(
+            tr_tracks.iter().all(|t| !t),
+            "the average keeps no backpropagation graph (each step's weights would stay alive)"
+        );
         // the file holds the averaged values (the same numbers, in the file's name order)
         let mut stored: Vec<f32> = checkpoint::read_prefixed(&file, "head.")
             .unwrap()
@@ -883,7 +900,7 @@ mod tests {
         // stopped at 4, resumed to the end: the same average, bit for bit
         let split = d.path().join("split");
         run_ema(&split, 4, false);
-        let (_, resumed, _) = run_ema(&split, 10, true);
+        let (_, resumed, _, _) = run_ema(&split, 10, true);
         assert_eq!(resumed, ema);
         // a decay out of range; a run without an average resumed with one
         let vm = VarMap::new();
