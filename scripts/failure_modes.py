@@ -66,7 +66,12 @@ def summarise(run_dir, data):
     with open(Path(run_dir) / "episodes.jsonl") as f:
         for line in f:
             r = json.loads(line)
-            e = eps[str(r["episode_id"])]
+            e = eps.get(str(r["episode_id"]))
+            if e is None or e["scene_id"] != r["scene_id"]:
+                sys.exit(
+                    f"{run_dir}: episode {r['episode_id']} of {r['scene_id']} is not in {data}'s {split} split: "
+                    "pass the --data the run was evaluated on"
+                )
             out["episodes"] += 1
             ds = r.get("decisions") or []
             out["decisions"].append(len(ds))
