@@ -437,15 +437,16 @@ impl Trainer {
     /// Keeps an exponential moving average of the trainable weights (`train.ema_decay`; 0 keeps
     /// none): from the weights as they are on a fresh run, from the checkpoint's `ema.*`
     /// tensors on a resumed one (iteration > 0), so that a resumed run's average is the one an
-    /// uninterrupted run has, bit for bit.
+    /// uninterrupted run has, bit for bit. A data-parallel replica keeps none: only rank 0
+    /// writes the average, and updating it cost each replica ≈ 25 ms a step.
     pub fn with_ema(mut self, decay: f64) -> Result<Trainer> {
-        if decay == 0.0 {
-            return Ok(self);
-        }
         if !(0.0..1.0).contains(&decay) {
             return Err(TrainError::Invalid(format!(
                 "train.ema_decay = {decay} must be in [0, 1)"
             )));
+        }
+        if decay == 0.0 || !self.writes() {
+            return Ok(self);
         }
         let shadow = if self.iteration == 0 {
             self.vars
@@ -861,7 +862,7 @@ mod tests {
     /// `train.ema_decay`: the average follows `s ← d·s + (1 − d)·w` with `d = min(decay, t /
     /// (t + 1))` from the starting weights (their plain mean while that is below the decay); it is written as a model checkpoint of the
     /// averaged values; a run stopped at 4 and resumed ends with the same average bit for bit; a
-    /// decay outside [0, 1) is refused, and a run checkpointed without an average cannot
+    /// replica keeps no average; a decay outside [0, 1) is refused, and a run checkpointed without an average cannot
     /// continue one.
     #[test]
     fn the_moving_average_follows_its_recurrence_and_resumes_exactly() {
@@ -902,6 +903,22 @@ mod tests {
         run_ema(&split, 4, false);
         let (_, resumed, _, _) = run_ema(&split, 10, true);
         assert_eq!(resumed, ema);
+        // a replica of that run keeps no average (rank 0 alone writes it)
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        linear(3, 1, vb.pp("head")).unwrap();
+        let mut spec = plain_spec(&split, 10);
+        spec.session = Session {
+            resume: true,
+            stop_at: None,
+            replica: true,
+        };
+        let replica = Trainer::open(spec, &vm, select_vars(&vm, &["head"], &[]))
+            .unwrap()
+            .with_ema(0.8)
+            .unwrap();
+        assert!(replica.ema_weights().is_none());
+        assert!(replica.export_ema(&vm).unwrap().is_none());
         // a decay out of range; a run without an average resumed with one
         let vm = VarMap::new();
         let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
