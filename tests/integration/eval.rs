@@ -893,11 +893,11 @@ fn the_shipped_checkpoint_navigates_and_its_predictor_serves_the_teacher() {
     );
 }
 
-/// What the shipped checkpoint must reach on the first 32 val_unseen episodes: it succeeds on 24
-/// of them (75.0%; 59.7% on all 129, random 3.9%: docs/RESULTS.md). The run is deterministic on
-/// one machine; the bar sits one episode lower (23 of 32) because a CPU with other SIMD kernels
+/// What the shipped checkpoint must reach on the first 32 val_unseen episodes: it succeeds on 26
+/// of them (81.2%; 65.9% on all 129, random 3.9%: docs/RESULTS.md). The run is deterministic on
+/// one machine; the bar sits one episode lower (25 of 32) because a CPU with other SIMD kernels
 /// may round differently and flip a decision. A checkpoint or a change that navigates worse fails.
-const SHIPPED_MIN_SR: f64 = 0.71;
+const SHIPPED_MIN_SR: f64 = 0.78;
 
 /// The language ablation: `--instruction empty` gives the agent no words, `--instruction other`
 /// the instruction of the episode half the split away, in a worker process as in this one;
