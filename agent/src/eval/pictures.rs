@@ -388,6 +388,7 @@ mod tests {
             gah,
             heading,
             experts_agree: None,
+            room_here: None,
         }
     }
 

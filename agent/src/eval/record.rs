@@ -46,6 +46,11 @@ pub struct DecisionRecord {
     /// the report's GEL).
     #[serde(default)]
     pub experts_agree: Option<bool>,
+    /// The room channel's probabilities for the place the agent stands (the mean of its 12
+    /// views'; one per room kind, in `RoomKind::ALL` order: living room, kitchen, bedroom,
+    /// bathroom, dining room, office, hallway), for a model with the room channel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub room_here: Option<Vec<f32>>,
 }
 
 /// One line of `episodes.jsonl`. Its metrics stay top-level fields, with `success` (a bool)

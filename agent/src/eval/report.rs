@@ -501,6 +501,7 @@ mod tests {
             gah: None,
             heading: 0.0,
             experts_agree: a,
+            room_here: None,
         }
     }
 

@@ -515,6 +515,7 @@ impl Navigator for BoosterNav<'_> {
             experts_agree: Some(
                 best_g == best_l.1 && out.layout.kinds[best_g] != TokenKind::Visited,
             ),
+            room_here: d.room_here.clone(),
         });
         Ok(match d.choice {
             Choice::Ghost { node, .. } => Some(node),
@@ -596,6 +597,7 @@ impl Navigator for MapNav<'_> {
             ghost_nodes: ghosts,
             gah: None,
             experts_agree: None,
+            room_here: None,
         });
         Ok(choice)
     }

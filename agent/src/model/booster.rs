@@ -169,6 +169,9 @@ pub struct Decision {
     pub stop_prob: f32,
     /// The predicted GAH `[55 · 55]` of stage 1, when it ran.
     pub gah: Option<Vec<f32>>,
+    /// The room channel's probabilities for the node the agent stands on (the mean of its 12
+    /// views', [`semantic::KINDS`] values in `RoomKind::ALL` order), with `model.semantic_rooms`.
+    pub room_here: Option<Vec<f32>>,
 }
 
 /// The ghosts one decision's candidates made or merged into (`current`, in the order they were
@@ -885,6 +888,12 @@ impl StBooster {
             .get(0)?
             .to_scalar::<f32>()?;
         let gamma = out.logits.gamma.get(0)?.to_scalar::<f32>()?;
+        // the node's feature is its views' mean with the room probabilities' mean at its end
+        let room_here = self.semantic_room.as_ref().and_then(|_| {
+            let f = &mem.topo.node(cur)?.feature;
+            f.get(f.len().checked_sub(semantic::KINDS)?..)
+                .map(<[f32]>::to_vec)
+        });
         Ok((
             Decision {
                 step,
@@ -895,6 +904,7 @@ impl StBooster {
                 gamma,
                 stop_prob,
                 gah: gah_map,
+                room_here,
             },
             out,
         ))
@@ -973,6 +983,7 @@ mod tests {
         assert!(!d1.candidates.is_empty() && d1.candidates.len() <= 5);
         assert_eq!(d1.gah.as_ref().unwrap().len(), 55 * 55);
         assert!((0.0..=1.0).contains(&d1.gamma) && (0.0..=1.0).contains(&d1.stop_prob));
+        assert_eq!(d1.room_here, None, "no room channel, no room probabilities");
         let n = out1.tokens.len();
         assert_eq!(out1.logits.fused.dims(), &[n]);
         assert_eq!(out1.mgaf.grid.dims(), &[1, 121, cfg.hidden]);
@@ -1078,6 +1089,11 @@ mod tests {
         assert_eq!(f.len(), cfg.hidden + semantic::KINDS);
         let p: f32 = f[cfg.hidden..].iter().sum();
         assert!((p - 1.0).abs() < 1e-5, "probabilities sum to {p}");
+        // a decision reports them for the node it stands on
+        let mut m2 = net.memory();
+        let (d, _) = net.decide(&mut m2, &kitchen, &o, GahMode::Off).unwrap();
+        let here = &m2.topo.node(d.node).unwrap().feature[cfg.hidden..];
+        assert_eq!(d.room_here.as_deref(), Some(here));
         let grads = outs[0].logits.fused.sum_all().unwrap().backward().unwrap();
         let data = vm.data().lock().unwrap();
         let reached = |part: &str| {
