@@ -397,7 +397,8 @@ impl Agent {
     /// the fixed ids: its step embeddings then learn them); so may `encoders.text.max_tokens`
     /// (no weight depends on it: MiniLM has 512 positions); so may `model.text_layers`, whose
     /// layers (`booster.text_layers.*`) start fresh when the file has none; so may
-    /// `model.semantic_rooms`, whose room head and NE input start fresh the same way. With `only` non-empty, only the
+    /// `model.semantic_rooms`, whose room head and NE input start fresh the same way; so may
+    /// `model.stop_room` (no weight depends on it). With `only` non-empty, only the
     /// variables under those prefixes are read (`--init-only booster.waypoint.`: a fresh policy
     /// over a trained waypoint predictor); the rest keep their built values.
     pub fn init_from(&self, path: &Path, only: &[String]) -> Result<()> {
@@ -417,6 +418,7 @@ impl Agent {
                 "encoders.text_max_tokens",
                 "model.text_layers",
                 "model.semantic_rooms",
+                "model.stop_room",
             ],
             &[
                 "mlm.graph.",

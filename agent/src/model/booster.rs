@@ -240,6 +240,19 @@ pub struct PassInputs {
     pub room_probs: Vec<f32>,
 }
 
+/// `model.stop_room`: the stop token's room probabilities (`probs`, `s` per token in `tokens`'
+/// order) become those of `cur`, the node the agent stands on; nothing changes when either
+/// token is missing.
+fn stop_reads_the_room(tokens: &[NodeId], cur: NodeId, probs: &mut [f32], s: usize) {
+    let at = |id: NodeId| tokens.iter().position(|&t| t == id);
+    if let (Some(stop), Some(here)) = (at(STOP), at(cur)) {
+        if probs.len() >= tokens.len() * s {
+            let src: Vec<f32> = probs[here * s..(here + 1) * s].to_vec();
+            probs[stop * s..(stop + 1) * s].copy_from_slice(&src);
+        }
+    }
+}
+
 /// The ST-Booster network.
 #[derive(Debug, Clone)]
 pub struct StBooster {
@@ -550,6 +563,9 @@ impl StBooster {
             for row in all.chunks(h + s) {
                 emb.extend_from_slice(&row[..h]);
                 probs.extend_from_slice(&row[h..]);
+            }
+            if self.cfg.stop_room {
+                stop_reads_the_room(&tokens, cur, &mut probs, s);
             }
             (emb, probs)
         };
@@ -1094,6 +1110,26 @@ mod tests {
         let (d, _) = net.decide(&mut m2, &kitchen, &o, GahMode::Off).unwrap();
         let here = &m2.topo.node(d.node).unwrap().feature[cfg.hidden..];
         assert_eq!(d.room_here.as_deref(), Some(here));
+        // `model.stop_room`: the same weights, the stop token given the node's room features,
+        // move the logits
+        let mut m3 = net.memory();
+        let (_, off) = net.decide(&mut m3, &kitchen, &o, GahMode::Off).unwrap();
+        let stop_cfg = ModelConfig {
+            stop_room: true,
+            ..cfg.clone()
+        };
+        let vb = crate::model::init::seeded_builder(&vm, 5, DType::F32, &Device::Cpu);
+        let with_stop = StBooster::new(vb, &stop_cfg).unwrap();
+        let mut m4 = with_stop.memory();
+        let (_, on) = with_stop
+            .decide(&mut m4, &kitchen, &o, GahMode::Off)
+            .unwrap();
+        assert_eq!(off.tokens, on.tokens);
+        assert_ne!(
+            off.logits.fused.to_vec1::<f32>().unwrap(),
+            on.logits.fused.to_vec1::<f32>().unwrap(),
+            "the stop token's room features reach the logits"
+        );
         let grads = outs[0].logits.fused.sum_all().unwrap().backward().unwrap();
         let data = vm.data().lock().unwrap();
         let reached = |part: &str| {
@@ -1106,6 +1142,33 @@ mod tests {
             !reached("semantic_room."),
             "the policy's loss must not train the head"
         );
+    }
+
+    /// `model.stop_room`'s copy: the stop row takes the current node's row, the others stay.
+    #[test]
+    fn the_stop_token_reads_the_room_of_the_node_it_stands_on() {
+        let tokens = [STOP, 4, 7];
+        let mut p = vec![0.0, 0.0, 0.2, 0.8, 0.6, 0.4];
+        stop_reads_the_room(&tokens, 7, &mut p, 2);
+        assert_eq!(p, vec![0.6, 0.4, 0.2, 0.8, 0.6, 0.4]);
+        // no such node, or rows missing: unchanged
+        let mut q = vec![0.0, 0.0, 0.2, 0.8, 0.6, 0.4];
+        stop_reads_the_room(&tokens, 9, &mut q, 2);
+        stop_reads_the_room(&tokens, 7, &mut q[..4], 2);
+        assert_eq!(q, vec![0.0, 0.0, 0.2, 0.8, 0.6, 0.4]);
+        // the switch needs the room channel
+        let c = ModelConfig {
+            stop_room: true,
+            ..ModelConfig::tiny()
+        };
+        let e = c.validate().unwrap_err();
+        assert!(e.contains("`model.stop_room`"), "{e}");
+        assert!(ModelConfig {
+            semantic_rooms: true,
+            ..c
+        }
+        .validate()
+        .is_ok());
     }
 
     #[test]

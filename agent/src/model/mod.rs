@@ -108,6 +108,14 @@ pub struct ModelConfig {
     /// checkpoints from before it read the same.
     #[serde(default, skip_serializing_if = "is_false")]
     pub semantic_rooms: bool,
+    /// With the room channel: the stop token gets the room features of the node the agent
+    /// stands on (how likely it lies in the last-named room, …), where it has none otherwise
+    /// (the stop node has no views), so the stop logit reads whether the agent is in the
+    /// instruction's last room directly (not in the paper; docs/RESULTS.md §10, session 23: the
+    /// short stops in rooms the instruction never names). No weight depends on it. Left out of
+    /// a checkpoint's config at `false`, so checkpoints from before it read the same.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub stop_room: bool,
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -228,6 +236,12 @@ impl ModelConfig {
         if let Some((field, v)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(format!("`{field}` = {v}: must be at least 1"));
         }
+        if self.stop_room && !self.semantic_rooms {
+            return Err(
+                "`model.stop_room` = true needs the room channel: set `model.semantic_rooms` = true"
+                    .into(),
+            );
+        }
         if !self.hidden.is_multiple_of(self.heads) {
             return Err(format!(
                 "`model.hidden` = {} must be divisible by `model.heads` = {} (each head takes hidden / heads values)",
@@ -316,6 +330,7 @@ impl ModelConfig {
             step_ids: StepIds::FromOne,
             text_layers: 0,
             semantic_rooms: false,
+            stop_room: false,
         }
     }
 }
