@@ -3,11 +3,14 @@
 //!
 //! candle's `conv2d` works on NCHW: it unfolds the input, multiplies, then transposes the result
 //! back to NCHW and copies it, and its backward goes through `conv_transpose2d`, a direct loop.
-//! Here the map stays NHWC from layer to layer, so the unfolded rows are contiguous runs of
-//! channels and the product's output already is the next layer's input: [`Im2col`] copies each
-//! output pixel's `k×k` window (taps in (row, column, channel) order, zeros outside), one
-//! product with the `[k·k·cin, cout]` weight matrix follows, and the weight's gradient is that
-//! product's own. The input's gradient is [`Col2im`], which gathers every input pixel's taps
+//! Here the map stays NHWC from layer to layer, so the product's output already is the next
+//! layer's input: [`Im2col`] copies each output pixel's `k×k` window (taps in (channel, row,
+//! column) order, zeros outside), and one linear map over it follows
+//! ([`kernels::linear`](super::kernels::linear)) whose weight matrix is the candle-layout
+//! `[cout, cin, k, k]` weight itself read as `[cout, cin·k·k]`: no rearranged copy of the weight
+//! on each forward, its gradient in its own layout, and the bias (and the ReLU that follows,
+//! [`conv2d_nhwc_relu`]) in the product's pass. The input's gradient is [`Col2im`], which
+//! gathers every input pixel's taps
 //! (no scattered adds, so the sum order is fixed and each pixel's value does not depend on
 //! how the rows are split over threads).
 //!
@@ -16,7 +19,7 @@
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::kernels::f32_data;
+use super::kernels::{self, f32_data};
 
 /// A square `k×k` window with stride `stride` and `pad` zeros on every side.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,8 +59,8 @@ impl Window {
     }
 }
 
-/// `[n, h, w, c]` → `[n, ho, wo, k·k·c]`: each output pixel's window, taps in (row, column,
-/// channel) order, zero in the padding.
+/// `[n, h, w, c]` → `[n, ho, wo, c·k·k]`: each output pixel's window, taps in (channel, row,
+/// column) order (a candle convolution weight's own), zero in the padding.
 #[derive(Debug, Clone, Copy)]
 pub struct Im2col(pub Window);
 
@@ -72,7 +75,8 @@ impl CustomOp1 for Im2col {
         let win = self.0;
         let (ho, wo) = win.sizes(h, w)?;
         let k = win.k;
-        let taps = k * k * c;
+        let kk = k * k;
+        let taps = kk * c;
         let mut out = vec![0f32; n * ho * wo * taps];
         if !out.is_empty() {
             // one task per output row of one image
@@ -86,11 +90,14 @@ impl CustomOp1 for Im2col {
                         };
                         let line = &x[(ni * h + iy) * w * c..][..w * c];
                         for ox in 0..wo {
-                            let dst = &mut orow[ox * taps + ky * k * c..][..k * c];
+                            let dst = &mut orow[ox * taps..][..taps];
                             for kx in 0..k {
                                 if let Some(ix) = win.tap(ox, kx, w) {
-                                    dst[kx * c..(kx + 1) * c]
-                                        .copy_from_slice(&line[ix * c..(ix + 1) * c]);
+                                    let src = &line[ix * c..(ix + 1) * c];
+                                    let t = ky * k + kx;
+                                    for (ci, &v) in src.iter().enumerate() {
+                                        dst[ci * kk + t] = v;
+                                    }
                                 }
                             }
                         }
@@ -111,7 +118,7 @@ impl CustomOp1 for Im2col {
     }
 }
 
-/// The adjoint of [`Im2col`]: `[n, ho, wo, k·k·c]` → `[n, h, w, c]`, each input pixel the sum of
+/// The adjoint of [`Im2col`]: `[n, ho, wo, c·k·k]` → `[n, h, w, c]`, each input pixel the sum of
 /// the taps that copied it, gathered in (row, column) tap order.
 #[derive(Debug, Clone, Copy)]
 pub struct Col2im {
@@ -136,7 +143,8 @@ impl CustomOp1 for Col2im {
                  window over a {h}×{w} map"
             );
         }
-        let c = taps / (k * k);
+        let kk = k * k;
+        let c = taps / kk;
         // the outputs whose tap t reads input index i: o·s + t − p = i
         let source = |i: usize, t: usize, outs: usize| -> Option<usize> {
             let j = (i + p).checked_sub(t)?;
@@ -157,9 +165,9 @@ impl CustomOp1 for Col2im {
                             let d = &mut drow[ix * c..(ix + 1) * c];
                             for kx in 0..k {
                                 if let Some(ox) = source(ix, kx, wo) {
-                                    let src = &grow[ox * taps + (ky * k + kx) * c..][..c];
-                                    for (a, &b) in d.iter_mut().zip(src) {
-                                        *a += b;
+                                    let src = &grow[ox * taps + ky * k + kx..];
+                                    for (ci, a) in d.iter_mut().enumerate() {
+                                        *a += src[ci * kk];
                                     }
                                 }
                             }
@@ -173,7 +181,7 @@ impl CustomOp1 for Col2im {
 
 /// A convolution of NHWC `x` (`[n, h, w, cin]`) with a candle-layout `weight` (`[cout, cin, k,
 /// k]`) and optional `bias` (`[cout]`), `pad` zeros on every side: `[n, ho, wo, cout]`, with
-/// gradients for all three. im2col + one product on the CPU for `f32`; candle's `conv2d`
+/// gradients for all three. im2col + one linear map on the CPU for `f32`; candle's `conv2d`
 /// elsewhere.
 pub fn conv2d_nhwc(
     x: &Tensor,
@@ -181,6 +189,29 @@ pub fn conv2d_nhwc(
     bias: Option<&Tensor>,
     stride: usize,
     pad: usize,
+) -> Result<Tensor> {
+    conv(x, weight, bias, stride, pad, false)
+}
+
+/// [`conv2d_nhwc`] followed by a ReLU, on the CPU in the product's own pass
+/// ([`kernels::linear_relu`](super::kernels::linear_relu)).
+pub fn conv2d_nhwc_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+) -> Result<Tensor> {
+    conv(x, weight, bias, stride, pad, true)
+}
+
+fn conv(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+    relu: bool,
 ) -> Result<Tensor> {
     let (n, h, w, c) = x.dims4()?;
     let (cout, cin, kh, kw) = weight.dims4()?;
@@ -193,28 +224,35 @@ pub fn conv2d_nhwc(
     let win = Window { k: kh, stride, pad };
     let (ho, wo) = win.sizes(h, w)?;
     let fast = x.dtype() == DType::F32 && matches!(x.device(), Device::Cpu);
-    let y = if fast {
+    if fast {
         let cols = if kh == 1 && stride == 1 && pad == 0 {
-            x.clone()
+            x.contiguous()?
         } else {
             x.contiguous()?.apply_op1(Im2col(win))?
         };
-        // rows of the weight matrix in the (row, column, channel) tap order of the columns
-        let wmat = weight
-            .permute((2, 3, 1, 0))?
-            .reshape((kh * kw * cin, cout))?;
-        cols.reshape((n * ho * wo, kh * kw * cin))?
-            .matmul(&wmat)?
-            .reshape((n, ho, wo, cout))?
-    } else {
-        x.permute((0, 3, 1, 2))?
-            .contiguous()?
-            .conv2d(weight, pad, stride, 1, 1)?
-            .permute((0, 2, 3, 1))?
+        let rows = cols.reshape((n * ho * wo, cin * kh * kw))?;
+        // the columns' (channel, row, column) tap order is the weight's own
+        let wmat = weight.reshape((cout, cin * kh * kw))?;
+        let y = match (bias, relu) {
+            (Some(b), true) => kernels::linear_relu(&rows, &wmat, b)?,
+            (b, false) => kernels::linear(&rows, &wmat, b)?,
+            (None, true) => kernels::linear(&rows, &wmat, None)?.relu()?,
+        };
+        return y.reshape((n, ho, wo, cout));
+    }
+    let y = x
+        .permute((0, 3, 1, 2))?
+        .contiguous()?
+        .conv2d(weight, pad, stride, 1, 1)?
+        .permute((0, 2, 3, 1))?;
+    let y = match bias {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
     };
-    match bias {
-        Some(b) => y.broadcast_add(b),
-        None => Ok(y),
+    if relu {
+        y.relu()
+    } else {
+        Ok(y)
     }
 }
 
@@ -253,17 +291,35 @@ mod tests {
     #[test]
     fn equals_candles_convolution_forward_and_backward() {
         let dev = Device::Cpu;
-        for (h, w, cin, cout, k, s, p) in CASES {
+        for ((h, w, cin, cout, k, s, p), relu) in CASES
+            .into_iter()
+            .flat_map(|case| [(case, false), (case, true)])
+        {
             let x =
                 Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, h, w, cin), &dev).unwrap()).unwrap();
             let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (cout, cin, k, k), &dev).unwrap())
                 .unwrap();
             let b = Var::from_tensor(&Tensor::randn(0f32, 0.1, cout, &dev).unwrap()).unwrap();
-            let ours = conv2d_nhwc(&x, &wt, Some(&b), s, p).unwrap();
-            let theirs = reference(&x, &wt, &b, s, p);
-            let case = format!("{h}×{w}×{cin} → {cout}, k {k} s {s} p {p}");
+            let (ours, theirs) = if relu {
+                (
+                    conv2d_nhwc_relu(&x, &wt, Some(&b), s, p).unwrap(),
+                    reference(&x, &wt, &b, s, p).relu().unwrap(),
+                )
+            } else {
+                (
+                    conv2d_nhwc(&x, &wt, Some(&b), s, p).unwrap(),
+                    reference(&x, &wt, &b, s, p),
+                )
+            };
+            let case = format!("{h}×{w}×{cin} → {cout}, k {k} s {s} p {p}, relu {relu}");
             assert_eq!(ours.dims(), theirs.dims(), "{case}");
-            assert!(max_abs_diff(&ours, &theirs) < 1e-5, "{case}");
+            // the sums run in another order than candle's (the taps in the weight's order)
+            let scale = max_abs_diff(&theirs, &theirs.zeros_like().unwrap());
+            let diff = max_abs_diff(&ours, &theirs);
+            assert!(
+                diff < 1e-6 * (1.0 + scale),
+                "{case}: {diff} at scale {scale}"
+            );
             // a loss that weighs every output differently, so each gradient is checked whole
             let mix = Tensor::randn(0f32, 1.0, ours.dims(), &dev).unwrap();
             let go = (&ours * &mix)

@@ -708,12 +708,32 @@ impl CustomOp2 for LinearOp {
     }
 }
 
-/// [`LinearOp`] with its bias.
-struct LinearBiasOp;
+/// [`LinearOp`] with its bias, and with `relu` a ReLU in the same pass (`y = max(x · wᵀ + b,
+/// 0)`, the values of candle's `relu` after the add). The ReLU's backward passes `dy` where
+/// `y > 0`; candle's passes it where the pre-activation is `≥ 0`, so the two differ only where
+/// a pre-activation is exactly zero.
+struct LinearBiasOp {
+    relu: bool,
+}
+
+/// The ReLU's backward from its output: `dy` where `y > 0`, else 0.
+const RELU_BWD: Backward = Backward {
+    name: "relu-bwd",
+    walk: Walk::Elements,
+    f: |yg, d| {
+        for ((o, &y), &g) in d.iter_mut().zip(yg[0]).zip(yg[1]) {
+            *o = if y > 0.0 { g } else { 0.0 };
+        }
+    },
+};
 
 impl CustomOp3 for LinearBiasOp {
     fn name(&self) -> &'static str {
-        "linear-bias"
+        if self.relu {
+            "linear-bias-relu"
+        } else {
+            "linear-bias"
+        }
     }
 
     fn cpu_fwd(
@@ -733,10 +753,22 @@ impl CustomOp3 for LinearBiasOp {
             candle_core::bail!("linear: bias {:?} for {n} outputs", lb.dims());
         }
         let mut y = product_xwt(x, w, m, n, k);
-        for row in y.chunks_mut(n) {
-            for (v, &bj) in row.iter_mut().zip(b) {
-                *v += bj;
+        let relu = self.relu;
+        let add = |rows: &mut [f32]| {
+            for row in rows.chunks_mut(n) {
+                for (v, &bj) in row.iter_mut().zip(b) {
+                    *v += bj;
+                    if relu {
+                        *v = v.max(0.0);
+                    }
+                }
             }
+        };
+        // the epilogue is a pass of its own over the product: in parallel once it is large
+        if y.len() >= 2 * CHUNK {
+            y.par_chunks_mut(row_piece(n)).for_each(add);
+        } else {
+            add(&mut y);
         }
         Ok((CpuStorage::F32(y), linear_shape(lx, n)))
     }
@@ -746,9 +778,18 @@ impl CustomOp3 for LinearBiasOp {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let masked;
+        let grad = if self.relu {
+            masked = res
+                .contiguous()?
+                .apply_op2_no_bwd(&grad.contiguous()?, &RELU_BWD)?;
+            &masked
+        } else {
+            grad
+        };
         let (dx, dw, g) = linear_grads(x, w, grad)?;
         let db = g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
         Ok((Some(dx), Some(dw), Some(db)))
@@ -787,12 +828,30 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     let k = x.dims().last().copied().unwrap_or(0);
     let fits = fused(x) && fused(w) && w.rank() == 2 && w.dim(1)? == k && k > 0;
     match b {
-        Some(b) if fits && fused(b) && b.dims() == [w.dim(0)?] => {
-            x.contiguous()?
-                .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearBiasOp)
-        }
+        Some(b) if fits && fused(b) && b.dims() == [w.dim(0)?] => x.contiguous()?.apply_op3(
+            &w.contiguous()?,
+            &b.contiguous()?,
+            LinearBiasOp { relu: false },
+        ),
         None if fits => x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp),
         _ => linear_ops(x, w, b),
+    }
+}
+
+/// `max(x · wᵀ + b, 0)` over the last dimension of `x`: a linear map and its ReLU in one pass
+/// ([`LinearBiasOp`] on the CPU for `f32`, the same values as [`linear`] then `relu`), candle's
+/// ops elsewhere.
+pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let k = x.dims().last().copied().unwrap_or(0);
+    let fits = fused(x) && fused(w) && fused(b) && w.rank() == 2 && w.dim(1)? == k && k > 0;
+    if fits && b.dims() == [w.dim(0)?] {
+        x.contiguous()?.apply_op3(
+            &w.contiguous()?,
+            &b.contiguous()?,
+            LinearBiasOp { relu: true },
+        )
+    } else {
+        linear_ops(x, w, Some(b))?.relu()
     }
 }
 
@@ -1299,5 +1358,98 @@ mod tests {
         let w = Tensor::zeros((4, 3), DType::F32, &dev).unwrap();
         let b = Tensor::zeros(5, DType::F32, &dev).unwrap();
         assert!(linear(&x, &w, Some(&b)).is_err());
+    }
+
+    #[test]
+    fn linear_relu_equals_linear_then_relu_in_value_and_gradient() {
+        let dev = Device::Cpu;
+        // small, and past the epilogue's parallel threshold (3072 rows of 32: a depth block's)
+        for (rows, k, n) in [(5usize, 7usize, 3usize), (3072, 144, 32), (121, 384, 96)] {
+            let ramp = |len: usize, s: f32, o: usize| -> Vec<f32> {
+                (0..len)
+                    .map(|i| (((i + o) * 7919 % 1009) as f32 / 504.5 - 1.0) * s)
+                    .collect()
+            };
+            let x = Var::from_vec(ramp(rows * k, 1.0, 0), (rows, k), &dev).unwrap();
+            let w = Var::from_vec(ramp(n * k, 0.1, 3), (n, k), &dev).unwrap();
+            let b = Var::from_vec(ramp(n, 0.5, 5), n, &dev).unwrap();
+            let c = Tensor::from_vec(ramp(rows * n, 2.0, 11), (rows, n), &dev).unwrap();
+            let run = |fused: bool| -> Vec<Vec<f32>> {
+                let y = if fused {
+                    linear_relu(&x, &w, &b).unwrap()
+                } else {
+                    linear_ops(&x, &w, Some(&b)).unwrap().relu().unwrap()
+                };
+                let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+                let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+                vec![
+                    flat(&y),
+                    flat(g.get(&x).unwrap()),
+                    flat(g.get(&w).unwrap()),
+                    flat(g.get(&b).unwrap()),
+                ]
+            };
+            let (ours, theirs) = (run(true), run(false));
+            let case = format!("{rows}×{k}→{n}");
+            assert!(ours[0].contains(&0.0) && ours[0].iter().any(|&v| v > 0.0));
+            assert_eq!(ours[0], theirs[0], "{case}: value");
+            for (kind, what) in ["dx", "dw", "db"].iter().enumerate() {
+                let want = &theirs[kind + 1];
+                let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+                for (i, (p, q)) in ours[kind + 1].iter().zip(want).enumerate() {
+                    assert!(
+                        (p - q).abs() <= 1e-5 * scale,
+                        "{case}: {what}[{i}]: {p} vs {q}"
+                    );
+                }
+            }
+        }
+        // the gradient against finite differences, away from the ReLU's kink
+        let (rows, k, n) = (3usize, 4usize, 5usize);
+        let x0: Vec<f32> = (0..rows * k)
+            .map(|i| ((i * 5 % 7) as f32 - 3.0) / 3.0)
+            .collect();
+        let w = Tensor::from_vec(
+            (0..n * k)
+                .map(|i| ((i * 3 % 11) as f32 - 5.0) / 7.0)
+                .collect::<Vec<f32>>(),
+            (n, k),
+            &dev,
+        )
+        .unwrap();
+        let b = Tensor::from_vec(vec![0.1f32, -0.2, 0.3, -0.05, 0.15], n, &dev).unwrap();
+        let loss = |v: &[f32]| -> f32 {
+            let x = Tensor::from_slice(v, (rows, k), &dev).unwrap();
+            linear_relu(&x, &w, &b)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap()
+        };
+        let x = Var::from_slice(&x0, (rows, k), &dev).unwrap();
+        let g = linear_relu(&x, &w, &b)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g: Vec<f32> = g.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let eps = 1e-3f32;
+        for i in 0..x0.len() {
+            let (mut up, mut down) = (x0.clone(), x0.clone());
+            up[i] += eps;
+            down[i] -= eps;
+            let fd = (loss(&up) - loss(&down)) / (2.0 * eps);
+            assert!(
+                (fd - g[i]).abs() < 1e-2 * (1.0 + fd.abs()),
+                "x[{i}]: {fd} vs {}",
+                g[i]
+            );
+        }
     }
 }

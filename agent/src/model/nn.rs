@@ -48,6 +48,14 @@ impl Linear {
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+
+    /// `relu(self.forward(x))`, the ReLU in the product's own pass where the map has a bias.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.bias {
+            Some(b) => super::kernels::linear_relu(x, &self.weight, b),
+            None => self.forward(x)?.relu(),
+        }
+    }
 }
 
 impl Module for Linear {
@@ -600,7 +608,7 @@ impl Head {
 impl Module for Head {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.l2
-            .forward(&self.ln.forward(&self.l1.forward(x)?.relu()?)?)
+            .forward(&self.ln.forward(&self.l1.forward_relu(x)?)?)
     }
 }
 

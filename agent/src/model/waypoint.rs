@@ -204,7 +204,7 @@ impl WaypointPredictor {
                 self.cfg.input_dim
             );
         }
-        let mut x = self.input.forward(view_feats)?.relu()?;
+        let mut x = self.input.forward_relu(view_feats)?;
         for layer in &self.layers {
             x = layer.forward(&x, Some(&self.mask))?;
         }

@@ -18,7 +18,8 @@ use candle_nn::{conv2d, Conv2d, Conv2dConfig, VarBuilder};
 use crate::model::nn::{linear, Linear};
 use serde::{Deserialize, Serialize};
 
-use crate::model::conv::conv2d_nhwc;
+use crate::model::conv::{conv2d_nhwc, conv2d_nhwc_relu};
+use crate::model::kernels;
 
 /// Sizes of the depth encoder (`[depth_encoder]` in a config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,7 +88,8 @@ impl ResBlock {
     /// NHWC in, NHWC out (the convolutions of [`conv2d_nhwc`]; the variables keep `Conv2d`'s
     /// layout and names).
     fn forward_nhwc(&self, x: &Tensor) -> Result<Tensor> {
-        let y = conv_nhwc(&self.conv1, x, 2, 1)?.relu()?;
+        let c1 = &self.conv1;
+        let y = conv2d_nhwc_relu(x, c1.weight(), c1.bias(), 2, 1)?;
         let y = conv_nhwc(&self.conv2, &y, 1, 1)?;
         (y + conv_nhwc(&self.shortcut, x, 2, 0)?)?.relu()
     }
@@ -150,25 +152,24 @@ impl DepthEncoder {
             .fold((h / p, w / p), |(h, w), _| (h.div_ceil(2), w.div_ceil(2)))
     }
 
-    /// The stem as a matrix product over non-overlapping `p×p` patches (what the `p×p`, stride-p
-    /// convolution computes; its backward is far cheaper in this form): `[n, 1, H, W]` →
-    /// `[n, H/p, W/p, C]` (NHWC), edge pixels beyond a whole patch dropped.
+    /// The stem and its ReLU as a matrix product over non-overlapping `p×p` patches (what the
+    /// `p×p`, stride-p convolution computes; its backward is far cheaper in this form): `[n, 1,
+    /// H, W]` → `[n, H/p, W/p, C]` (NHWC), edge pixels beyond a whole patch dropped.
     fn patchify(&self, x: &Tensor) -> Result<Tensor> {
         let (n, _, h, w) = x.dims4()?;
         let p = self.cfg.stem_patch.max(1);
         let (gh, gw) = (h / p, w / p);
         let c = self.cfg.channels[0];
-        let weight = self.stem.weight().reshape((c, p * p))?.t()?;
-        let y = x
+        let weight = self.stem.weight().reshape((c, p * p))?;
+        let patches = x
             .narrow(2, 0, gh * p)?
             .narrow(3, 0, gw * p)?
             .reshape((n, gh, p, gw, p))?
             .permute((0, 1, 3, 2, 4))?
-            .reshape((n * gh * gw, p * p))?
-            .matmul(&weight)?;
+            .reshape((n * gh * gw, p * p))?;
         let y = match self.stem.bias() {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+            Some(b) => kernels::linear_relu(&patches, &weight, b)?,
+            None => kernels::linear(&patches, &weight, None)?.relu()?,
         };
         y.reshape((n, gh, gw, c))
     }
@@ -180,7 +181,7 @@ impl DepthEncoder {
             candle_core::bail!("depth input must be [n, 1, H, W], got {:?}", depth.dims());
         }
         // NHWC from the stem on: each convolution's product is the next one's input
-        let mut x = self.patchify(depth)?.relu()?;
+        let mut x = self.patchify(depth)?;
         for b in &self.blocks {
             x = b.forward_nhwc(&x)?;
         }
@@ -231,13 +232,20 @@ mod tests {
     }
 
     #[test]
-    fn patchify_stem_equals_the_strided_convolution() {
+    fn patchify_stem_equals_the_strided_convolution_and_its_relu() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let enc = default_encoder(&vm);
         let x = Tensor::rand(0f32, 1.0, (2, 1, 18, 13), &dev).unwrap();
         let ours = enc.patchify(&x).unwrap();
-        let reference = enc.stem.forward(&x).unwrap().permute((0, 2, 3, 1)).unwrap();
+        let reference = enc
+            .stem
+            .forward(&x)
+            .unwrap()
+            .relu()
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap();
         assert_eq!(ours.dims(), &[2, 4, 3, 16]);
         assert!(max_abs_diff(&ours, &reference) < 1e-5);
     }
