@@ -258,7 +258,7 @@ fn conv(
 
 #[cfg(test)]
 mod tests {
-    use super::super::kernels::max_abs_diff;
+    use super::super::kernels::{assert_finite_differences, max_abs_diff};
     use super::*;
     use candle_core::Var;
 
@@ -375,18 +375,7 @@ mod tests {
             .unwrap()
             .to_vec1::<f32>()
             .unwrap();
-        let eps = 1e-2f32;
-        for i in 0..x0.len() {
-            let (mut up, mut down) = (x0.clone(), x0.clone());
-            up[i] += eps;
-            down[i] -= eps;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * eps);
-            assert!(
-                (fd - g[i]).abs() < 2e-3 * (1.0 + fd.abs()),
-                "element {i}: finite difference {fd}, gradient {}",
-                g[i]
-            );
-        }
+        assert_finite_differences(&x0, 1e-2, 2e-3, loss, &g);
     }
 
     #[test]

@@ -326,6 +326,29 @@ pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
+/// Asserts that `grad` is `loss`'s gradient at `x0` by central differences of step `eps`,
+/// element by element, within `tol · (1 + |difference|)`.
+#[cfg(test)]
+pub(crate) fn assert_finite_differences(
+    x0: &[f32],
+    eps: f32,
+    tol: f32,
+    loss: impl Fn(&[f32]) -> f32,
+    grad: &[f32],
+) {
+    for i in 0..x0.len() {
+        let (mut up, mut down) = (x0.to_vec(), x0.to_vec());
+        up[i] += eps;
+        down[i] -= eps;
+        let fd = (loss(&up) - loss(&down)) / (2.0 * eps);
+        assert!(
+            (fd - grad[i]).abs() < tol * (1.0 + fd.abs()),
+            "element {i}: finite difference {fd}, gradient {}",
+            grad[i]
+        );
+    }
+}
+
 fn fused(t: &Tensor) -> bool {
     t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
 }
@@ -1418,38 +1441,18 @@ mod tests {
         )
         .unwrap();
         let b = Tensor::from_vec(vec![0.1f32, -0.2, 0.3, -0.05, 0.15], n, &dev).unwrap();
+        // Σ relu(x · wᵀ + b)²
+        let loss_of = |x: &Tensor| {
+            let y = linear_relu(x, &w, &b).unwrap();
+            (&y * &y).unwrap().sum_all().unwrap()
+        };
         let loss = |v: &[f32]| -> f32 {
             let x = Tensor::from_slice(v, (rows, k), &dev).unwrap();
-            linear_relu(&x, &w, &b)
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap()
+            loss_of(&x).to_scalar().unwrap()
         };
         let x = Var::from_slice(&x0, (rows, k), &dev).unwrap();
-        let g = linear_relu(&x, &w, &b)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g = loss_of(&x).backward().unwrap();
         let g: Vec<f32> = g.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let eps = 1e-3f32;
-        for i in 0..x0.len() {
-            let (mut up, mut down) = (x0.clone(), x0.clone());
-            up[i] += eps;
-            down[i] -= eps;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * eps);
-            assert!(
-                (fd - g[i]).abs() < 1e-2 * (1.0 + fd.abs()),
-                "x[{i}]: {fd} vs {}",
-                g[i]
-            );
-        }
+        assert_finite_differences(&x0, 1e-3, 1e-2, loss, &g);
     }
 }
