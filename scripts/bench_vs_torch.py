@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """`stbooster bench-model` against its PyTorch eager replica (`scripts/bench_torch.py`), A B A B.
 
-    scripts/bench_vs_torch.py [--bin target/debug/stbooster] [--python PYTHON] [--rounds 5]
+    scripts/bench_vs_torch.py [--bin target/debug/stbooster ...] [--python PYTHON] [--rounds 5]
         [--iters 3] [--threads 2] [--config configs/cpu.toml] [-- bench-model args...]
 
 Each round runs `BIN bench-model --config C --iters N ...` (candle; `RAYON_NUM_THREADS` set to
@@ -9,7 +9,10 @@ Each round runs `BIN bench-model --config C --iters N ...` (candle; `RAYON_NUM_T
 C --iters N --threads T` (`torch.set_num_threads`; `OMP_NUM_THREADS` too). The table gives, for
 each row both print, the median over the rounds of each and the median of the per-round ratios
 candle ÷ PyTorch (a ratio within a round survives a shared machine's drift better than a ratio
-of medians). The binary defaults to `$STBOOSTER_BIN`, else target/debug/stbooster; PYTHON to
+of medians). `--bin` may be given more than once (say, a build before and after a change): each
+round then runs every binary in turn before PyTorch, and the table has a median and a ratio
+column per binary, all from the same rounds. The binary defaults to `$STBOOSTER_BIN`, else
+target/debug/stbooster; PYTHON to
 this interpreter (it needs torch: bench_torch.py says so when it is missing). Only the standard
 library. Run from the repository root (bench-model reads configs/, models/ and data/ there).
 
@@ -82,9 +85,7 @@ def machine():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--bin", default=os.environ.get("STBOOSTER_BIN", "target/debug/stbooster")
-    )
+    ap.add_argument("--bin", action="append", default=None)
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--iters", type=int, default=3)
@@ -92,45 +93,52 @@ def main():
     ap.add_argument("--config", default="configs/cpu.toml")
     o, rest = ap.parse_known_args()
     rest = [x for x in rest if x != "--"]
+    bins = o.bin or [os.environ.get("STBOOSTER_BIN", "target/debug/stbooster")]
     t = str(o.threads)
-    candle = [
-        o.bin,
-        "bench-model",
-        "--config",
-        o.config,
-        "--iters",
-        str(o.iters),
-        *rest,
-    ]
+    args = ["bench-model", "--config", o.config, "--iters", str(o.iters), *rest]
+    candles = [[b, *args] for b in bins]
     torch = [o.python, str(TORCH_SCRIPT), "--config", o.config, "--iters", str(o.iters)]
     torch += ["--threads", t]
     env_c = {**os.environ, "RAYON_NUM_THREADS": t}
     env_t = {**os.environ, "OMP_NUM_THREADS": t, "MKL_NUM_THREADS": t}
-    rc, rt = [], []
+    rcs, rt = [[] for _ in bins], []
     units = {}
     for k in range(o.rounds):
-        rows, units = run(candle, env_c, "bench-model")
-        rc.append(rows)
+        for cmd, rc in zip(candles, rcs):
+            rows, units = run(cmd, env_c, "bench-model")
+            rc.append(rows)
         rt.append(run(torch, env_t, "bench_torch.py")[0])
         print(f"round {k + 1}/{o.rounds} done", file=sys.stderr)
     print(f"machine: {machine()}")
-    print(f"candle:  RAYON_NUM_THREADS={t} {' '.join(candle)}")
+    for cmd in candles:
+        print(f"candle:  RAYON_NUM_THREADS={t} {' '.join(cmd)}")
     print(f"PyTorch: OMP_NUM_THREADS={t} {' '.join(torch)}")
-    print(f"{o.rounds} interleaved rounds (candle, PyTorch, candle, ...)\n")
-    print(
-        "| measurement (ms) | candle (median) | PyTorch (median) | candle ÷ PyTorch (median of rounds) |"
-    )
-    print("| --- | ---: | ---: | ---: |")
+    order = ", ".join(["candle"] * len(bins) if len(bins) == 1 else bins)
+    print(f"{o.rounds} interleaved rounds ({order}, PyTorch, ...)\n")
+    if len(bins) == 1:
+        heads = [
+            "candle (median)",
+            "PyTorch (median)",
+            "candle ÷ PyTorch (median of rounds)",
+        ]
+    else:
+        heads = [f"{b} (median)" for b in bins] + ["PyTorch (median)"]
+        heads += [f"{b} ÷ PyTorch (median of rounds)" for b in bins]
+    print(f"| measurement (ms) | {' | '.join(heads)} |")
+    print("| --- |" + " ---: |" * len(heads))
+    rc = rcs[0]
     for name in rc[0]:
-        if name == PARAMS or not all(name in r for r in rc + rt):
+        if name == PARAMS or not all(name in r for rc_ in rcs for r in rc_ + rt):
             continue
-        c = [r[name] for r in rc]
         p = [r[name] for r in rt]
-        ratios = [x / y for x, y in zip(c, p) if y > 0]
-        ratio = f"{statistics.median(ratios):.2f}" if ratios else "—"
-        print(
-            f"| {name} | {statistics.median(c):.1f} | {statistics.median(p):.1f} | {ratio} |"
-        )
+        medians, ratios = [], []
+        for rc_ in rcs:
+            c = [r[name] for r in rc_]
+            medians.append(f"{statistics.median(c):.1f}")
+            q = [x / y for x, y in zip(c, p) if y > 0]
+            ratios.append(f"{statistics.median(q):.2f}" if q else "—")
+        cells = medians + [f"{statistics.median(p):.1f}"] + ratios
+        print(f"| {name} | {' | '.join(cells)} |")
     if all(PARAMS in r for r in rc[:1] + rt[:1]):
         print(
             f"\n{PARAMS}: candle {rc[0][PARAMS]:.1f} {units.get(PARAMS, '')}, "
