@@ -91,6 +91,15 @@ pub struct EvalConfig {
     /// (Not written when `given`, so a run directory from before the switch still resumes.)
     #[serde(default, skip_serializing_if = "InstructionEval::is_given")]
     pub instruction: InstructionEval,
+    /// Taken from the stop action's logits before each decision, so the agent stops only where
+    /// stop wins by this margin (not in the paper; 0, the paper's rule, by default; see
+    /// docs/DESIGN.md). Not written when 0, so older run directories still resume.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stop_margin: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 /// `[eval] instruction`.
@@ -206,6 +215,7 @@ impl Default for EvalConfig {
             expert: Default::default(),
             gah: GahEval::Model,
             instruction: InstructionEval::Given,
+            stop_margin: 0.0,
         }
     }
 }
@@ -488,6 +498,7 @@ impl Navigator for BoosterNav<'_> {
                 given: oracle.as_deref(),
                 perturb,
                 expert: self.cfg.expert,
+                stop_margin: self.cfg.stop_margin,
             },
         )?;
         let g: Vec<f32> = out.logits.graph.to_vec1()?;

@@ -45,6 +45,9 @@ pub struct DecideOptions<'a> {
     pub perturb: Option<Perturb<'a>>,
     /// Which expert decides (the paper's rule over both by default).
     pub expert: super::policy::Expert,
+    /// Taken from the stop action's logits before the decision (`eval.stop_margin`; not in
+    /// the paper; 0 by default): the agent stops only where stop wins by this margin.
+    pub stop_margin: f32,
 }
 
 /// What one decision does with the goal-aware heatmap: the one form of the GAH switch that
@@ -830,6 +833,7 @@ impl StBooster {
             given,
             perturb,
             expert,
+            stop_margin,
         } = opts;
         let (views, p) = self.perceive(obs)?;
         let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
@@ -891,7 +895,7 @@ impl StBooster {
                 (TrainedExpert::Hybrid, e) | (_, e @ (Expert::Graph | Expert::Grid)) => e,
                 _ => Expert::Fused,
             };
-            super::policy::decide_expert(&out.logits, &out.layout, expert)?
+            super::policy::decide_with_margin(&out.logits, &out.layout, expert, stop_margin)?
         };
         let choice = match out.tokens[chosen] {
             STOP => Choice::Stop,

@@ -214,6 +214,35 @@ pub fn decide_expert(
     }
 }
 
+/// [`decide_expert`] after `margin` is taken from the stop action's logits (the graph
+/// expert's and the fused ones at node 0, the grid expert's at the centre cell): the agent stops
+/// only where stop wins by `margin` (`eval.stop_margin`; not in the paper). 0 is the paper's rule.
+pub fn decide_with_margin(
+    logits: &ActionLogits,
+    layout: &ActionLayout,
+    expert: Expert,
+    margin: f32,
+) -> Result<usize> {
+    if margin == 0.0 {
+        return decide_expert(logits, layout, expert);
+    }
+    let lowered = |t: &Tensor, i: usize| -> Result<Tensor> {
+        let mut v: Vec<f32> = t.to_vec1()?;
+        if let Some(x) = v.get_mut(i) {
+            *x -= margin;
+        }
+        let n = v.len();
+        Tensor::from_vec(v, n, t.device())
+    };
+    let shifted = ActionLogits {
+        graph: lowered(&logits.graph, 0)?,
+        grid: lowered(&logits.grid, layout.centre_cell)?,
+        gamma: logits.gamma.clone(),
+        fused: lowered(&logits.fused, 0)?,
+    };
+    decide_expert(&shifted, layout, expert)
+}
+
 /// The paper's inference rule; returns the chosen node index (0 = stop).
 pub fn decide(logits: &ActionLogits, layout: &ActionLayout) -> Result<usize> {
     let g: Vec<f32> = logits.graph.to_vec1()?;
@@ -314,6 +343,37 @@ mod tests {
         // candidate 2, but fusion applies only among stop and current candidates
         let l = logits(vec![0.1, MASKED, 0.5, 2.0], vec![0.0, MASKED, 3.0, 1.0]);
         assert_eq!(decide(&l, &layout()).unwrap(), 3);
+    }
+
+    #[test]
+    fn a_stop_margin_keeps_a_narrow_stop_from_winning() {
+        // graph expert: stop by 0.5 over the current candidate 2; fused: stop by 0.3
+        let l = logits(vec![2.0, MASKED, 1.5, 0.0], vec![1.0, MASKED, 0.7, 0.0]);
+        for e in [Expert::Hybrid, Expert::Graph, Expert::Fused] {
+            assert_eq!(
+                decide_with_margin(&l, &layout(), e, 0.0).unwrap(),
+                0,
+                "{e:?}"
+            );
+            assert_eq!(
+                decide_with_margin(&l, &layout(), e, 0.0).unwrap(),
+                decide_expert(&l, &layout(), e).unwrap()
+            );
+            // a margin above the lead moves the decision to the candidate
+            assert_eq!(
+                decide_with_margin(&l, &layout(), e, 0.6).unwrap(),
+                2,
+                "{e:?}"
+            );
+            // below it stop still wins
+            assert_eq!(
+                decide_with_margin(&l, &layout(), e, 0.2).unwrap(),
+                0,
+                "{e:?}"
+            );
+        }
+        // the logits themselves are left as they were (the records' stop probability)
+        assert_eq!(l.fused.to_vec1::<f32>().unwrap()[0], 1.0);
     }
 
     #[test]
