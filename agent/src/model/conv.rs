@@ -3,12 +3,12 @@
 //!
 //! candle's `conv2d` works on NCHW: it unfolds the input, multiplies, then transposes the result
 //! back to NCHW and copies it, and its backward goes through `conv_transpose2d`, a direct loop.
-//! Here the map stays NHWC from layer to layer, so the product's output already is the next
-//! layer's input: [`Im2col`] copies each output pixel's `k×k` window (taps in (channel, row,
-//! column) order, zeros outside), and one linear map over it follows
-//! ([`kernels::linear`](super::kernels::linear)) whose weight matrix is the candle-layout
-//! `[cout, cin, k, k]` weight itself read as `[cout, cin·k·k]`: no rearranged copy of the weight
-//! on each forward, its gradient in its own layout, and the bias (and the ReLU that follows,
+//! Here the map stays NHWC from layer to layer, so the unfolded rows are contiguous runs of
+//! channels and the product's output already is the next layer's input: [`Im2col`] copies each
+//! output pixel's `k×k` window (taps in (row, column, channel) order, zeros outside), and one
+//! linear map over it follows ([`kernels::linear`](super::kernels::linear)) with the weight
+//! as `[cout, k·k·cin]` (one contiguous copy of the small weight per forward; the product's
+//! weight gradient comes out in that layout), with the bias (and the ReLU that follows,
 //! [`conv2d_nhwc_relu`]) in the product's pass. The input's gradient is [`Col2im`], which
 //! gathers every input pixel's taps
 //! (no scattered adds, so the sum order is fixed and each pixel's value does not depend on
@@ -59,8 +59,8 @@ impl Window {
     }
 }
 
-/// `[n, h, w, c]` → `[n, ho, wo, c·k·k]`: each output pixel's window, taps in (channel, row,
-/// column) order (a candle convolution weight's own), zero in the padding.
+/// `[n, h, w, c]` → `[n, ho, wo, k·k·c]`: each output pixel's window, taps in (row, column,
+/// channel) order, zero in the padding.
 #[derive(Debug, Clone, Copy)]
 pub struct Im2col(pub Window);
 
@@ -75,8 +75,7 @@ impl CustomOp1 for Im2col {
         let win = self.0;
         let (ho, wo) = win.sizes(h, w)?;
         let k = win.k;
-        let kk = k * k;
-        let taps = kk * c;
+        let taps = k * k * c;
         let mut out = vec![0f32; n * ho * wo * taps];
         if !out.is_empty() {
             // one task per output row of one image
@@ -90,14 +89,11 @@ impl CustomOp1 for Im2col {
                         };
                         let line = &x[(ni * h + iy) * w * c..][..w * c];
                         for ox in 0..wo {
-                            let dst = &mut orow[ox * taps..][..taps];
+                            let dst = &mut orow[ox * taps + ky * k * c..][..k * c];
                             for kx in 0..k {
                                 if let Some(ix) = win.tap(ox, kx, w) {
-                                    let src = &line[ix * c..(ix + 1) * c];
-                                    let t = ky * k + kx;
-                                    for (ci, &v) in src.iter().enumerate() {
-                                        dst[ci * kk + t] = v;
-                                    }
+                                    dst[kx * c..(kx + 1) * c]
+                                        .copy_from_slice(&line[ix * c..(ix + 1) * c]);
                                 }
                             }
                         }
@@ -118,7 +114,7 @@ impl CustomOp1 for Im2col {
     }
 }
 
-/// The adjoint of [`Im2col`]: `[n, ho, wo, c·k·k]` → `[n, h, w, c]`, each input pixel the sum of
+/// The adjoint of [`Im2col`]: `[n, ho, wo, k·k·c]` → `[n, h, w, c]`, each input pixel the sum of
 /// the taps that copied it, gathered in (row, column) tap order.
 #[derive(Debug, Clone, Copy)]
 pub struct Col2im {
@@ -143,8 +139,7 @@ impl CustomOp1 for Col2im {
                  window over a {h}×{w} map"
             );
         }
-        let kk = k * k;
-        let c = taps / kk;
+        let c = taps / (k * k);
         // the outputs whose tap t reads input index i: o·s + t − p = i
         let source = |i: usize, t: usize, outs: usize| -> Option<usize> {
             let j = (i + p).checked_sub(t)?;
@@ -165,9 +160,9 @@ impl CustomOp1 for Col2im {
                             let d = &mut drow[ix * c..(ix + 1) * c];
                             for kx in 0..k {
                                 if let Some(ox) = source(ix, kx, wo) {
-                                    let src = &grow[ox * taps + ky * k + kx..];
-                                    for (ci, a) in d.iter_mut().enumerate() {
-                                        *a += src[ci * kk];
+                                    let src = &grow[ox * taps + (ky * k + kx) * c..][..c];
+                                    for (a, &b) in d.iter_mut().zip(src) {
+                                        *a += b;
                                     }
                                 }
                             }
@@ -231,8 +226,11 @@ fn conv(
             x.contiguous()?.apply_op1(Im2col(win))?
         };
         let rows = cols.reshape((n * ho * wo, cin * kh * kw))?;
-        // the columns' (channel, row, column) tap order is the weight's own
-        let wmat = weight.reshape((cout, cin * kh * kw))?;
+        // the weight's rows in the columns' (row, column, channel) tap order
+        let wmat = weight
+            .permute((0, 2, 3, 1))?
+            .contiguous()?
+            .reshape((cout, kh * kw * cin))?;
         let y = match (bias, relu) {
             (Some(b), true) => kernels::linear_relu(&rows, &wmat, b)?,
             (b, false) => kernels::linear(&rows, &wmat, b)?,
@@ -313,7 +311,7 @@ mod tests {
             };
             let case = format!("{h}×{w}×{cin} → {cout}, k {k} s {s} p {p}, relu {relu}");
             assert_eq!(ours.dims(), theirs.dims(), "{case}");
-            // the sums run in another order than candle's (the taps in the weight's order)
+            // candle's NCHW product sums the taps in another order
             let scale = max_abs_diff(&theirs, &theirs.zeros_like().unwrap());
             let diff = max_abs_diff(&ours, &theirs);
             assert!(
