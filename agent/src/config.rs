@@ -103,6 +103,12 @@ impl Config {
                 cfg.model.depth_dim, cfg.encoders.depth.out_dim
             )));
         }
+        if !cfg.eval.stop_margin.is_finite() {
+            return Err(invalid(format!(
+                "`eval.stop_margin` = {} must be a finite number (0 is the paper's rule)",
+                cfg.eval.stop_margin
+            )));
+        }
         cfg.train.check().map_err(invalid)?;
         cfg.disturb.check().map_err(|e| invalid(e.to_string()))?;
         Ok(cfg)
@@ -279,6 +285,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("KEY=VALUE"), "{e}");
+        // a stop margin that is not a number would make every decision's logits NaN
+        let c = Config::load_with(Some(&p), &sets(&["eval.stop_margin=0.5"])).unwrap();
+        assert_eq!(c.eval.stop_margin, 0.5);
+        for v in ["nan", "inf"] {
+            let e = Config::load_with(Some(&p), &sets(&[&format!("eval.stop_margin={v}")]))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("`eval.stop_margin` = ") && e.contains("finite"),
+                "{e}"
+            );
+        }
     }
 
     #[test]
