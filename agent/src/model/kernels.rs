@@ -20,6 +20,9 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+mod attention;
+pub use attention::attention;
+
 /// Elements per rayon task for the elementwise kernels (below two of these: one thread).
 const CHUNK: usize = 16 * 1024;
 
@@ -731,12 +734,23 @@ impl CustomOp2 for LinearOp {
     }
 }
 
-/// [`LinearOp`] with its bias, and with `relu` a ReLU in the same pass (`y = max(x · wᵀ + b,
-/// 0)`, the values of candle's `relu` after the add). The ReLU's backward passes `dy` where
-/// `y > 0`; candle's passes it where the pre-activation is `≥ 0`, so the two differ only where
-/// a pre-activation is exactly zero.
+/// The activation a [`LinearBiasOp`] applies in the product's own pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Act {
+    None,
+    /// `max(v, 0)`, candle's `relu`.
+    Relu,
+    /// `min(max(v, 0), 6)`, candle's `clamp(0, 6)` (EfficientNet's ReLU6).
+    Relu6,
+}
+
+/// [`LinearOp`] with its bias, and with an activation in the same pass (`y = max(x · wᵀ + b,
+/// 0)` for the ReLU, the values of candle's `relu` after the add; `min(max(…, 0), 6)` for the
+/// ReLU6, those of candle's `clamp(0, 6)`). The ReLU's backward passes `dy` where `y > 0`, the
+/// ReLU6's where `0 < y < 6`; candle's pass it where the pre-activation is `≥ 0` (and `≤ 6`),
+/// so the two differ only where a pre-activation is exactly at a bound.
 struct LinearBiasOp {
-    relu: bool,
+    act: Act,
 }
 
 /// The ReLU's backward from its output: `dy` where `y > 0`, else 0.
@@ -750,12 +764,23 @@ const RELU_BWD: Backward = Backward {
     },
 };
 
+/// The ReLU6's backward from its output: `dy` where `0 < y < 6`, else 0.
+const RELU6_BWD: Backward = Backward {
+    name: "relu6-bwd",
+    walk: Walk::Elements,
+    f: |yg, d| {
+        for ((o, &y), &g) in d.iter_mut().zip(yg[0]).zip(yg[1]) {
+            *o = if y > 0.0 && y < 6.0 { g } else { 0.0 };
+        }
+    },
+};
+
 impl CustomOp3 for LinearBiasOp {
     fn name(&self) -> &'static str {
-        if self.relu {
-            "linear-bias-relu"
-        } else {
-            "linear-bias"
+        match self.act {
+            Act::None => "linear-bias",
+            Act::Relu => "linear-bias-relu",
+            Act::Relu6 => "linear-bias-relu6",
         }
     }
 
@@ -776,14 +801,21 @@ impl CustomOp3 for LinearBiasOp {
             candle_core::bail!("linear: bias {:?} for {n} outputs", lb.dims());
         }
         let mut y = product_xwt(x, w, m, n, k);
-        let relu = self.relu;
+        let act = self.act;
         let add = |rows: &mut [f32]| {
             for row in rows.chunks_mut(n) {
-                for (v, &bj) in row.iter_mut().zip(b) {
-                    *v += bj;
-                    if relu {
-                        *v = v.max(0.0);
-                    }
+                match act {
+                    Act::None => row.iter_mut().zip(b).for_each(|(v, &bj)| *v += bj),
+                    Act::Relu => row
+                        .iter_mut()
+                        .zip(b)
+                        .for_each(|(v, &bj)| *v = (*v + bj).max(0.0)),
+                    // max then min, as candle's clamp (a NaN becomes 0, where `f32::clamp` keeps it)
+                    #[allow(clippy::manual_clamp)]
+                    Act::Relu6 => row
+                        .iter_mut()
+                        .zip(b)
+                        .for_each(|(v, &bj)| *v = (*v + bj).max(0.0).min(6.0)),
                 }
             }
         };
@@ -805,13 +837,17 @@ impl CustomOp3 for LinearBiasOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let masked;
-        let grad = if self.relu {
-            masked = res
-                .contiguous()?
-                .apply_op2_no_bwd(&grad.contiguous()?, &RELU_BWD)?;
-            &masked
-        } else {
-            grad
+        let mask = match self.act {
+            Act::None => None,
+            Act::Relu => Some(&RELU_BWD),
+            Act::Relu6 => Some(&RELU6_BWD),
+        };
+        let grad = match mask {
+            Some(m) => {
+                masked = res.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, m)?;
+                &masked
+            }
+            None => grad,
         };
         let (dx, dw, g) = linear_grads(x, w, grad)?;
         let db = g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
@@ -854,7 +890,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
         Some(b) if fits && fused(b) && b.dims() == [w.dim(0)?] => x.contiguous()?.apply_op3(
             &w.contiguous()?,
             &b.contiguous()?,
-            LinearBiasOp { relu: false },
+            LinearBiasOp { act: Act::None },
         ),
         None if fits => x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp),
         _ => linear_ops(x, w, b),
@@ -865,16 +901,29 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 /// ([`LinearBiasOp`] on the CPU for `f32`, the same values as [`linear`] then `relu`), candle's
 /// ops elsewhere.
 pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    linear_act(x, w, b, Act::Relu)
+}
+
+/// `min(max(x · wᵀ + b, 0), 6)` over the last dimension of `x`: a linear map and its ReLU6
+/// (EfficientNet's pointwise convolutions) in one pass, the same values as [`linear`] then
+/// `clamp(0, 6)`; candle's ops elsewhere.
+pub fn linear_relu6(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    linear_act(x, w, b, Act::Relu6)
+}
+
+fn linear_act(x: &Tensor, w: &Tensor, b: &Tensor, act: Act) -> Result<Tensor> {
     let k = x.dims().last().copied().unwrap_or(0);
     let fits = fused(x) && fused(w) && fused(b) && w.rank() == 2 && w.dim(1)? == k && k > 0;
     if fits && b.dims() == [w.dim(0)?] {
-        x.contiguous()?.apply_op3(
-            &w.contiguous()?,
-            &b.contiguous()?,
-            LinearBiasOp { relu: true },
-        )
+        x.contiguous()?
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearBiasOp { act })
     } else {
-        linear_ops(x, w, Some(b))?.relu()
+        let y = linear_ops(x, w, Some(b))?;
+        match act {
+            Act::None => Ok(y),
+            Act::Relu => y.relu(),
+            Act::Relu6 => y.clamp(0f32, 6f32),
+        }
     }
 }
 
@@ -1386,47 +1435,59 @@ mod tests {
     #[test]
     fn linear_relu_equals_linear_then_relu_in_value_and_gradient() {
         let dev = Device::Cpu;
-        // small, and past the epilogue's parallel threshold (3072 rows of 32: a depth block's)
-        for (rows, k, n) in [(5usize, 7usize, 3usize), (3072, 144, 32), (121, 384, 96)] {
-            let ramp = |len: usize, s: f32, o: usize| -> Vec<f32> {
-                (0..len)
-                    .map(|i| (((i + o) * 7919 % 1009) as f32 / 504.5 - 1.0) * s)
-                    .collect()
-            };
-            let x = Var::from_vec(ramp(rows * k, 1.0, 0), (rows, k), &dev).unwrap();
-            let w = Var::from_vec(ramp(n * k, 0.1, 3), (n, k), &dev).unwrap();
-            let b = Var::from_vec(ramp(n, 0.5, 5), n, &dev).unwrap();
-            let c = Tensor::from_vec(ramp(rows * n, 2.0, 11), (rows, n), &dev).unwrap();
-            let run = |fused: bool| -> Vec<Vec<f32>> {
-                let y = if fused {
-                    linear_relu(&x, &w, &b).unwrap()
-                } else {
-                    linear_ops(&x, &w, Some(&b)).unwrap().relu().unwrap()
+        for relu6 in [false, true] {
+            // small, and past the epilogue's parallel threshold (3072 rows of 32: a depth block's)
+            for (rows, k, n) in [(5usize, 7usize, 3usize), (3072, 144, 32), (121, 384, 96)] {
+                let ramp = |len: usize, s: f32, o: usize| -> Vec<f32> {
+                    (0..len)
+                        .map(|i| (((i + o) * 7919 % 1009) as f32 / 504.5 - 1.0) * s)
+                        .collect()
                 };
-                let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
-                let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-                vec![
-                    flat(&y),
-                    flat(g.get(&x).unwrap()),
-                    flat(g.get(&w).unwrap()),
-                    flat(g.get(&b).unwrap()),
-                ]
-            };
-            let (ours, theirs) = (run(true), run(false));
-            let case = format!("{rows}×{k}→{n}");
-            assert!(ours[0].contains(&0.0) && ours[0].iter().any(|&v| v > 0.0));
-            assert_eq!(ours[0], theirs[0], "{case}: value");
-            for (kind, what) in ["dx", "dw", "db"].iter().enumerate() {
-                let want = &theirs[kind + 1];
-                let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
-                for (i, (p, q)) in ours[kind + 1].iter().zip(want).enumerate() {
-                    assert!(
-                        (p - q).abs() <= 1e-5 * scale,
-                        "{case}: {what}[{i}]: {p} vs {q}"
-                    );
+                let x = Var::from_vec(ramp(rows * k, 1.0, 0), (rows, k), &dev).unwrap();
+                let w = Var::from_vec(ramp(n * k, if relu6 { 1.0 } else { 0.1 }, 3), (n, k), &dev)
+                    .unwrap();
+                let b = Var::from_vec(ramp(n, 0.5, 5), n, &dev).unwrap();
+                let c = Tensor::from_vec(ramp(rows * n, 2.0, 11), (rows, n), &dev).unwrap();
+                let run = |fused: bool| -> Vec<Vec<f32>> {
+                    let y = match (fused, relu6) {
+                        (true, false) => linear_relu(&x, &w, &b).unwrap(),
+                        (true, true) => linear_relu6(&x, &w, &b).unwrap(),
+                        (false, false) => linear_ops(&x, &w, Some(&b)).unwrap().relu().unwrap(),
+                        (false, true) => linear_ops(&x, &w, Some(&b))
+                            .unwrap()
+                            .clamp(0f32, 6f32)
+                            .unwrap(),
+                    };
+                    let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+                    let flat =
+                        |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+                    vec![
+                        flat(&y),
+                        flat(g.get(&x).unwrap()),
+                        flat(g.get(&w).unwrap()),
+                        flat(g.get(&b).unwrap()),
+                    ]
+                };
+                let (ours, theirs) = (run(true), run(false));
+                let case = format!("{rows}×{k}→{n}, ReLU6 {relu6}");
+                assert!(ours[0].contains(&0.0) && ours[0].iter().any(|&v| v > 0.0));
+                if rows > 5 {
+                    assert_eq!(ours[0].contains(&6.0), relu6, "{case}: the upper bound");
+                }
+                assert_eq!(ours[0], theirs[0], "{case}: value");
+                for (kind, what) in ["dx", "dw", "db"].iter().enumerate() {
+                    let want = &theirs[kind + 1];
+                    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+                    for (i, (p, q)) in ours[kind + 1].iter().zip(want).enumerate() {
+                        assert!(
+                            (p - q).abs() <= 1e-5 * scale,
+                            "{case}: {what}[{i}]: {p} vs {q}"
+                        );
+                    }
                 }
             }
         }
+
         // the gradient against finite differences, away from the ReLU's kink
         let (rows, k, n) = (3usize, 4usize, 5usize);
         let x0: Vec<f32> = (0..rows * k)

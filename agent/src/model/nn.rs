@@ -180,21 +180,38 @@ impl Dropout {
 
     /// `x` with dropout applied in a training pass; `x` itself otherwise.
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        match self.mask(x.shape(), x.dtype(), x.device())? {
+            Some(mask) => x.mul(&mask),
+            None => Ok(x.clone()),
+        }
+    }
+
+    /// The mask [`Dropout::apply`] multiplies a tensor of `shape` by (0 or `1 / (1 − p)`, drawn
+    /// in row-major order), or `None` outside a training pass: for a kernel that applies the
+    /// dropout itself (the fused attention's probabilities).
+    pub fn mask(
+        &self,
+        shape: impl Into<candle_core::Shape>,
+        dtype: DType,
+        device: &candle_core::Device,
+    ) -> Result<Option<Tensor>> {
         if self.p <= 0.0 {
-            return Ok(x.clone());
+            return Ok(None);
         }
         let mut guard = self.rng.lock().unwrap_or_else(|e| e.into_inner());
         let Some(rng) = guard.as_mut() else {
-            return Ok(x.clone());
+            return Ok(None);
         };
+        let shape = shape.into();
         let scale = (1.0 / (1.0 - self.p)) as f32;
         let p = self.p;
-        let mask: Vec<f32> = (0..x.elem_count())
+        let mask: Vec<f32> = (0..shape.elem_count())
             .map(|_| if rng.gen_bool(p) { 0.0 } else { scale })
             .collect();
         drop(guard);
-        let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
-        x.mul(&mask)
+        Ok(Some(
+            Tensor::from_vec(mask, shape, device)?.to_dtype(dtype)?,
+        ))
     }
 }
 
@@ -321,38 +338,65 @@ impl Attention {
         self.forward_keyed(q, &self.keys_values(kv)?, bias)
     }
 
-    /// The keys and values of `kv: [b, nk, d]`, split into heads (`[b, heads, nk, h/heads]`
-    /// each): what [`Attention::forward_keyed`] reads, so that a sequence attended to by many
+    /// The keys and values of `kv: [b, nk, d]` (`[b, nk, 2h]`: each key row, then its value
+    /// row): what [`Attention::forward_keyed`] reads, so that a sequence attended to by many
     /// queries (an episode's instruction) is projected once.
     pub fn keys_values(&self, kv: &Tensor) -> Result<Keys> {
-        Ok(Keys {
-            k: self.split(&self.key.forward(kv)?)?,
-            v: self.split(&self.value.forward(kv)?)?,
-        })
+        let kv = Tensor::cat(&[self.key.forward(kv)?, self.value.forward(kv)?], D::Minus1)?;
+        Ok(Keys { kv })
     }
 
-    /// [`Attention::forward`] on keys and values from [`Attention::keys_values`].
+    /// [`Attention::forward`] on keys and values from [`Attention::keys_values`]: the fused
+    /// kernel ([`super::kernels::attention`]) on the CPU, else candle's ops
+    /// ([`Attention::attend_ops`]); attention dropout's mask is drawn the same way for both.
     pub fn forward_keyed(&self, q: &Tensor, keys: &Keys, bias: Option<&Tensor>) -> Result<Tensor> {
         let (b, nq, _) = q.dims3()?;
-        let qh = self.split(&self.query.forward(q)?)?;
-        let (kh, vh) = (&keys.k, &keys.v);
+        let nk = keys.kv.dim(1)?;
+        let q = self.query.forward(q)?;
+        let drop = self
+            .dropout
+            .mask((b, self.heads, nq, nk), q.dtype(), q.device())?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        match super::kernels::attention(&q, &keys.kv, bias, drop.clone(), self.heads, scale as f32)?
+        {
+            Some(y) => Ok(y),
+            None => self.attend_ops(&q, keys, bias, drop.as_ref()),
+        }
+    }
+
+    /// The attention of projected queries `q: [b, nq, h]` from candle's ops (the fused
+    /// kernel's reference, and the form for other dtypes and devices).
+    pub fn attend_ops(
+        &self,
+        q: &Tensor,
+        keys: &Keys,
+        bias: Option<&Tensor>,
+        drop: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (b, nq, h) = q.dims3()?;
+        let qh = self.split(q)?;
+        let kh = self.split(&keys.kv.narrow(D::Minus1, 0, h)?)?;
+        let vh = self.split(&keys.kv.narrow(D::Minus1, h, h)?)?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let mut logits = (qh.matmul(&kh.t()?)? * scale)?;
         if let Some(bias) = bias {
             logits = logits.broadcast_add(bias)?;
         }
-        let att = self.dropout.apply(&softmax(&logits, D::Minus1)?)?;
-        att.matmul(vh)?
+        let mut att = softmax(&logits, D::Minus1)?;
+        if let Some(m) = drop {
+            att = att.mul(m)?;
+        }
+        att.matmul(&vh)?
             .transpose(1, 2)?
             .reshape((b, nq, self.heads * self.head_dim))
     }
 }
 
-/// An attention layer's keys and values of one key sequence, split into heads.
+/// An attention layer's keys and values of one key sequence, `[b, nk, 2h]` (each key row,
+/// then its value row).
 #[derive(Debug, Clone)]
 pub struct Keys {
-    k: Tensor,
-    v: Tensor,
+    kv: Tensor,
 }
 
 /// Attention + output dense + dropout + residual LayerNorm (`attention.self` /
@@ -764,6 +808,52 @@ mod tests {
                 .to_scalar::<f32>()
                 .unwrap();
             assert!(s > 0.0, "{name}: zero gradient");
+        }
+    }
+
+    /// The fused attention kernel gives what the op-built form gives, under a key mask and in a
+    /// training pass with attention dropout, whose masks both draw in the same order.
+    #[test]
+    fn attention_through_the_kernel_equals_the_op_built_form() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let drop = Dropout::new(0.3);
+        let attn = Attention::new(vb.pp("a"), 16, 4, 12, &drop).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 16), &dev).unwrap();
+        let kv = Tensor::randn(0f32, 1.0, (2, 7, 12), &dev).unwrap();
+        let mask = additive_mask(
+            &Tensor::from_vec(
+                vec![1f32, 1., 1., 1., 0., 0., 0., 1., 1., 1., 1., 1., 1., 0.],
+                (2, 7),
+                &dev,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let keys = attn.keys_values(&kv).unwrap();
+        for seed in [None, Some(5u64)] {
+            let run = |fused: bool| {
+                let _guard = seed.map(|s| drop.train(s));
+                if fused {
+                    attn.forward_keyed(&x, &keys, Some(&mask)).unwrap()
+                } else {
+                    let q = attn.query.forward(&x).unwrap();
+                    let m = drop.mask((2, 4, 5, 7), DType::F32, &dev).unwrap();
+                    assert_eq!(m.is_some(), seed.is_some());
+                    attn.attend_ops(&q, &keys, Some(&mask), m.as_ref()).unwrap()
+                }
+            };
+            let (a, b) = (run(true), run(false));
+            let d = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-6, "dropout seed {seed:?}: {d}");
         }
     }
 

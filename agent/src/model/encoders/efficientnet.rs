@@ -28,6 +28,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{build_frozen, EncoderError, Normalisation, RgbDims, RgbEncoder, RgbFeatures};
+use crate::model::kernels;
 
 /// BatchNorm ε of the TF EfficientNet checkpoints.
 pub const BN_EPS: f64 = 1e-3;
@@ -88,7 +89,7 @@ fn batch_norm(vb: VarBuilder, c: usize) -> Result<(Tensor, Tensor)> {
 /// A 1×1 convolution with folded BatchNorm, on NHWC input.
 #[derive(Debug, Clone)]
 struct Pointwise {
-    /// `[in, out]`
+    /// `[out, in]`, BatchNorm's scale folded in
     w: Tensor,
     /// `[out]`
     b: Tensor,
@@ -108,21 +109,20 @@ impl Pointwise {
             .get((cout, cin, 1, 1), &format!("{conv}.weight"))?
             .reshape((cout, cin))?;
         let (scale, shift) = batch_norm(vb.pp(bn), cout)?;
-        let w = w.broadcast_mul(&scale.unsqueeze(1)?)?.t()?.contiguous()?;
+        let w = w.broadcast_mul(&scale.unsqueeze(1)?)?.contiguous()?;
         Ok(Pointwise { w, b: shift, relu6 })
     }
 }
 
 impl Module for Pointwise {
-    /// `[n, h, w, in]` → `[n, h, w, out]`
+    /// `[n, h, w, in]` → `[n, h, w, out]`: one product with the bias and the ReLU6 in its own
+    /// pass ([`kernels::linear_relu6`]).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, h, w, c) = x.dims4()?;
-        let y = x
-            .reshape((n * h * w, c))?
-            .matmul(&self.w)?
-            .broadcast_add(&self.b)?;
-        let y = if self.relu6 { y.clamp(0f32, 6f32)? } else { y };
-        y.reshape((n, h, w, ()))
+        if self.relu6 {
+            kernels::linear_relu6(x, &self.w, &self.b)
+        } else {
+            kernels::linear(x, &self.w, Some(&self.b))
+        }
     }
 }
 
@@ -383,7 +383,7 @@ impl Module for MbConv {
 /// EfficientNet-Lite0, frozen, with BatchNorm folded.
 #[derive(Debug, Clone)]
 pub struct EfficientNetLite0 {
-    /// `[3·3·3, 32]`: the stem conv as a matrix over (row, column, channel) taps, and `[32]`
+    /// `[32, 3·3·3]`: the stem conv as a matrix over (row, column, channel) taps, and `[32]`
     stem_w: Tensor,
     stem_b: Tensor,
     blocks: Vec<MbConv>,
@@ -401,8 +401,8 @@ impl EfficientNetLite0 {
         let (scale, shift) = batch_norm(vb.pp("_bn0"), 32)?;
         let stem_w = w
             .broadcast_mul(&scale.reshape((32, 1, 1, 1))?)?
-            .permute((2, 3, 1, 0))?
-            .reshape((27, 32))?
+            .permute((0, 2, 3, 1))?
+            .reshape((32, 27))?
             .contiguous()?;
         let blocks = BLOCKS
             .iter()
@@ -459,11 +459,12 @@ impl EfficientNetLite0 {
             Device::Cpu => images.contiguous()?.apply_op1_no_bwd(&StemIm2col)?,
             _ => Tensor::cat(&same_windows(&images.permute((0, 2, 3, 1))?, 3, 2)?, 3)?,
         };
-        cols.reshape((n * ho * wo, 27))?
-            .matmul(&self.stem_w)?
-            .broadcast_add(&self.stem_b)?
-            .clamp(0f32, 6f32)?
-            .reshape((n, ho, wo, 32))
+        kernels::linear_relu6(
+            &cols.reshape((n * ho * wo, 27))?,
+            &self.stem_w,
+            &self.stem_b,
+        )?
+        .reshape((n, ho, wo, 32))
     }
 
     /// Runs the network: `images` `[n, 3, H, W]` → (stage-5 map `[n, H/16, W/16, 112]`,
