@@ -44,6 +44,10 @@ pub struct BenchModelArgs {
     untrained: bool,
     #[arg(long, default_value_t = 5)]
     iters: usize,
+    /// Leave out the table of fused kernels against the forms they replace (for a profile of
+    /// the model's rows alone).
+    #[arg(long)]
+    no_kernel_table: bool,
 }
 
 fn ms(t: Instant, n: usize) -> f64 {
@@ -173,7 +177,9 @@ pub fn bench_models(a: BenchModelArgs) -> Result<ExitCode> {
         let cfg = Config::load(c)?;
         bench_model(&cfg, &c.display().to_string(), &data, a.untrained, a.iters)?;
     }
-    bench_kernels(4 * a.iters.max(1), 5, 8_000_000)?;
+    if !a.no_kernel_table {
+        bench_kernels(4 * a.iters.max(1), 5, 8_000_000)?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 
