@@ -356,17 +356,21 @@ impl Attention {
         let drop = self
             .dropout
             .mask((b, self.heads, nq, nk), q.dtype(), q.device())?;
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        match super::kernels::attention(&q, &keys.kv, bias, drop.clone(), self.heads, scale as f32)?
-        {
+        let scale = self.scale() as f32;
+        match super::kernels::attention(&q, &keys.kv, bias, drop.clone(), self.heads, scale)? {
             Some(y) => Ok(y),
             None => self.attend_ops(&q, keys, bias, drop.as_ref()),
         }
     }
 
+    /// The logits' scale, `1 / √(head width)`.
+    fn scale(&self) -> f64 {
+        1.0 / (self.head_dim as f64).sqrt()
+    }
+
     /// The attention of projected queries `q: [b, nq, h]` from candle's ops (the fused
     /// kernel's reference, and the form for other dtypes and devices).
-    pub fn attend_ops(
+    fn attend_ops(
         &self,
         q: &Tensor,
         keys: &Keys,
@@ -377,8 +381,7 @@ impl Attention {
         let qh = self.split(q)?;
         let kh = self.split(&keys.kv.narrow(D::Minus1, 0, h)?)?;
         let vh = self.split(&keys.kv.narrow(D::Minus1, h, h)?)?;
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let mut logits = (qh.matmul(&kh.t()?)? * scale)?;
+        let mut logits = (qh.matmul(&kh.t()?)? * self.scale())?;
         if let Some(bias) = bias {
             logits = logits.broadcast_add(bias)?;
         }
@@ -844,15 +847,7 @@ mod tests {
                     attn.attend_ops(&q, &keys, Some(&mask), m.as_ref()).unwrap()
                 }
             };
-            let (a, b) = (run(true), run(false));
-            let d = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = crate::model::kernels::max_abs_diff(&run(true), &run(false));
             assert!(d < 1e-6, "dropout seed {seed:?}: {d}");
         }
     }

@@ -592,7 +592,7 @@ pub fn attention(
     heads: usize,
     scale: f32,
 ) -> Result<Option<Tensor>> {
-    let fits = |t: &Tensor| super::fused(t) && t.rank() >= 1;
+    let fits = super::fused;
     if !(fits(q) && fits(kv) && bias.is_none_or(fits) && drop.as_ref().is_none_or(fits)) {
         return Ok(None);
     }
