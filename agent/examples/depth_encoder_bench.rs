@@ -1,6 +1,7 @@
 //! Per-call times of the depth encoder (default config, fresh weights) over 12 random 128²
 //! views: the forward alone and forward + backward, medians and 10th percentiles of `N` calls
-//! (docs/PERFORMANCE.md, session 24). The allocator is set as `stbooster`'s `main` sets it.
+//! (docs/PERFORMANCE.md, session 24). The allocator and candle's
+//! element-wise threads are set as `stbooster`'s `main` sets them.
 //!
 //!     cargo run --example depth_encoder_bench -- [N]     # N = 300 by default
 
@@ -22,6 +23,10 @@ fn main() -> anyhow::Result<()> {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+    // and candle's element-wise maps on the calling thread, as `main` runs them
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     let n: usize = match std::env::args().nth(1) {
         Some(s) => s.parse().map_err(|e| anyhow::anyhow!("N = {s:?}: {e}"))?,

@@ -142,9 +142,27 @@ fn one_blas_thread() {
     }
 }
 
+/// candle 0.11 runs each element-wise map over 64 Ki elements or more on its own "barrier
+/// pool" (`CANDLE_NUM_THREADS` − 1 threads beside the caller, default: the rayon count), whose
+/// threads spin for 25 000 rounds after every such map before they sleep. On 2 cores that spin
+/// takes a core from the rayon pool that `gemm` and this crate's kernels run on, between every
+/// product and the map after it: with the pool, `bench-model`'s training step took 1.56× and
+/// the text encoder 1.32× their time without it, in the same interleaved rounds
+/// (docs/PERFORMANCE.md, session 26). The maps this model still leaves to candle are small
+/// beside its products, so they run on the calling thread alone: `CANDLE_NUM_THREADS=1`, no
+/// pool thread, unless the user sets the count. The values are the same either way (each
+/// element is computed alone; the pool only splits the range).
+fn no_elementwise_pool() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // before any thread of this process exists, so nothing reads the environment meanwhile
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
     one_blas_thread();
+    no_elementwise_pool();
     let cli = Cli::parse();
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| cli.log.clone());
     tracing_subscriber::fmt()
