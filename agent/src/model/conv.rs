@@ -16,6 +16,8 @@
 //!
 //! Other dtypes and devices fall back to candle's `conv2d` around two transposes.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -44,6 +46,15 @@ impl Window {
         (o * self.stride + t)
             .checked_sub(self.pad)
             .filter(|&i| i < n)
+    }
+
+    /// The taps `lo..hi` of output `o` that fall inside a side of `n` (`lo ≥ hi` when none).
+    #[inline(always)]
+    fn inside(&self, o: usize, n: usize) -> (usize, usize) {
+        let start = o * self.stride;
+        let lo = self.pad.saturating_sub(start).min(self.k);
+        let hi = (n + self.pad).saturating_sub(start).min(self.k);
+        (lo, hi)
     }
 
     fn sizes(&self, h: usize, w: usize) -> Result<(usize, usize)> {
@@ -76,29 +87,45 @@ impl CustomOp1 for Im2col {
         let (ho, wo) = win.sizes(h, w)?;
         let k = win.k;
         let taps = k * k * c;
-        let mut out = vec![0f32; n * ho * wo * taps];
-        if !out.is_empty() {
+        // every element written once, the padding's zeros included: no memset of the whole
+        // buffer first (nine times the input for a 3×3 window)
+        let len = n * ho * wo * taps;
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        if len > 0 {
             // one task per output row of one image
-            out.par_chunks_mut(wo * taps)
+            out.spare_capacity_mut()
+                .par_chunks_mut(wo * taps)
                 .enumerate()
                 .for_each(|(row, orow)| {
                     let (ni, oy) = (row / ho, row % ho);
                     for ky in 0..k {
-                        let Some(iy) = win.tap(oy, ky, h) else {
-                            continue;
-                        };
-                        let line = &x[(ni * h + iy) * w * c..][..w * c];
+                        let line = win
+                            .tap(oy, ky, h)
+                            .map(|iy| &x[(ni * h + iy) * w * c..][..w * c]);
                         for ox in 0..wo {
                             let dst = &mut orow[ox * taps + ky * k * c..][..k * c];
-                            for kx in 0..k {
-                                if let Some(ix) = win.tap(ox, kx, w) {
-                                    dst[kx * c..(kx + 1) * c]
-                                        .copy_from_slice(&line[ix * c..(ix + 1) * c]);
-                                }
+                            let Some(line) = line else {
+                                dst.fill(MaybeUninit::new(0.0));
+                                continue;
+                            };
+                            // the taps inside the map are consecutive pixels of one line: one
+                            // copy for them, zeros for the padding on either side
+                            let (lo, hi) = win.inside(ox, w);
+                            dst[..lo * c].fill(MaybeUninit::new(0.0));
+                            if lo < hi {
+                                let ix = ox * win.stride + lo - win.pad;
+                                write_copy(
+                                    &mut dst[lo * c..hi * c],
+                                    &line[ix * c..][..(hi - lo) * c],
+                                );
                             }
+                            dst[hi.max(lo) * c..].fill(MaybeUninit::new(0.0));
                         }
                     }
                 });
+            // SAFETY: the rows cover all `len` elements, and every (row, ky, ox, kx) tap of c
+            // values was written above, with the input's values or with zeros
+            unsafe { out.set_len(len) };
         }
         Ok((CpuStorage::F32(out), Shape::from((n, ho, wo, taps))))
     }
@@ -112,6 +139,15 @@ impl CustomOp1 for Im2col {
         };
         Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&back)?))
     }
+}
+
+/// `dst` ← `src` (equal lengths), for the spare capacity of a vector being filled.
+#[inline(always)]
+fn write_copy(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    let n = dst.len().min(src.len());
+    // SAFETY: both hold at least n values; a shared and a unique borrow do not overlap, and
+    // `MaybeUninit<f32>` has f32's layout
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<f32>(), n) };
 }
 
 /// The adjoint of [`Im2col`]: `[n, ho, wo, k·k·c]` → `[n, h, w, c]`, each input pixel the sum of
@@ -174,6 +210,77 @@ impl CustomOp1 for Col2im {
     }
 }
 
+/// `[cout, cin, k, k]` → `[cout, k·k·cin]`: a convolution weight's rows in [`Im2col`]'s
+/// (row, column, channel) tap order, in one pass per output channel. candle's `permute` then
+/// `contiguous` walked a four-dimensional strided index per element for the same copy, at every
+/// forward (about 6% of the depth encoder's samples); its backward is [`ChannelOrder`], which
+/// gives the weight's gradient contiguous in the weight's own layout.
+#[derive(Debug, Clone, Copy)]
+pub struct TapOrder;
+
+impl CustomOp1 for TapOrder {
+    fn name(&self) -> &'static str {
+        "conv-weight-tap-order"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let wt = f32_data(storage, layout, self.name())?;
+        let (cout, cin, kh, kw) = layout.shape().dims4()?;
+        let taps = kh * kw;
+        let mut out = Vec::with_capacity(wt.len());
+        for row in wt.chunks_exact(cin * taps) {
+            for t in 0..taps {
+                out.extend((0..cin).map(|c| row[c * taps + t]));
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((cout, taps * cin))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (_, cin, kh, kw) = arg.dims4()?;
+        let back = ChannelOrder { cin, kh, kw };
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&back)?))
+    }
+}
+
+/// The inverse of [`TapOrder`]: `[cout, kh·kw·cin]` → `[cout, cin, kh, kw]`.
+#[derive(Debug, Clone, Copy)]
+pub struct ChannelOrder {
+    pub cin: usize,
+    pub kh: usize,
+    pub kw: usize,
+}
+
+impl CustomOp1 for ChannelOrder {
+    fn name(&self) -> &'static str {
+        "conv-weight-channel-order"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_data(storage, layout, self.name())?;
+        let (cout, width) = layout.shape().dims2()?;
+        let (cin, taps) = (self.cin, self.kh * self.kw);
+        if width != cin * taps {
+            candle_core::bail!(
+                "{}: rows of {width} for a [{cout}, {cin}, {}, {}] weight",
+                self.name(),
+                self.kh,
+                self.kw
+            );
+        }
+        let mut out = Vec::with_capacity(g.len());
+        for row in g.chunks_exact(width) {
+            for c in 0..cin {
+                out.extend((0..taps).map(|t| row[t * cin + c]));
+            }
+        }
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((cout, cin, self.kh, self.kw)),
+        ))
+    }
+}
+
 /// A convolution of NHWC `x` (`[n, h, w, cin]`) with a candle-layout `weight` (`[cout, cin, k,
 /// k]`) and optional `bias` (`[cout]`), `pad` zeros on every side: `[n, ho, wo, cout]`, with
 /// gradients for all three. im2col + one linear map on the CPU for `f32`; candle's `conv2d`
@@ -227,10 +334,7 @@ fn conv(
         };
         let rows = cols.reshape((n * ho * wo, cin * kh * kw))?;
         // the weight's rows in the columns' (row, column, channel) tap order
-        let wmat = weight
-            .permute((0, 2, 3, 1))?
-            .contiguous()?
-            .reshape((cout, kh * kw * cin))?;
+        let wmat = weight.contiguous()?.apply_op1(TapOrder)?;
         let y = match (bias, relu) {
             (Some(b), true) => kernels::linear_relu(&rows, &wmat, b)?,
             (b, false) => kernels::linear(&rows, &wmat, b)?,
@@ -392,6 +496,39 @@ mod tests {
         }
         .sizes(4, 4)
         .is_err());
+    }
+
+    #[test]
+    fn the_tap_order_is_candles_permute_and_its_inverse_gives_the_weight_back() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (5, 3, 3, 2), &dev).unwrap();
+        let ours = w.apply_op1(TapOrder).unwrap();
+        let theirs = w
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .reshape((5, 18))
+            .unwrap();
+        assert_eq!(ours.dims(), &[5, 18]);
+        assert_eq!(max_abs_diff(&ours, &theirs), 0.0);
+        let back = ChannelOrder {
+            cin: 3,
+            kh: 3,
+            kw: 2,
+        };
+        let again = ours.apply_op1_no_bwd(&back).unwrap();
+        assert_eq!(again.dims(), w.dims());
+        assert_eq!(max_abs_diff(&again, &w), 0.0);
+        let err = Tensor::zeros((5, 17), DType::F32, &dev)
+            .unwrap()
+            .apply_op1_no_bwd(&back)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("rows of 17 for a [5, 3, 3, 2] weight"),
+            "{err}"
+        );
     }
 
     #[test]

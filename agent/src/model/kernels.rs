@@ -624,7 +624,10 @@ pub fn layer_norm_ops(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Te
 /// `x · wᵀ` for `x` of `m` rows of `k` and `w: [n, k]` (both contiguous): the call into `gemm`
 /// that candle's `x.matmul(&w.t())` makes, so the same bits.
 fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
-    let mut dst = vec![0f32; m * n];
+    // not zero-filled: with `read_dst` false, gemm writes every element without reading it
+    // (its `alpha` is set to zero and the micro-kernels store `beta · acc`), so a memset of
+    // each output (3.6% of a training step's samples) bought nothing
+    let mut dst = Vec::with_capacity(m * n);
     let threads = rayon::current_num_threads();
     let parallelism = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
@@ -632,9 +635,11 @@ fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
         gemm::Parallelism::None
     };
     if m > 0 && n > 0 && k > 0 && x.len() >= m * k && w.len() >= n * k {
-        // SAFETY: dst holds m·n values written with row stride n; x holds m rows of k (row
-        // stride k); w holds n rows of k, read as the k×n matrix wᵀ (row stride 1, column
-        // stride k). Every index stays inside the three slices (checked just above).
+        // SAFETY: dst's allocation holds m·n values, written with row stride n, each once,
+        // before `set_len` makes them the vector's (gemm reads none of them: `read_dst` is
+        // false); x holds m rows of k (row stride k); w holds n rows of k, read as the k×n
+        // matrix wᵀ (row stride 1, column stride k). Every index stays inside the three
+        // allocations (checked just above).
         unsafe {
             gemm::gemm(
                 m,
@@ -657,7 +662,10 @@ fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
                 false,
                 parallelism,
             );
+            dst.set_len(m * n);
         }
+    } else {
+        dst.resize(m * n, 0.0);
     }
     dst
 }

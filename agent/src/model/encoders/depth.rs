@@ -12,8 +12,9 @@
 //! Input: `[n, 1, H', W']` depth in metres divided by 10 (so in `[0, 1]`); [`DepthEncoder::encode_metres`]
 //! takes the panorama layout `[n, H', W']` in metres.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{conv2d, Conv2d, Conv2dConfig, VarBuilder};
+use rayon::prelude::*;
 
 use crate::model::nn::{linear, Linear};
 use serde::{Deserialize, Serialize};
@@ -100,6 +101,53 @@ fn conv_nhwc(conv: &Conv2d, x: &Tensor, stride: usize, pad: usize) -> Result<Ten
     conv2d_nhwc(x, conv.weight(), conv.bias(), stride, pad)
 }
 
+/// Depth in metres `[n, H, W]` → the stem's patches `[n·(H/p)·(W/p), p·p]` of
+/// `clamp(d, 0, 10) / 10`, patch by patch in (row, column) order, edge pixels beyond a whole
+/// patch dropped: what `clamp`, the division, and [`DepthEncoder::patchify`]'s five-dimensional
+/// permute give, with the same bits (candle's `maximum`, `minimum` and `affine` expressions), in
+/// one pass where those took four and a strided copy.
+#[derive(Debug, Clone, Copy)]
+struct MetrePatches {
+    p: usize,
+}
+
+impl CustomOp1 for MetrePatches {
+    fn name(&self) -> &'static str {
+        "depth-metre-patches"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = kernels::f32_data(storage, layout, self.name())?;
+        let (n, h, w) = layout.shape().dims3()?;
+        let p = self.p.max(1);
+        let (gh, gw) = (h / p, w / p);
+        // candle's `x / 10.0` is `affine(1 / 10, 0)`: `v * mul + add` in f32
+        let (mul, add) = ((1.0f64 / 10.0) as f32, 0f32);
+        let scale = |v: f32| {
+            let v = if v < 0.0 { 0.0 } else { v }; // maximum(v, 0)
+            let v = if v > 10.0 { 10.0 } else { v }; // minimum(v, 10)
+            v * mul + add
+        };
+        let row = gw * p * p;
+        let mut out = vec![0f32; n * gh * row];
+        if row > 0 {
+            // one task per row of patches of one view
+            out.par_chunks_mut(row).enumerate().for_each(|(r, dst)| {
+                let (img, gy) = (r / gh, r % gh);
+                for (gx, patch) in dst.chunks_exact_mut(p * p).enumerate() {
+                    for (py, line) in patch.chunks_exact_mut(p).enumerate() {
+                        let src = &d[(img * h + gy * p + py) * w + gx * p..][..p];
+                        for (o, &v) in line.iter_mut().zip(src) {
+                            *o = scale(v);
+                        }
+                    }
+                }
+            });
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n * gh * gw, p * p))))
+    }
+}
+
 /// The depth CNN, trainable.
 #[derive(Debug, Clone)]
 pub struct DepthEncoder {
@@ -159,17 +207,23 @@ impl DepthEncoder {
         let (n, _, h, w) = x.dims4()?;
         let p = self.cfg.stem_patch.max(1);
         let (gh, gw) = (h / p, w / p);
-        let c = self.cfg.channels[0];
-        let weight = self.stem.weight().reshape((c, p * p))?;
         let patches = x
             .narrow(2, 0, gh * p)?
             .narrow(3, 0, gw * p)?
             .reshape((n, gh, p, gw, p))?
             .permute((0, 1, 3, 2, 4))?
             .reshape((n * gh * gw, p * p))?;
+        self.stem(&patches, (n, gh, gw))
+    }
+
+    /// The stem's product and ReLU over its patches `[n·gh·gw, p·p]`: `[n, gh, gw, C]`.
+    fn stem(&self, patches: &Tensor, (n, gh, gw): (usize, usize, usize)) -> Result<Tensor> {
+        let p = self.cfg.stem_patch.max(1);
+        let c = self.cfg.channels[0];
+        let weight = self.stem.weight().reshape((c, p * p))?;
         let y = match self.stem.bias() {
-            Some(b) => kernels::linear_relu(&patches, &weight, b)?,
-            None => kernels::linear(&patches, &weight, None)?.relu()?,
+            Some(b) => kernels::linear_relu(patches, &weight, b)?,
+            None => kernels::linear(patches, &weight, None)?.relu()?,
         };
         y.reshape((n, gh, gw, c))
     }
@@ -181,7 +235,12 @@ impl DepthEncoder {
             candle_core::bail!("depth input must be [n, 1, H, W], got {:?}", depth.dims());
         }
         // NHWC from the stem on: each convolution's product is the next one's input
-        let mut x = self.patchify(depth)?;
+        self.blocks_from(self.patchify(depth)?)
+    }
+
+    /// The residual blocks, the pooling and the projection over the stem's NHWC map.
+    fn blocks_from(&self, stem: Tensor) -> Result<DepthFeatures> {
+        let mut x = stem;
         for b in &self.blocks {
             x = b.forward_nhwc(&x)?;
         }
@@ -195,8 +254,17 @@ impl DepthEncoder {
 
     /// `depth`: the panorama's `f32 [n, H', W']` in metres (clipped to [0, 10] here).
     pub fn encode_metres(&self, depth: &Tensor) -> Result<DepthFeatures> {
-        let x = (depth.clamp(0f32, 10f32)? / 10.0)?.unsqueeze(1)?;
-        self.forward(&x)
+        let p = self.cfg.stem_patch.max(1);
+        let fast = depth.dtype() == DType::F32 && matches!(depth.device(), Device::Cpu);
+        if !fast || depth.rank() != 3 || depth.track_op() {
+            let x = (depth.clamp(0f32, 10f32)? / 10.0)?.unsqueeze(1)?;
+            return self.forward(&x);
+        }
+        // the clip, the scale and the stem's patches in one pass (a depth image is data, never
+        // a variable, so the op needs no backward; a tracked one takes the path above)
+        let (n, h, w) = depth.dims3()?;
+        let patches = depth.contiguous()?.apply_op1_no_bwd(&MetrePatches { p })?;
+        self.blocks_from(self.stem(&patches, (n, h / p, w / p))?)
     }
 }
 
@@ -205,7 +273,6 @@ mod tests {
     use super::super::test_util::assert_all_gradients;
     use super::*;
     use crate::model::kernels::max_abs_diff;
-    use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
     /// The default-sized encoder over `vm`'s fresh variables, on the CPU.
@@ -248,6 +315,36 @@ mod tests {
             .unwrap();
         assert_eq!(ours.dims(), &[2, 4, 3, 16]);
         assert!(max_abs_diff(&ours, &reference) < 1e-5);
+    }
+
+    #[test]
+    fn the_one_pass_metre_patches_give_the_clip_and_scale_path_bit_for_bit() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = default_encoder(&vm);
+        // beyond both ends of the clip, and sides that leave edge pixels outside a whole patch
+        let d = Tensor::rand(-3f32, 14.0, (3, 34, 29), &dev).unwrap();
+        let ours = enc.encode_metres(&d).unwrap();
+        let x = (d.clamp(0f32, 10f32).unwrap() / 10.0)
+            .unwrap()
+            .unsqueeze(1)
+            .unwrap();
+        let theirs = enc.forward(&x).unwrap();
+        assert_eq!(ours.map.dims(), theirs.map.dims());
+        assert_eq!(max_abs_diff(&ours.map, &theirs.map), 0.0);
+        assert_eq!(max_abs_diff(&ours.global, &theirs.global), 0.0);
+        // and the variables' gradients through both
+        let grads = |f: &DepthFeatures| {
+            (f.global.sqr().unwrap().sum_all().unwrap() + f.map.sum_all().unwrap())
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        let (go, gt) = (grads(&ours), grads(&theirs));
+        for (name, v) in vm.data().lock().unwrap().iter() {
+            let (a, b) = (go.get(v).unwrap(), gt.get(v).unwrap());
+            assert_eq!(max_abs_diff(a, b), 0.0, "{name}");
+        }
     }
 
     /// The encoder as it was before the NHWC convolutions (candle's NCHW `conv2d` layers).
