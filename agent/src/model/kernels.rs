@@ -701,13 +701,26 @@ fn linear_shape(lx: &Layout, n: usize) -> Shape {
     Shape::from(dims)
 }
 
-/// The gradients of `x` and `w` from `dy` (`[m, n]` as `grad`).
-fn linear_grads(x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+/// The gradients of `x` and `w` from `dy` (`[m, n]` as `grad`, returned as the third), each
+/// only where its tensor is tracked: an input that no variable reaches (the stem's depth
+/// patches, the frozen encoders' features) gets no product and no entry in candle's gradient
+/// store, which would have added it to a fresh zero tensor.
+type LinearGrads = (Option<Tensor>, Option<Tensor>, Tensor);
+
+fn linear_grads(x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<LinearGrads> {
     let (n, k) = w.dims2()?;
     let m = x.elem_count() / k.max(1);
     let g = grad.detach().contiguous()?.reshape((m, n))?;
-    let dx = g.matmul(&w.detach())?.reshape(x.shape())?;
-    let dw = g.t()?.matmul(&x.detach().reshape((m, k))?)?;
+    let dx = if x.track_op() {
+        Some(g.matmul(&w.detach())?.reshape(x.shape())?)
+    } else {
+        None
+    };
+    let dw = if w.track_op() {
+        Some(g.t()?.matmul(&x.detach().reshape((m, k))?)?)
+    } else {
+        None
+    };
     Ok((dx, dw, g))
 }
 
@@ -738,7 +751,7 @@ impl CustomOp2 for LinearOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = linear_grads(x, w, grad)?;
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, dw))
     }
 }
 
@@ -858,8 +871,12 @@ impl CustomOp3 for LinearBiasOp {
             None => grad,
         };
         let (dx, dw, g) = linear_grads(x, w, grad)?;
-        let db = g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        let db = if b.track_op() {
+            Some(g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
     }
 }
 
@@ -1438,6 +1455,39 @@ mod tests {
         let w = Tensor::zeros((4, 3), DType::F32, &dev).unwrap();
         let b = Tensor::zeros(5, DType::F32, &dev).unwrap();
         assert!(linear(&x, &w, Some(&b)).is_err());
+    }
+
+    #[test]
+    fn an_untracked_input_or_weight_gets_no_gradient_and_the_others_theirs() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (6, 5), &dev).unwrap();
+        let wv = Var::from_tensor(&Tensor::randn(0f32, 0.3, (4, 5), &dev).unwrap()).unwrap();
+        let bv = Var::from_tensor(&Tensor::randn(0f32, 0.3, 4, &dev).unwrap()).unwrap();
+        let xv = Var::from_tensor(&x).unwrap();
+        let w = wv.as_tensor().detach();
+        for relu in [false, true] {
+            let y = |x: &Tensor, w: &Tensor| {
+                if relu {
+                    linear_relu(x, w, &bv).unwrap()
+                } else {
+                    linear(x, w, Some(&bv)).unwrap()
+                }
+            };
+            let loss = |y: Tensor| y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            // the input is data: the weight and the bias get theirs, the input none
+            let data = loss(y(&x, &wv));
+            let all = loss(y(&xv, &wv));
+            assert!(data.get(&x).is_none(), "relu {relu}");
+            for v in [wv.as_tensor(), bv.as_tensor()] {
+                let (a, b) = (data.get(v).unwrap(), all.get(v).unwrap());
+                assert_eq!(max_abs_diff(a, b), 0.0, "relu {relu}");
+            }
+            // a frozen weight: the input gets its gradient, the weight none
+            let frozen = loss(y(&xv, &w));
+            assert!(frozen.get(&w).is_none(), "relu {relu}");
+            let (a, b) = (frozen.get(&xv).unwrap(), all.get(&xv).unwrap());
+            assert_eq!(max_abs_diff(a, b), 0.0, "relu {relu}");
+        }
     }
 
     #[test]
