@@ -443,7 +443,8 @@ pub fn bench_model(
             .get(target)?
             .neg()?;
         let loss = ((hsap + gah_loss(&out.gah, &gah_t)?)? + waypoint_loss(&logits, &wp_t)?)?;
-        Ok(loss.backward()?)
+        // as training runs it (train::state)
+        Ok(stbooster::model::kernels::backward(&loss)?)
     })?;
     let params: usize = agent.vars.all_vars().iter().map(|v| v.elem_count()).sum();
     println!(

@@ -239,7 +239,7 @@ impl CustomOp1 for TapOrder {
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (_, cin, kh, kw) = arg.dims4()?;
         let back = ChannelOrder { cin, kh, kw };
-        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&back)?))
+        kernels::to_side(arg, grad.contiguous()?.apply_op1_no_bwd(&back)?)
     }
 }
 

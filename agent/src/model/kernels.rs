@@ -21,7 +21,12 @@ use candle_core::{
 use rayon::prelude::*;
 
 mod attention;
+mod embedding;
+mod param_grads;
 pub use attention::attention;
+pub use embedding::embedding;
+pub use param_grads::backward;
+pub(crate) use param_grads::to_side;
 
 /// Elements per rayon task for the elementwise kernels (below two of these: one thread).
 const CHUNK: usize = 16 * 1024;
@@ -529,7 +534,7 @@ impl CustomOp3 for LayerNormOp {
         let dx = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
         let dw = packed.narrow(0, rows, 1)?.reshape(w.shape())?;
         let db = packed.narrow(0, rows + 1, 1)?.reshape(b.shape())?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        Ok((Some(dx), to_side(w, dw)?, to_side(b, db)?))
     }
 }
 
@@ -707,6 +712,14 @@ fn linear_shape(lx: &Layout, n: usize) -> Shape {
 /// store, which would have added it to a fresh zero tensor.
 type LinearGrads = (Option<Tensor>, Option<Tensor>, Tensor);
 
+/// [`to_side`] for a gradient that may not have been computed.
+fn side(input: &Tensor, grad: Option<Tensor>) -> Result<Option<Tensor>> {
+    match grad {
+        Some(g) => to_side(input, g),
+        None => Ok(None),
+    }
+}
+
 fn linear_grads(x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<LinearGrads> {
     let (n, k) = w.dims2()?;
     let m = x.elem_count() / k.max(1);
@@ -751,7 +764,7 @@ impl CustomOp2 for LinearOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = linear_grads(x, w, grad)?;
-        Ok((dx, dw))
+        Ok((dx, side(w, dw)?))
     }
 }
 
@@ -876,7 +889,7 @@ impl CustomOp3 for LinearBiasOp {
         } else {
             None
         };
-        Ok((dx, dw, db))
+        Ok((dx, side(w, dw)?, side(b, db)?))
     }
 }
 

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::model::checkpoint::{self, CheckpointError};
+use crate::model::kernels;
 
 /// Metadata key of the training state.
 pub const TRAIN_KEY: &str = "stbooster.train";
@@ -169,10 +170,11 @@ impl GradBatch {
         }
         let t = Instant::now();
         // a weight of 1 backpropagates the loss itself (bit for bit the single-loss step)
+        // the kernels' parameter gradients go straight to the store (kernels::backward)
         let g = if weight == 1.0 {
-            loss.backward()?
+            kernels::backward(loss)?
         } else {
-            (loss * weight)?.backward()?
+            kernels::backward(&(loss * weight)?)?
         };
         self.backward_s += t.elapsed().as_secs_f64();
         self.loss += weight * value;

@@ -24,6 +24,7 @@ use candle_nn::{embedding, Embedding, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::{load_into_varmap, CheckedSafetensors, EncoderError};
+use crate::model::kernels;
 use crate::model::nn::{additive_mask, BertLayer, LayerNorm};
 
 /// The sizes of a BERT encoder, as in a Hugging Face `config.json`.
@@ -240,11 +241,10 @@ impl BertEmbeddings {
             Some(t) => t.clone(),
             None => ids.zeros_like()?,
         };
-        let e = self
-            .word
-            .forward(ids)?
-            .broadcast_add(&self.position.forward(&pos)?)?
-            .add(&self.token_type.forward(&types)?)?;
+        // the lookups' backward writes each table's gradient once (kernels::embedding)
+        let e = kernels::embedding(self.word.embeddings(), ids)?
+            .broadcast_add(&kernels::embedding(self.position.embeddings(), &pos)?)?
+            .add(&kernels::embedding(self.token_type.embeddings(), &types)?)?;
         self.ln.forward(&e)
     }
 }

@@ -1,0 +1,163 @@
+//! The parameters' gradients handed straight from the kernels' backward to the gradient store,
+//! around candle's summation (issue 17).
+//!
+//! candle's backward adds every gradient an op gives it to the store's entry for that input,
+//! and an absent entry starts as a fresh zero tensor (`GradStore::or_insert`): so each
+//! parameter's gradient costs a memset and an add over the parameter's size on top of the
+//! product that computed it. For this model's 44 M parameters that is about 62 ms a training
+//! step on the project's 2-core machine, where PyTorch takes the first gradient as it is.
+//!
+//! [`backward`] runs candle's backward with a side store active on this thread. While it is,
+//! the kernels' backward gives the gradient of a *variable* weight, bias or gain to
+//! [`to_side`] rather than to candle: the first one is kept as it is, and later ones for the
+//! same variable (a layer used twice) are added to it in the order they come. At the end each is
+//! put into candle's store, added after the entry candle holds for the same variable, if an op
+//! outside these kernels gave it one. Called directly, candle's `Tensor::backward` works as
+//! before: with no side store active, [`to_side`] hands every gradient back to candle.
+//!
+//! The values are those of candle's summation, but for the sign of a zero (candle's `0 + g`
+//! turns a `-0` into `+0`) and, for a variable that these kernels and other ops both use, the
+//! order of the two sums.
+
+use std::cell::RefCell;
+use std::collections::hash_map::{Entry, HashMap};
+
+use candle_core::backprop::GradStore;
+use candle_core::{Result, Tensor, TensorId};
+
+/// Each variable's gradient so far, with the variable.
+type Side = HashMap<TensorId, (Tensor, Tensor)>;
+
+thread_local! {
+    static SIDE: RefCell<Option<Side>> = const { RefCell::new(None) };
+}
+
+/// Puts back the side store that was active before (none, unless a backward runs inside one).
+struct Restore(Option<Side>);
+
+impl Drop for Restore {
+    fn drop(&mut self) {
+        let before = self.0.take();
+        SIDE.with(|s| *s.borrow_mut() = before);
+    }
+}
+
+/// `loss.backward()`, with the kernels' parameter gradients passed by candle's zero-and-add
+/// (the module's doc): the same store of gradients.
+pub fn backward(loss: &Tensor) -> Result<GradStore> {
+    let before = SIDE.with(|s| s.borrow_mut().replace(Side::new()));
+    let _restore = Restore(before);
+    let mut grads = loss.backward()?;
+    let side = SIDE.with(|s| s.borrow_mut().take()).unwrap_or_default();
+    for (var, grad) in side.into_values() {
+        let sum = match grads.get(&var) {
+            Some(theirs) => (theirs + &grad)?,
+            None => grad,
+        };
+        grads.insert(&var, sum);
+    }
+    Ok(grads)
+}
+
+/// The gradient `grad` of `input` (an argument of a kernel's op), as the op's backward should
+/// return it to candle: `None` where it went to the active side store (`input` a variable, a
+/// store active on this thread), else `Some(grad)`.
+pub(crate) fn to_side(input: &Tensor, grad: Tensor) -> Result<Option<Tensor>> {
+    if !input.is_variable() {
+        return Ok(Some(grad));
+    }
+    SIDE.with(|s| {
+        let mut side = s.borrow_mut();
+        let Some(side) = side.as_mut() else {
+            return Ok(Some(grad));
+        };
+        match side.entry(input.id()) {
+            Entry::Occupied(mut e) => {
+                let sum = (&e.get().1 + &grad)?;
+                e.get_mut().1 = sum;
+            }
+            Entry::Vacant(e) => {
+                e.insert((input.clone(), grad));
+            }
+        }
+        Ok(None)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{layer_norm, linear, linear_relu, max_abs_diff};
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// A loss that uses one linear map twice, a LayerNorm, a bias-and-ReLU product, and the
+    /// same weight once more through a candle op outside the kernels.
+    fn loss(x: &Tensor, w: &Var, b: &Var, g: &Var, beta: &Var) -> Tensor {
+        let y = linear(x, w, Some(b)).unwrap();
+        let y = layer_norm(&y, g, beta, 1e-5).unwrap().unwrap();
+        let y2 = linear_relu(&y, w, b).unwrap();
+        let y3 = y2.matmul(&w.as_tensor().t().unwrap()).unwrap();
+        (y3.sqr().unwrap().sum_all().unwrap() + y.sum_all().unwrap()).unwrap()
+    }
+
+    #[test]
+    fn the_side_store_gives_candles_gradients_and_is_gone_afterwards() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 6), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f32, 0.3, (6, 6), &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.3, 6, &dev).unwrap()).unwrap();
+        let g = Var::from_tensor(&Tensor::randn(1f32, 0.1, 6, &dev).unwrap()).unwrap();
+        let beta = Var::from_tensor(&Tensor::randn(0f32, 0.1, 6, &dev).unwrap()).unwrap();
+        let l = loss(&x, &w, &b, &g, &beta);
+        let theirs = l.backward().unwrap();
+        let ours = backward(&l).unwrap();
+        for (name, v) in [
+            ("x", &x),
+            ("w", &w),
+            ("b", &b),
+            ("gain", &g),
+            ("beta", &beta),
+        ] {
+            let (a, t) = (ours.get(v).unwrap(), theirs.get(v).unwrap());
+            // the weight's three uses are summed in another order: within rounding
+            let tol = if name == "w" { 1e-5 } else { 0.0 };
+            assert!(max_abs_diff(a, t) <= tol, "{name}: {}", max_abs_diff(a, t));
+        }
+        SIDE.with(|s| assert!(s.borrow().is_none()));
+        // without the wrapper, the kernels hand every gradient to candle as before
+        let again = l.backward().unwrap();
+        assert_eq!(
+            max_abs_diff(again.get(&w).unwrap(), theirs.get(&w).unwrap()),
+            0.0
+        );
+    }
+
+    /// An op whose backward candle refuses (it has none).
+    struct NoBackward;
+
+    impl candle_core::CustomOp1 for NoBackward {
+        fn name(&self) -> &'static str {
+            "no-backward"
+        }
+
+        fn cpu_fwd(
+            &self,
+            s: &candle_core::CpuStorage,
+            l: &candle_core::Layout,
+        ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+            Ok((s.clone(), l.shape().clone()))
+        }
+    }
+
+    #[test]
+    fn a_failed_backward_leaves_no_side_store_active() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::ones((2, 3), candle_core::DType::F32, &dev).unwrap())
+            .unwrap();
+        let x = Tensor::ones((4, 3), candle_core::DType::F32, &dev).unwrap();
+        let y = linear(&x, &w, None).unwrap().apply_op1(NoBackward).unwrap();
+        let err = backward(&y.sum_all().unwrap()).unwrap_err().to_string();
+        assert!(err.contains("no-backward"), "{err}");
+        SIDE.with(|s| assert!(s.borrow().is_none()));
+    }
+}
