@@ -228,7 +228,8 @@ impl CustomOp1 for TapOrder {
         let (cout, cin, kh, kw) = layout.shape().dims4()?;
         let taps = kh * kw;
         let mut out = Vec::with_capacity(wt.len());
-        for row in wt.chunks_exact(cin * taps) {
+        // (a weight with no channel or no tap has no rows to reorder)
+        for row in wt.chunks_exact((cin * taps).max(1)).take(cout) {
             for t in 0..taps {
                 out.extend((0..cin).map(|c| row[c * taps + t]));
             }
@@ -269,7 +270,7 @@ impl CustomOp1 for ChannelOrder {
             );
         }
         let mut out = Vec::with_capacity(g.len());
-        for row in g.chunks_exact(width) {
+        for row in g.chunks_exact(width.max(1)).take(cout) {
             for c in 0..cin {
                 out.extend((0..taps).map(|t| row[t * cin + c]));
             }
@@ -529,6 +530,9 @@ mod tests {
             err.contains("rows of 17 for a [5, 3, 3, 2] weight"),
             "{err}"
         );
+        // an empty weight is an empty matrix, not a panic
+        let empty = Tensor::zeros((4, 0, 3, 3), DType::F32, &dev).unwrap();
+        assert_eq!(empty.apply_op1(TapOrder).unwrap().dims(), &[4, 0]);
     }
 
     #[test]
