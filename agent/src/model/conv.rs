@@ -229,7 +229,7 @@ impl CustomOp1 for TapOrder {
         let taps = kh * kw;
         let mut out = Vec::with_capacity(wt.len());
         // (a weight with no channel or no tap has no rows to reorder)
-        for row in wt.chunks_exact((cin * taps).max(1)).take(cout) {
+        for row in wt.chunks_exact((cin * taps).max(1)) {
             for t in 0..taps {
                 out.extend((0..cin).map(|c| row[c * taps + t]));
             }
@@ -270,7 +270,7 @@ impl CustomOp1 for ChannelOrder {
             );
         }
         let mut out = Vec::with_capacity(g.len());
-        for row in g.chunks_exact(width.max(1)).take(cout) {
+        for row in g.chunks_exact(width.max(1)) {
             for c in 0..cin {
                 out.extend((0..taps).map(|t| row[t * cin + c]));
             }

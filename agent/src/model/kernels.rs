@@ -709,18 +709,13 @@ fn linear_shape(lx: &Layout, n: usize) -> Shape {
 /// The gradients of `x` and `w` from `dy` (`[m, n]` as `grad`, returned as the third), each
 /// only where its tensor is tracked: an input that no variable reaches (the stem's depth
 /// patches, the frozen encoders' features) gets no product and no entry in candle's gradient
-/// store, which would have added it to a fresh zero tensor.
-type LinearGrads = (Option<Tensor>, Option<Tensor>, Tensor);
-
-/// [`to_side`] for a gradient that may not have been computed.
-fn side(input: &Tensor, grad: Option<Tensor>) -> Result<Option<Tensor>> {
-    match grad {
-        Some(g) => to_side(input, g),
-        None => Ok(None),
-    }
-}
-
-fn linear_grads(x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<LinearGrads> {
+/// store, which would have added it to a fresh zero tensor. A variable weight's gradient goes
+/// to the side store of [`backward`] when one is active ([`to_side`]).
+fn linear_grads(
+    x: &Tensor,
+    w: &Tensor,
+    grad: &Tensor,
+) -> Result<(Option<Tensor>, Option<Tensor>, Tensor)> {
     let (n, k) = w.dims2()?;
     let m = x.elem_count() / k.max(1);
     let g = grad.detach().contiguous()?.reshape((m, n))?;
@@ -730,7 +725,7 @@ fn linear_grads(x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<LinearGrads> {
         None
     };
     let dw = if w.track_op() {
-        Some(g.t()?.matmul(&x.detach().reshape((m, k))?)?)
+        to_side(w, g.t()?.matmul(&x.detach().reshape((m, k))?)?)?
     } else {
         None
     };
@@ -764,7 +759,7 @@ impl CustomOp2 for LinearOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = linear_grads(x, w, grad)?;
-        Ok((dx, side(w, dw)?))
+        Ok((dx, dw))
     }
 }
 
@@ -885,11 +880,11 @@ impl CustomOp3 for LinearBiasOp {
         };
         let (dx, dw, g) = linear_grads(x, w, grad)?;
         let db = if b.track_op() {
-            Some(g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?)
+            to_side(b, g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?)?
         } else {
             None
         };
-        Ok((dx, side(w, dw)?, side(b, db)?))
+        Ok((dx, dw, db))
     }
 }
 
