@@ -3,7 +3,9 @@
 //! (docs/PERFORMANCE.md, session 24). The allocator and candle's
 //! element-wise threads are set as `stbooster`'s `main` sets them.
 //!
-//!     cargo run --example depth_encoder_bench -- [N]     # N = 300 by default
+//!     cargo run --example depth_encoder_bench -- [N] [--forward]     # N = 300 by default
+//!
+//! `--forward` times the forward alone (for a profile of it).
 
 use std::time::Instant;
 
@@ -33,6 +35,7 @@ fn main() -> anyhow::Result<()> {
         None => 300,
     };
     let n = n.max(3);
+    let forward_only = std::env::args().any(|a| a == "--forward");
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let enc = DepthEncoder::new(
@@ -48,7 +51,7 @@ fn main() -> anyhow::Result<()> {
         forward.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let mut both = Vec::with_capacity(n / 3);
-    for _ in 0..n / 3 {
+    for _ in 0..if forward_only { 3 } else { n / 3 } {
         let t = Instant::now();
         let f = enc.encode_metres(&depth)?;
         let loss = (f.global.sqr()?.sum_all()? + f.map.sum_all()?)?;

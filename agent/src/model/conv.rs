@@ -14,11 +14,17 @@
 //! (no scattered adds, so the sum order is fixed and each pixel's value does not depend on
 //! how the rows are split over threads).
 //!
+//! Where the CPU has AVX2 and FMA and the output channels come in sixteens, the forward is
+//! instead [`direct`]'s convolution straight from the zero-padded input ([`DirectConv`]), with
+//! no unfolded copy; its backward is the same im2col products as above.
+//!
 //! Other dtypes and devices fall back to candle's `conv2d` around two transposes.
+
+mod direct;
 
 use std::mem::MaybeUninit;
 
-use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::kernels::{self, f32_data};
@@ -282,6 +288,158 @@ impl CustomOp1 for ChannelOrder {
     }
 }
 
+/// A convolution of NHWC `x` with a candle-layout weight `[cout, cin, k, k]` and a bias, and
+/// with `relu` its ReLU, as one pass of [`direct`]'s tiles over the zero-padded input (the
+/// unfolded matrix is not made). Its backward unfolds the input then ([`Im2col`]) and gives the
+/// same products and gathers as the im2col form's backward.
+#[derive(Debug, Clone, Copy)]
+struct DirectConv {
+    window: Window,
+    relu: bool,
+}
+
+impl DirectConv {
+    /// `x` (`[n, h, w, c]`) with `pad` zeros on every side, cut to the rows and columns the
+    /// windows reach: `(padded, hp, wp)`. The input itself where there is no padding.
+    fn padded<'a>(
+        &self,
+        x: &'a [f32],
+        (n, h, w, c): (usize, usize, usize, usize),
+        (ho, wo): (usize, usize),
+    ) -> (std::borrow::Cow<'a, [f32]>, usize, usize) {
+        let Window { k, stride, pad } = self.window;
+        if pad == 0 {
+            return (std::borrow::Cow::Borrowed(x), h, w);
+        }
+        let (hp, wp) = ((ho - 1) * stride + k, (wo - 1) * stride + k);
+        let mut xp = vec![0f32; n * hp * wp * c];
+        let cols = w.min(wp.saturating_sub(pad));
+        if !xp.is_empty() && cols > 0 {
+            xp.par_chunks_mut(hp * wp * c)
+                .enumerate()
+                .for_each(|(img, dst)| {
+                    for iy in 0..h.min(hp.saturating_sub(pad)) {
+                        let from = &x[(img * h + iy) * w * c..][..cols * c];
+                        dst[((iy + pad) * wp + pad) * c..][..cols * c].copy_from_slice(from);
+                    }
+                });
+        }
+        (std::borrow::Cow::Owned(xp), hp, wp)
+    }
+}
+
+impl CustomOp3 for DirectConv {
+    fn name(&self) -> &'static str {
+        if self.relu {
+            "nhwc-direct-conv-relu"
+        } else {
+            "nhwc-direct-conv"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_data(sx, lx, self.name())?;
+        let wt = f32_data(sw, lw, self.name())?;
+        let b = f32_data(sb, lb, self.name())?;
+        let (n, h, w, c) = lx.shape().dims4()?;
+        let (cout, cin, kh, kw) = lw.shape().dims4()?;
+        let win = self.window;
+        let (ho, wo) = win.sizes(h, w)?;
+        if cin != c || kh != win.k || kw != win.k || b.len() != cout {
+            candle_core::bail!(
+                "{}: a {:?} weight and a {:?} bias over a map of {c} channels",
+                self.name(),
+                lw.dims(),
+                lb.dims()
+            );
+        }
+        let (xp, hp, wp) = self.padded(x, (n, h, w, c), (ho, wo));
+        let geometry = direct::Geometry {
+            n,
+            hp,
+            wp,
+            cin,
+            k: win.k,
+            s: win.stride,
+            ho,
+            wo,
+            cout,
+        };
+        let packed = direct::pack_weight(wt, cout, cin, win.k);
+        let Some(y) = direct::forward(&xp, geometry, &packed, b, self.relu) else {
+            candle_core::bail!(
+                "{}: no direct kernel for {geometry:?} on this CPU",
+                self.name()
+            );
+        };
+        Ok((CpuStorage::F32(y), Shape::from((n, ho, wo, cout))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = if self.relu {
+            kernels::relu_backward(res, grad)?
+        } else {
+            grad.contiguous()?
+        };
+        let (n, h, w, _) = x.dims4()?;
+        let (cout, cin, k, _) = weight.dims4()?;
+        let (ho, wo) = self.window.sizes(h, w)?;
+        let rows = g.reshape((n * ho * wo, cout))?;
+        let taps = k * k * cin;
+        let one_by_one = k == 1 && self.window.stride == 1 && self.window.pad == 0;
+        let dx = if x.track_op() {
+            let wmat = weight.detach().contiguous()?.apply_op1_no_bwd(&TapOrder)?;
+            let cols = rows.matmul(&wmat)?;
+            Some(if one_by_one {
+                cols.reshape(x.shape())?
+            } else {
+                let back = Col2im {
+                    window: self.window,
+                    h,
+                    w,
+                };
+                cols.reshape((n, ho, wo, taps))?.apply_op1_no_bwd(&back)?
+            })
+        } else {
+            None
+        };
+        let dw = if weight.track_op() {
+            let x = x.detach().contiguous()?;
+            let cols = if one_by_one {
+                x
+            } else {
+                x.apply_op1_no_bwd(&Im2col(self.window))?
+            };
+            let gw = rows.t()?.matmul(&cols.reshape((n * ho * wo, taps))?)?;
+            let back = ChannelOrder { cin, kh: k, kw: k };
+            kernels::to_side(weight, gw.apply_op1_no_bwd(&back)?)?
+        } else {
+            None
+        };
+        let db = if bias.track_op() {
+            kernels::to_side(bias, kernels::column_sums(&rows)?)?
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+}
+
 /// A convolution of NHWC `x` (`[n, h, w, cin]`) with a candle-layout `weight` (`[cout, cin, k,
 /// k]`) and optional `bias` (`[cout]`), `pad` zeros on every side: `[n, ho, wo, cout]`, with
 /// gradients for all three. im2col + one linear map on the CPU for `f32`; candle's `conv2d`
@@ -316,8 +474,8 @@ fn conv(
     pad: usize,
     relu: bool,
 ) -> Result<Tensor> {
-    let (n, h, w, c) = x.dims4()?;
-    let (cout, cin, kh, kw) = weight.dims4()?;
+    let (_, h, w, c) = x.dims4()?;
+    let (_, cin, kh, kw) = weight.dims4()?;
     if cin != c || kh != kw {
         candle_core::bail!(
             "conv2d_nhwc: a {:?} weight over a map of {c} channels (square kernels only)",
@@ -325,24 +483,70 @@ fn conv(
         );
     }
     let win = Window { k: kh, stride, pad };
-    let (ho, wo) = win.sizes(h, w)?;
+    // the sizes are checked here, before any path
+    win.sizes(h, w)?;
     let fast = x.dtype() == DType::F32 && matches!(x.device(), Device::Cpu);
-    if fast {
-        let cols = if kh == 1 && stride == 1 && pad == 0 {
-            x.contiguous()?
-        } else {
-            x.contiguous()?.apply_op1(Im2col(win))?
-        };
-        let rows = cols.reshape((n * ho * wo, cin * kh * kw))?;
-        // the weight's rows in the columns' (row, column, channel) tap order
-        let wmat = weight.contiguous()?.apply_op1(TapOrder)?;
-        let y = match (bias, relu) {
-            (Some(b), true) => kernels::linear_relu(&rows, &wmat, b)?,
-            (b, false) => kernels::linear(&rows, &wmat, b)?,
-            (None, true) => kernels::linear(&rows, &wmat, None)?.relu()?,
-        };
-        return y.reshape((n, ho, wo, cout));
+    match bias {
+        Some(b) if fast && direct_fits(weight, b) => x.contiguous()?.apply_op3(
+            &weight.contiguous()?,
+            &b.contiguous()?,
+            DirectConv { window: win, relu },
+        ),
+        _ if fast => unfolded(x, weight, bias, win, relu),
+        _ => candles(x, weight, bias, stride, pad, relu),
     }
+}
+
+/// Whether [`DirectConv`] takes a weight and bias: `f32` on the CPU, output channels in
+/// sixteens, a CPU with the kernel.
+fn direct_fits(weight: &Tensor, bias: &Tensor) -> bool {
+    let cout = weight.dim(0).unwrap_or(0);
+    weight.dtype() == DType::F32
+        && bias.dtype() == DType::F32
+        && matches!(bias.device(), Device::Cpu)
+        && bias.dims() == [cout]
+        && cout > 0
+        && cout.is_multiple_of(direct::LANES)
+        && direct::available()
+}
+
+/// The im2col form: the unfolded windows, then one linear map (with the bias and the ReLU in
+/// its pass).
+fn unfolded(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    win: Window,
+    relu: bool,
+) -> Result<Tensor> {
+    let (n, h, w, _) = x.dims4()?;
+    let (cout, cin, kh, kw) = weight.dims4()?;
+    let (ho, wo) = win.sizes(h, w)?;
+    let cols = if kh == 1 && win.stride == 1 && win.pad == 0 {
+        x.contiguous()?
+    } else {
+        x.contiguous()?.apply_op1(Im2col(win))?
+    };
+    let rows = cols.reshape((n * ho * wo, cin * kh * kw))?;
+    // the weight's rows in the columns' (row, column, channel) tap order
+    let wmat = weight.contiguous()?.apply_op1(TapOrder)?;
+    let y = match (bias, relu) {
+        (Some(b), true) => kernels::linear_relu(&rows, &wmat, b)?,
+        (b, false) => kernels::linear(&rows, &wmat, b)?,
+        (None, true) => kernels::linear(&rows, &wmat, None)?.relu()?,
+    };
+    y.reshape((n, ho, wo, cout))
+}
+
+/// candle's NCHW `conv2d` around two transposes (other dtypes and devices).
+fn candles(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    pad: usize,
+    relu: bool,
+) -> Result<Tensor> {
     let y = x
         .permute((0, 3, 1, 2))?
         .contiguous()?
@@ -442,6 +646,129 @@ mod tests {
                 assert!(max_abs_diff(a, r) < 1e-4, "{case}: the {name}'s gradient");
             }
         }
+    }
+
+    /// Cases [`DirectConv`] takes (output channels in sixteens), with pixel counts that leave a
+    /// short last tile, each window size and stride, and a padding of 2.
+    const DIRECT: [(usize, usize, usize, usize, usize, usize, usize); 5] = [
+        // (h, w, cin, cout, k, stride, pad)
+        (9, 7, 5, 16, 3, 2, 1),
+        (7, 5, 3, 16, 2, 1, 0),
+        (7, 5, 8, 16, 1, 2, 0),
+        (5, 7, 3, 48, 3, 1, 2),
+        (4, 4, 16, 32, 1, 1, 0),
+    ];
+
+    fn direct_inputs((h, w, cin, cout, k): (usize, usize, usize, usize, usize)) -> (Var, Var, Var) {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, h, w, cin), &dev).unwrap()).unwrap();
+        let wt =
+            Var::from_tensor(&Tensor::randn(0f32, 0.3, (cout, cin, k, k), &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.1, cout, &dev).unwrap()).unwrap();
+        (x, wt, b)
+    }
+
+    #[test]
+    fn the_direct_kernel_equals_the_unfolded_form_and_candles() {
+        if !direct::available() {
+            eprintln!("no AVX2 + FMA on this CPU: the direct kernel is not used");
+            return;
+        }
+        let dev = Device::Cpu;
+        for ((h, w, cin, cout, k, s, p), relu) in DIRECT
+            .into_iter()
+            .flat_map(|case| [(case, false), (case, true)])
+        {
+            let case = format!("{h}×{w}×{cin} → {cout}, k {k} s {s} p {p}, relu {relu}");
+            let (x, wt, b) = direct_inputs((h, w, cin, cout, k));
+            assert!(direct_fits(&wt, &b), "{case}");
+            let win = Window {
+                k,
+                stride: s,
+                pad: p,
+            };
+            let ours = conv(&x, &wt, Some(&b), s, p, relu).unwrap();
+            let unfolded = unfolded(&x, &wt, Some(&b), win, relu).unwrap();
+            let mut theirs = reference(&x, &wt, &b, s, p);
+            if relu {
+                theirs = theirs.relu().unwrap();
+            }
+            assert_eq!(ours.dims(), unfolded.dims(), "{case}");
+            let scale = max_abs_diff(&theirs, &theirs.zeros_like().unwrap());
+            for (name, other) in [("unfolded", &unfolded), ("candle", &theirs)] {
+                let diff = max_abs_diff(&ours, other);
+                assert!(
+                    diff < 1e-6 * (1.0 + scale),
+                    "{case}: {name} {diff} at {scale}"
+                );
+            }
+            let mix = Tensor::randn(0f32, 1.0, ours.dims(), &dev).unwrap();
+            let loss = |y: &Tensor| (y * &mix).unwrap().sum_all().unwrap().backward().unwrap();
+            let (go, gu, gt) = (loss(&ours), loss(&unfolded), loss(&theirs));
+            for (name, v) in [("input", &x), ("weight", &wt), ("bias", &b)] {
+                let a = go.get(v).unwrap();
+                for (which, r) in [("unfolded", &gu), ("candle", &gt)] {
+                    let d = max_abs_diff(a, r.get(v).unwrap());
+                    assert!(
+                        d < 1e-4,
+                        "{case}: the {name}'s gradient against {which}: {d}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_direct_kernel_does_not_depend_on_the_thread_count() {
+        if !direct::available() {
+            return;
+        }
+        let (x, wt, b) = direct_inputs((13, 11, 6, 32, 3));
+        let at = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                conv(&x, &wt, Some(&b), 2, 1, true)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+        };
+        let one = at(1);
+        assert_eq!(one, at(3));
+        assert_eq!(one, at(2));
+    }
+
+    #[test]
+    fn the_direct_kernel_refuses_sizes_that_do_not_fit() {
+        let g = direct::Geometry {
+            n: 1,
+            hp: 4,
+            wp: 4,
+            cin: 2,
+            k: 3,
+            s: 1,
+            ho: 2,
+            wo: 2,
+            cout: 16,
+        };
+        let x = vec![0f32; 32];
+        let w = direct::pack_weight(&vec![0f32; 16 * 2 * 9], 16, 2, 3);
+        assert_eq!(w.len(), 2 * 9);
+        let b = vec![0f32; 16];
+        if direct::available() {
+            assert_eq!(direct::forward(&x, g, &w, &b, false), Some(vec![0f32; 64]));
+        }
+        // a window past the input, a short input, channels not in sixteens, a short bias
+        let wide = direct::Geometry { wo: 3, ..g };
+        assert!(direct::forward(&x, wide, &w, &b, false).is_none());
+        assert!(direct::forward(&x[1..], g, &w, &b, false).is_none());
+        assert!(direct::pack_weight(&vec![0f32; 15 * 18], 15, 2, 3).is_empty());
+        assert!(direct::forward(&x, g, &w, &b[1..], false).is_none());
     }
 
     #[test]

@@ -888,6 +888,18 @@ impl CustomOp3 for LinearBiasOp {
     }
 }
 
+/// The ReLU's backward from its output `y`: `dy` where `y > 0`, else 0 (what the fused
+/// products' ReLU passes back).
+pub(crate) fn relu_backward(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    y.contiguous()?
+        .apply_op2_no_bwd(&dy.contiguous()?, &RELU_BWD)
+}
+
+/// The column sums of an `[m, n]` matrix `g` (a bias's gradient), in [`ColumnSums`]' order.
+pub(crate) fn column_sums(g: &Tensor) -> Result<Tensor> {
+    g.contiguous()?.apply_op1_no_bwd(&ColumnSums)
+}
+
 /// The column sums of an `[m, n]` matrix, row after row from zero (the order of candle's sum
 /// over the first dimension).
 struct ColumnSums;
