@@ -360,8 +360,8 @@ fn remembering_the_steps_equals_deciding_them() {
 }
 
 /// `StBooster::decide_each` (instruction contrast) decides once and runs the pass under each
-/// instruction: under the first it is `decide_with`'s pass with the same memory after, bit for
-/// bit; under the second it is the pass `decide_with` gives with that instruction on the same
+/// instruction, as one batch: under the first it is `decide_with`'s pass (to the batch's
+/// rounding) with the same memory after, bit for bit; under the second it is the pass `decide_with` gives with that instruction on the same
 /// maps, and it differs from the first.
 #[test]
 fn deciding_under_each_instruction_equals_deciding_under_one() {
@@ -387,9 +387,18 @@ fn deciding_under_each_instruction_equals_deciding_under_one() {
             .net
             .decide_with(&mut c, &other, obs, given(cands))
             .unwrap();
-        assert_eq!(values(&outs[0].logits.fused), values(&one.logits.fused));
-        assert_eq!(values(&outs[0].mgaf.grid), values(&one.mgaf.grid));
-        assert_eq!(values(&outs[1].logits.fused), values(&two.logits.fused));
+        // the two passes run as one batch: each is its own up to the products' rounding
+        let close = |x: Vec<f32>, y: Vec<f32>| {
+            assert_eq!(x.len(), y.len());
+            let worst = x
+                .iter()
+                .zip(&y)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(worst <= 1e-5, "{worst}: {x:?} vs {y:?}");
+        };
+        close(values(&outs[0].logits.fused), values(&one.logits.fused));
+        close(values(&outs[0].mgaf.grid), values(&one.mgaf.grid));
+        close(values(&outs[1].logits.fused), values(&two.logits.fused));
         assert_ne!(
             values(&outs[0].logits.fused),
             values(&outs[1].logits.fused),

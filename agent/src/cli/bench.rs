@@ -48,6 +48,10 @@ pub struct BenchModelArgs {
     /// the model's rows alone).
     #[arg(long)]
     no_kernel_table: bool,
+    /// Also time one pass batched over each of these batch sizes (issue 17 item 6), e.g.
+    /// `--batches 1,2,4,8`: forward alone, and forward + backward of HSAP on every item.
+    #[arg(long, value_delimiter = ',')]
+    batches: Vec<usize>,
 }
 
 fn ms(t: Instant, n: usize) -> f64 {
@@ -175,7 +179,14 @@ pub fn bench_models(a: BenchModelArgs) -> Result<ExitCode> {
     };
     for c in &configs {
         let cfg = Config::load(c)?;
-        bench_model(&cfg, &c.display().to_string(), &data, a.untrained, a.iters)?;
+        bench_model(
+            &cfg,
+            &c.display().to_string(),
+            &data,
+            a.untrained,
+            a.iters,
+            &a.batches,
+        )?;
     }
     if !a.no_kernel_table {
         bench_kernels(4 * a.iters.max(1), 5, 8_000_000)?;
@@ -316,6 +327,7 @@ pub fn bench_model(
     data: &std::path::Path,
     untrained: bool,
     iters: usize,
+    batches: &[usize],
 ) -> Result<()> {
     let dev = Device::Cpu;
     let agent = if untrained {
@@ -475,5 +487,85 @@ pub fn bench_model(
     println!("| one low-level action through the bridge (controller step) | {step_ms:.3} |");
     println!("| training step forward + backward (text encoder, one pass, HSAP + GAHP + waypoint) | {train_ms:.1} |");
     println!("| trainable parameters | {:.1} M |", params as f64 / 1e6);
+    if !batches.is_empty() {
+        bench_batches(&agent, &mem, &obs, &text, &cands0, batches, iters)?;
+    }
+    Ok(())
+}
+
+/// One ST-Booster pass (the maps after three decisions, the predictor's candidates) batched `B`
+/// times for each `B` of `batches`: the forward, and the forward + backward of HSAP on every
+/// item, each per pass and as passes per second, with the speed-up over `B = 1`.
+fn bench_batches(
+    agent: &Agent,
+    mem: &stbooster::model::booster::Memory,
+    obs: &stbooster::model::booster::Observation,
+    text: &stbooster::model::booster::EncodedText,
+    cands: &[stbooster::model::waypoint::Candidate],
+    batches: &[usize],
+    iters: usize,
+) -> Result<()> {
+    use stbooster::model::booster::PassItem;
+    let net = &agent.net;
+    let (views, _) = net.perceive(obs)?;
+    let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
+    let (mut topo, mut grid) = (mem.topo.clone(), mem.grid.clone());
+    let (cur, current) = net.update(&mut topo, &mut grid, obs, &views_v, cands, mem.step)?;
+    let inp = net.pass_inputs(
+        &topo,
+        &grid,
+        &mem.cell_features,
+        cur,
+        &current,
+        cands,
+        &obs.pose,
+        &views,
+    )?;
+    let encoded = net.encode_instruction(text)?;
+    let items = |b: usize| -> Vec<PassItem> {
+        (0..b)
+            .map(|_| PassItem {
+                inp: inp.clone(),
+                text,
+                encoded: &encoded,
+            })
+            .collect()
+    };
+    println!(
+        "\n#### one pass batched ({} tokens, {} cells; the encoders already batch the 12 views)",
+        inp.tokens.len(),
+        agent.model_cfg.grid.num_cells()
+    );
+    println!("| B | forward ms / pass | passes / s | × B = 1 | forward + backward ms / pass | passes / s | × B = 1 |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    let mut base = None;
+    for &b in batches.iter().filter(|&&b| b > 0) {
+        let fwd = time(iters, || Ok(net.pass_batch(items(b))?))? / b as f64;
+        let train = time(iters, || {
+            let outs = net.pass_batch(items(b))?;
+            let mut loss = None;
+            for out in &outs {
+                let l = log_softmax(&out.logits.fused, D::Minus1)?
+                    .get(out.tokens.len() - 1)?
+                    .neg()?;
+                loss = Some(match loss {
+                    Some(s) => (s + l)?,
+                    None => l,
+                });
+            }
+            match loss {
+                Some(l) => Ok(Some(stbooster::model::kernels::backward(&l)?)),
+                None => Ok(None),
+            }
+        })? / b as f64;
+        let (f1, t1) = *base.get_or_insert((fwd, train));
+        println!(
+            "| {b} | {fwd:.1} | {:.1} | {:.2} | {train:.1} | {:.1} | {:.2} |",
+            1e3 / fwd,
+            f1 / fwd,
+            1e3 / train,
+            t1 / train
+        );
+    }
     Ok(())
 }

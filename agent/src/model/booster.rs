@@ -243,6 +243,15 @@ pub struct PassInputs {
     pub room_probs: Vec<f32>,
 }
 
+/// One item of [`StBooster::pass_batch`]: a pass's inputs, its instruction and that
+/// instruction's encoding.
+#[derive(Debug, Clone)]
+pub struct PassItem<'a> {
+    pub inp: PassInputs,
+    pub text: &'a EncodedText,
+    pub encoded: &'a InstructionEncoding,
+}
+
 /// `model.stop_room`: the stop token's room probabilities (`probs`, `s` per token in `tokens`'
 /// order) become those of `cur`, the node the agent stands on; nothing changes when either
 /// token is missing.
@@ -487,47 +496,138 @@ impl StBooster {
         text: &EncodedText,
         encoded: &InstructionEncoding,
     ) -> Result<PassOutput> {
-        let (text_t, text_mask) = (encoded.tokens.clone(), encoded.mask.clone());
-        let semantic = if self.semantic_room.is_some() {
-            let n = inp.tokens.len();
-            let z: Vec<f32> = inp
-                .room_probs
-                .chunks(semantic::KINDS)
-                .flat_map(|p| semantic::node_features(p, &text.rooms))
-                .collect();
-            Some(Tensor::from_vec(
-                z,
-                (1, n, semantic::FEATURES),
-                inp.nodes.device(),
-            )?)
-        } else {
-            None
+        let mut outs = self.pass_batch(vec![PassItem { inp, text, encoded }])?;
+        outs.pop()
+            .ok_or_else(|| candle_core::Error::Msg("pass: a batch of one gave no output".into()))
+    }
+
+    /// One ST-Booster call on several items at once (agents' maps, each under its instruction):
+    /// the graphs padded to the largest (their extra nodes masked out of TCMT's self-attention
+    /// and given no Node2Cell weight), the instructions to the longest (masked), so that MGAF
+    /// and the GAH head run as `B`-row products; the policy scores each item on its own tokens.
+    /// Each output is the item's [`StBooster::pass_encoded`] up to the rounding of the larger
+    /// products; a batch of one is that pass, bit for bit.
+    pub fn pass_batch(&self, items: Vec<PassItem>) -> Result<Vec<PassOutput>> {
+        let b = items.len();
+        let Some(first) = items.first() else {
+            return Ok(vec![]);
         };
-        let mgaf = self.mgaf.forward(&MgafInputs {
-            semantic,
-            nodes: inp.nodes,
-            sources: &inp.sources,
-            steps: &inp.steps,
-            positions: inp.positions,
-            distances: inp.distances,
-            cells: inp.cells,
-            nonempty: &inp.nonempty,
-            cell_positions: inp.cell_positions,
-            nav: &inp.nav,
-            node_to_cell: inp.node_to_cell,
-            text: text_t,
-            text_mask: Some(text_mask),
-            text_keys: Some(&encoded.keys),
+        let dev = first.inp.nodes.device().clone();
+        let n = items
+            .iter()
+            .map(|it| it.inp.tokens.len())
+            .max()
+            .unwrap_or(0);
+        let l = items
+            .iter()
+            .map(|it| it.encoded.tokens.dim(1))
+            .collect::<Result<Vec<_>>>()?;
+        let l_max = l.iter().copied().max().unwrap_or(0);
+        let c = self.cfg.grid.num_cells();
+        let mut nodes = Vec::with_capacity(b);
+        let mut positions = Vec::with_capacity(b);
+        let mut distances = Vec::with_capacity(b);
+        let mut cells = Vec::with_capacity(b);
+        let mut node_to_cell = Vec::with_capacity(b);
+        let mut texts = Vec::with_capacity(b);
+        let mut text_masks = Vec::with_capacity(b);
+        let mut semantic = Vec::with_capacity(b);
+        let (mut steps, mut nav, mut node_mask) = (vec![], vec![], vec![]);
+        for (it, &li) in items.iter().zip(&l) {
+            let inp = &it.inp;
+            let ni = inp.tokens.len();
+            let pad = n - ni;
+            if inp.steps.len() != ni || inp.nav.len() != c {
+                candle_core::bail!(
+                    "pass: an item of {ni} tokens has {} step ids and {} navigability types for {c} cells",
+                    inp.steps.len(),
+                    inp.nav.len()
+                );
+            }
+            nodes.push(inp.nodes.pad_with_zeros(1, 0, pad)?);
+            positions.push(inp.positions.pad_with_zeros(1, 0, pad)?);
+            distances.push(
+                inp.distances
+                    .pad_with_zeros(1, 0, pad)?
+                    .pad_with_zeros(2, 0, pad)?,
+            );
+            cells.push(inp.cells.clone());
+            node_to_cell.push(inp.node_to_cell.pad_with_zeros(1, 0, pad)?.unsqueeze(0)?);
+            steps.extend(inp.steps.iter().copied().chain(std::iter::repeat_n(0, pad)));
+            nav.extend_from_slice(&inp.nav);
+            node_mask.extend((0..n).map(|j| if j < ni { 0f32 } else { -1e4 }));
+            texts.push(it.encoded.tokens.pad_with_zeros(1, 0, l_max - li)?);
+            text_masks.push(if li < l_max {
+                Tensor::cat(
+                    &[
+                        it.encoded.mask.clone(),
+                        Tensor::full(-1e4f32, (1, 1, 1, l_max - li), &dev)?,
+                    ],
+                    3,
+                )?
+            } else {
+                it.encoded.mask.clone()
+            });
+            if self.semantic_room.is_some() {
+                let z: Vec<f32> = inp
+                    .room_probs
+                    .chunks(semantic::KINDS)
+                    .flat_map(|p| semantic::node_features(p, &it.text.rooms))
+                    .collect();
+                semantic.push(
+                    Tensor::from_vec(z, (1, ni, semantic::FEATURES), &dev)?
+                        .pad_with_zeros(1, 0, pad)?,
+                );
+            }
+        }
+        let padded = items.iter().any(|it| it.inp.tokens.len() < n);
+        let keys = TextKeys::batch(
+            &items.iter().map(|it| &it.encoded.keys).collect::<Vec<_>>(),
+            l_max,
+        )?;
+        let batch = self.mgaf.forward(&MgafInputs {
+            semantic: if semantic.is_empty() {
+                None
+            } else {
+                Some(Tensor::cat(&semantic, 0)?)
+            },
+            nodes: Tensor::cat(&nodes, 0)?,
+            sources: items.iter().map(|it| it.inp.sources.as_slice()).collect(),
+            steps,
+            positions: Tensor::cat(&positions, 0)?,
+            distances: Tensor::cat(&distances, 0)?,
+            node_mask: if padded {
+                Some(Tensor::from_vec(node_mask, (b, 1, 1, n), &dev)?)
+            } else {
+                None
+            },
+            cells: Tensor::cat(&cells, 0)?,
+            nonempty: items.iter().map(|it| it.inp.nonempty.as_slice()).collect(),
+            cell_positions: first.inp.cell_positions.clone(),
+            nav,
+            node_to_cell: Tensor::cat(&node_to_cell, 0)?,
+            text: Tensor::cat(&texts, 0)?,
+            text_mask: Some(Tensor::cat(&text_masks, 0)?),
+            text_keys: Some(&keys),
         })?;
-        let logits = self.policy.forward(&mgaf.graph, &mgaf.grid, &inp.layout)?;
-        let gah = self.hffn.forward(&mgaf.grid)?;
-        Ok(PassOutput {
-            mgaf,
-            logits,
-            layout: inp.layout,
-            tokens: inp.tokens,
-            gah,
-        })
+        let gah = self.hffn.forward(&batch.grid)?;
+        items
+            .into_iter()
+            .enumerate()
+            .map(|(i, it)| {
+                let mgaf = batch.item(i, it.inp.tokens.len())?;
+                let logits = self
+                    .policy
+                    .forward(&mgaf.graph, &mgaf.grid, &it.inp.layout)?;
+                Ok(PassOutput {
+                    mgaf,
+                    logits,
+                    layout: it.inp.layout,
+                    tokens: it.inp.tokens,
+                    gah: gah.narrow(0, i, 1)?,
+                })
+            })
+            .collect()
     }
 
     /// What one pass reads, built from the maps `(topo, grid)` seen from `pose`; `live` are this
@@ -735,6 +835,48 @@ impl StBooster {
         Ok(())
     }
 
+    /// The view embeddings of several observations at once, `[T, 12, h]` (the panorama
+    /// encoder over a batch of `T` panoramas): each row is [`StBooster::perceive`]'s views of
+    /// that observation up to the larger products' rounding, and the same for one.
+    pub fn views_batch(&self, obs: &[Observation]) -> Result<Tensor> {
+        if obs.is_empty() {
+            candle_core::bail!("views: an empty batch of observations");
+        }
+        let rgb: Vec<&Tensor> = obs.iter().map(|o| &o.rgb_global).collect();
+        let depth: Vec<&Tensor> = obs.iter().map(|o| &o.depth).collect();
+        self.pano
+            .forward(&Tensor::stack(&rgb, 0)?, &Tensor::stack(&depth, 0)?)
+    }
+
+    /// One decision's memory update on given candidates with the inputs of its pass, the pass
+    /// itself left to the caller: with `views` those of [`StBooster::perceive`], `mem` after it
+    /// is what [`StBooster::decide_with`] with those candidates given leaves, bit for bit (the
+    /// current node's `n'` is Cell2Node's on the inputs, as the pass computes it), and the
+    /// inputs are the ones that call's pass reads. A teacher-forced rollout prepares every step
+    /// this way, its views from one [`StBooster::views_batch`], and runs their passes as one
+    /// batch ([`StBooster::pass_batch`]): the maps never depend on the instruction or the passes.
+    /// `views`: the observation's view embeddings `[12, h]` (a row of [`StBooster::views_batch`]).
+    pub fn step_inputs(
+        &self,
+        mem: &mut Memory,
+        obs: &Observation,
+        views: &Tensor,
+        candidates: &[Candidate],
+    ) -> Result<PassInputs> {
+        let views_v: Vec<f32> = views.flatten_all()?.to_vec1()?;
+        let (cur, _, inp) = self.update_inputs(mem, obs, views, &views_v, candidates)?;
+        let (_, current) = self.mgaf.cell2node().forward(
+            &inp.cells.squeeze(0)?,
+            &inp.nonempty,
+            &[CellSource::CurrentVisited],
+        )?;
+        if let Some(c) = current {
+            mem.cell_features.insert(cur, c.to_vec1()?);
+        }
+        mem.step += 1;
+        Ok(inp)
+    }
+
     /// One decision on given candidates (no GAH stage), its pass run once per instruction in
     /// `texts` on the same updated maps: the memory update does not depend on the instruction,
     /// so `texts[0]`'s pass and the memory after are those of [`StBooster::decide_with`] with
@@ -752,6 +894,37 @@ impl StBooster {
         Ok(outs)
     }
 
+    /// `Update(G, M, w)` on `mem`'s maps with `candidates`, and the inputs of the pass on the
+    /// updated maps: the current node, the candidates' node ids and the inputs.
+    fn update_inputs(
+        &self,
+        mem: &mut Memory,
+        obs: &Observation,
+        views: &Tensor,
+        views_v: &[f32],
+        candidates: &[Candidate],
+    ) -> Result<(NodeId, CurrentGhosts, PassInputs)> {
+        let (cur, cands) = self.update(
+            &mut mem.topo,
+            &mut mem.grid,
+            obs,
+            views_v,
+            candidates,
+            mem.step,
+        )?;
+        let inp = self.pass_inputs(
+            &mem.topo,
+            &mem.grid,
+            &mem.cell_features,
+            cur,
+            &cands,
+            candidates,
+            &obs.pose,
+            views,
+        )?;
+        Ok((cur, cands, inp))
+    }
+
     /// A decision's memory update with `candidates`, then the pass under each of `texts` on the
     /// updated maps; the current node's `n'` (from the first pass) is stored and the step
     /// counted. Returns the current node, the candidates' node ids and the passes.
@@ -764,30 +937,23 @@ impl StBooster {
         views_v: &[f32],
         candidates: &[Candidate],
     ) -> Result<(NodeId, CurrentGhosts, Vec<PassOutput>)> {
-        let (cur, cands) = self.update(
-            &mut mem.topo,
-            &mut mem.grid,
-            obs,
-            views_v,
-            candidates,
-            mem.step,
+        // the maps' inputs once, every instruction's pass on them, as one batch
+        let (cur, cands, inp) = self.update_inputs(mem, obs, views, views_v, candidates)?;
+        let encoded = texts
+            .iter()
+            .map(|text| self.episode_text(mem, text))
+            .collect::<Result<Vec<_>>>()?;
+        let outs = self.pass_batch(
+            texts
+                .iter()
+                .zip(&encoded)
+                .map(|(&text, encoded)| PassItem {
+                    inp: inp.clone(),
+                    text,
+                    encoded,
+                })
+                .collect(),
         )?;
-        // the maps' inputs once, every instruction's pass on them
-        let inp = self.pass_inputs(
-            &mem.topo,
-            &mem.grid,
-            &mem.cell_features,
-            cur,
-            &cands,
-            candidates,
-            &obs.pose,
-            views,
-        )?;
-        let mut outs = Vec::with_capacity(texts.len());
-        for text in texts {
-            let encoded = self.episode_text(mem, text)?;
-            outs.push(self.pass_encoded(inp.clone(), text, &encoded)?);
-        }
         if let Some(c) = outs
             .first()
             .and_then(|o| o.mgaf.current_cell_feature.as_ref())
@@ -1415,8 +1581,8 @@ mod tests {
         for (n, a) in &g_cached {
             let b = &g_fresh[n];
             let scale = b.iter().fold(1e-6f32, |m, x| m.max(x.abs()));
-            let worst = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-            assert!(worst <= 1e-5 * scale, "{n}: {worst} against {scale}");
+            let w = worst(a, b);
+            assert!(w <= 1e-5 * scale, "{n}: {w} against {scale}");
         }
         // another instruction in the same episode is its own entry, not the first's
         let mut mem = net.memory();
@@ -1425,10 +1591,259 @@ mod tests {
         assert_eq!(mem.text.0.len(), 2);
         let mut solo = net.memory();
         let alone = net.decide_each(&mut solo, &[&other], &o, &[]).unwrap();
-        assert_eq!(
+        // the two instructions' passes ran as one batch: the same up to the products' rounding
+        let (a, b) = (
             outs[1].logits.fused.to_vec1::<f32>().unwrap(),
-            alone[0].logits.fused.to_vec1::<f32>().unwrap()
+            alone[0].logits.fused.to_vec1::<f32>().unwrap(),
         );
+        assert!(worst(&a, &b) <= 1e-5, "{a:?} vs {b:?}");
+    }
+
+    /// The tiny network from seeded weights, its variables and its config.
+    fn tiny_net(seed: u64) -> (StBooster, VarMap, ModelConfig) {
+        let cfg = ModelConfig::tiny();
+        let vm = VarMap::new();
+        let vb = crate::model::init::seeded_builder(&vm, seed, DType::F32, &Device::Cpu);
+        (StBooster::new(vb, &cfg).unwrap(), vm, cfg)
+    }
+
+    /// The largest absolute difference of two equally long slices.
+    fn worst(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+    }
+
+    /// `items` maps, each after its own number of decisions (graphs of different sizes), with
+    /// instructions of different lengths: their passes one by one and as one batch.
+    fn batch_items(
+        net: &StBooster,
+        cfg: &ModelConfig,
+        items: usize,
+    ) -> Vec<(PassInputs, EncodedText, InstructionEncoding)> {
+        let dev = Device::Cpu;
+        let poses = [
+            (0.0, 0.0, 0.0),
+            (0.0, -1.5, 0.3),
+            (0.4, -2.5, 0.6),
+            (1.0, -3.0, 1.2),
+        ];
+        (0..items)
+            .map(|i| {
+                let len = 3 + 2 * i;
+                let mut mask = vec![1f32; len];
+                mask[len - 1] = 0.0;
+                let t = EncodedText {
+                    tokens: Tensor::randn(0f32, 1.0, (1, len, cfg.text_dim), &dev).unwrap(),
+                    mask: Tensor::from_vec(mask, (1, len), &dev).unwrap(),
+                    rooms: vec![],
+                };
+                let mut mem = net.memory();
+                for (k, &(x, z, h)) in poses.iter().take(i).enumerate() {
+                    let o = obs(x, z, h, (10 * i + k) as u64, cfg);
+                    net.decide(&mut mem, &t, &o, GahMode::Off).unwrap();
+                }
+                let (x, z, h) = poses[i];
+                let o = obs(x + 0.2, z, h, 99 + i as u64, cfg);
+                let (views, p) = net.perceive(&o).unwrap();
+                let w = nms(&p.to_vec1::<f32>().unwrap(), &cfg.waypoint).unwrap();
+                let inp = net.step_inputs(&mut mem, &o, &views, &w).unwrap();
+                let e = net.encode_instruction(&t).unwrap();
+                (inp, t, e)
+            })
+            .collect()
+    }
+
+    /// A rollout prepared step by step ([`StBooster::step_inputs`]) and its passes run later
+    /// leaves the memory and gives the passes of deciding step by step, bit for bit; the views
+    /// of a batch of panoramas are each panorama's.
+    #[test]
+    fn prepared_steps_are_the_decisions_memory_and_passes() {
+        let (net, _, cfg) = tiny_net(11);
+        let t = text(&cfg);
+        let observed: Vec<Observation> = [(0.0, 0.0, 0.0), (0.0, -1.5, 0.3), (0.4, -2.5, 0.6)]
+            .iter()
+            .enumerate()
+            .map(|(k, &(x, z, h))| obs(x, z, h, k as u64, &cfg))
+            .collect();
+        let cands = |k: usize| {
+            vec![Candidate {
+                angle_bin: 3 * k,
+                distance_bin: 4,
+                angle_rad: 0.3 * k as f64,
+                distance_m: 1.5,
+                score: 1.0,
+            }]
+        };
+        let (mut a, mut b) = (net.memory(), net.memory());
+        let mut stepwise = vec![];
+        for (k, o) in observed.iter().enumerate() {
+            let given = cands(k);
+            let opts = DecideOptions {
+                given: Some(&given),
+                ..Default::default()
+            };
+            stepwise.push(net.decide_with(&mut a, &t, o, opts).unwrap().1);
+            let (views, _) = net.perceive(o).unwrap();
+            let inp = net.step_inputs(&mut b, o, &views, &given).unwrap();
+            let e = net.episode_text(&mut b, &t).unwrap();
+            let out = net.pass_encoded(inp, &t, &e).unwrap();
+            let (x, y) = (&stepwise[k].logits.fused, &out.logits.fused);
+            assert_eq!(x.to_vec1::<f32>().unwrap(), y.to_vec1::<f32>().unwrap());
+            assert_eq!(a.step, b.step);
+            assert_eq!(a.topo.token_order(), b.topo.token_order());
+            let keys = |m: &Memory| {
+                let mut v: Vec<_> = m
+                    .cell_features
+                    .iter()
+                    .map(|(k, v)| (*k, v.clone()))
+                    .collect();
+                v.sort_by_key(|x| x.0);
+                v
+            };
+            assert_eq!(keys(&a), keys(&b), "the n' each visited node keeps");
+        }
+        let batch = net.views_batch(&observed).unwrap();
+        assert_eq!(batch.dims(), &[3, 12, cfg.hidden]);
+        for (k, o) in observed.iter().enumerate() {
+            let (one, _) = net.perceive(o).unwrap();
+            let (x, y) = (
+                one.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                batch
+                    .get(k)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+            );
+            let w = worst(&x, &y);
+            assert!(w <= 1e-5, "panorama {k}: {w}");
+        }
+        assert!(net.views_batch(&[]).is_err());
+    }
+
+    /// A loss that reads every output of a pass: the fused logits, γ, both experts' scores,
+    /// the graph, the grid and the GAH, each against fixed weights.
+    fn pass_loss(out: &PassOutput) -> Tensor {
+        let weigh = |t: &Tensor, salt: usize| {
+            let n = t.elem_count();
+            let w: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 + salt * 11) % 17) as f32 / 17.0 - 0.5)
+                .collect();
+            let w = Tensor::from_vec(w, t.shape(), t.device()).unwrap();
+            (t * w).unwrap().sum_all().unwrap()
+        };
+        let l = &out.logits;
+        [
+            weigh(&l.fused, 1),
+            weigh(&l.gamma, 2),
+            weigh(&out.mgaf.graph, 3),
+            weigh(&out.mgaf.grid, 4),
+            weigh(&out.gah, 5),
+        ]
+        .into_iter()
+        .reduce(|a, b| (a + b).unwrap())
+        .unwrap()
+    }
+
+    /// Issue 17 item 6: a batch of B = 1..4 passes over graphs of different sizes and
+    /// instructions of different lengths gives each item's own pass (outputs and every
+    /// parameter's gradient to 1e-5 of the largest); a batch of one is the pass bit for bit.
+    #[test]
+    fn a_batched_pass_is_each_items_pass_in_values_and_gradients() {
+        let (net, vm, cfg) = tiny_net(7);
+        let all = batch_items(&net, &cfg, 4);
+        let sizes: Vec<usize> = all.iter().map(|(i, _, _)| i.tokens.len()).collect();
+        assert!(
+            sizes.windows(2).any(|w| w[0] != w[1]),
+            "the items' graphs differ in size: {sizes:?}"
+        );
+        let grads_of = |loss: Tensor| {
+            let g = loss.backward().unwrap();
+            let data = vm.data().lock().unwrap();
+            data.iter()
+                .filter_map(|(n, v)| {
+                    let t = g.get(v.as_tensor())?;
+                    Some((
+                        n.clone(),
+                        t.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    ))
+                })
+                .collect::<std::collections::BTreeMap<_, _>>()
+        };
+        let flat = |o: &PassOutput| -> Vec<f32> {
+            let l = &o.logits;
+            [&l.fused, &l.gamma, &o.mgaf.graph, &o.mgaf.grid, &o.gah]
+                .iter()
+                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        for b in 1..=4 {
+            let items = &all[..b];
+            let single: Vec<PassOutput> = items
+                .iter()
+                .map(|(i, t, e)| net.pass_encoded(i.clone(), t, e).unwrap())
+                .collect();
+            let batched = net
+                .pass_batch(
+                    items
+                        .iter()
+                        .map(|(inp, text, encoded)| PassItem {
+                            inp: inp.clone(),
+                            text,
+                            encoded,
+                        })
+                        .collect(),
+                )
+                .unwrap();
+            assert_eq!(batched.len(), b);
+            for (k, (s, t)) in single.iter().zip(&batched).enumerate() {
+                assert_eq!(s.tokens, t.tokens);
+                assert_eq!(s.mgaf.graph.dims(), t.mgaf.graph.dims(), "item {k} of {b}");
+                assert_eq!(s.gah.dims(), t.gah.dims());
+                let (x, y) = (flat(s), flat(t));
+                if b == 1 {
+                    assert_eq!(x, y, "a batch of one is the pass itself");
+                } else {
+                    let w = worst(&x, &y);
+                    assert!(w <= 1e-5, "item {k} of {b}: outputs differ by {w}");
+                }
+                assert_eq!(
+                    s.mgaf
+                        .current_cell_feature
+                        .as_ref()
+                        .map(|c| c.to_vec1::<f32>().unwrap()),
+                    t.mgaf
+                        .current_cell_feature
+                        .as_ref()
+                        .map(|c| c.to_vec1::<f32>().unwrap()),
+                );
+            }
+            let sum = |outs: &[PassOutput]| {
+                outs.iter()
+                    .map(pass_loss)
+                    .reduce(|a, c| (a + c).unwrap())
+                    .unwrap()
+            };
+            let (g1, g2) = (grads_of(sum(&single)), grads_of(sum(&batched)));
+            assert_eq!(
+                g1.keys().collect::<Vec<_>>(),
+                g2.keys().collect::<Vec<_>>(),
+                "the same parameters get gradients"
+            );
+            assert!(g1.len() > 50, "{} parameters with a gradient", g1.len());
+            for (n, a) in &g1 {
+                let c = &g2[n];
+                let scale = a.iter().fold(1e-3f32, |m, x| m.max(x.abs()));
+                if b == 1 {
+                    assert_eq!(a, c, "{n}: a batch of one has the pass's gradient");
+                } else {
+                    let w = worst(a, c);
+                    assert!(w <= 1e-5 * scale, "B = {b}, {n}: {w} against {scale}");
+                }
+            }
+        }
+        assert!(net.pass_batch(vec![]).unwrap().is_empty());
     }
 
     #[test]

@@ -26,13 +26,20 @@ impl CellEmbedding {
         })
     }
 
-    /// `cells: [b, C, h]`, `pos: [C, 3]`, `nav: [C]` (1 = a current candidate's cell).
+    /// `cells: [b, C, h]`, `pos: [C, 3]`, `nav: [b · C]` row-major (1 = a current candidate's
+    /// cell).
     pub fn forward(&self, cells: &Tensor, pos: &Tensor, nav: &[u32]) -> Result<Tensor> {
-        let n = nav.len();
+        let (b, c, _) = cells.dims3()?;
+        if nav.len() != b * c {
+            candle_core::bail!(
+                "cell embedding: {} navigability types for {b} × {c} cells",
+                nav.len()
+            );
+        }
         let t = self
             .nav
-            .forward(&Tensor::from_slice(nav, n, cells.device())?)?;
-        cells.broadcast_add(&(self.pos.forward(pos)? + t)?.unsqueeze(0)?)
+            .forward(&Tensor::from_slice(nav, (b, c), cells.device())?)?;
+        cells + t.broadcast_add(&self.pos.forward(pos)?)?
     }
 }
 

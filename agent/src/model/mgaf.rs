@@ -22,35 +22,45 @@ use super::nn::{Dropout, Keys, LinearLn};
 use super::tcmt::{NodeEmbedding, Tcmt};
 use super::ModelConfig;
 
-/// What one ST-Booster pass reads (batch of 1: one agent's maps).
+/// What one ST-Booster pass reads, for a batch of `B` agents' maps: each item's tokens (stop
+/// first, then visited, then ghosts) fill the first rows of its `N`-row slice, `N` the batch's
+/// largest graph; the rows past an item's own tokens are padding (zeros), kept out of TCMT's
+/// self-attention by `node_mask` and out of Node2Cell by `node_to_cell`'s zero columns. Every
+/// item has the same grid (`C` cells); instructions are padded to the longest, masked in
+/// `text_mask`.
 #[derive(Debug, Clone)]
 pub struct MgafInputs<'a> {
-    /// `G_t`: node features `[1, N, h]` (stop first, then visited, then ghosts).
+    /// `G_t`: node features `[B, N, h]`.
     pub nodes: Tensor,
-    pub sources: &'a [CellSource],
-    /// Step embedding ids `[N]`.
-    pub steps: &'a [u32],
-    /// 7-d position features `[1, N, 7]`.
+    /// Each item's nodes' cell sources (its node count is the length).
+    pub sources: Vec<&'a [CellSource]>,
+    /// Step embedding ids `[B · N]` row-major (padding: any id).
+    pub steps: Vec<u32>,
+    /// 7-d position features `[B, N, 7]`.
     pub positions: Tensor,
-    /// Graph distances `[1, N, N]` (metres).
+    /// Graph distances `[B, N, N]` (metres).
     pub distances: Tensor,
-    /// `M_t`: grid cells `[1, C, h]`.
+    /// The padded nodes' additive key mask `[B, 1, 1, N]` (`0` / `-1e4`), `None` when no item
+    /// is padded.
+    pub node_mask: Option<Tensor>,
+    /// `M_t`: grid cells `[B, C, h]`.
     pub cells: Tensor,
-    pub nonempty: &'a [bool],
-    /// Cell position features `[C, 3]`.
+    /// Each item's non-empty cells `[C]`.
+    pub nonempty: Vec<&'a [bool]>,
+    /// Cell position features `[C, 3]` (the same grid for every item).
     pub cell_positions: Tensor,
-    /// Cell navigability types `[C]`.
-    pub nav: &'a [u32],
-    /// Node2Cell's weights `[C, N]`: column `i` is `D_i` for a visited node within `U_b` of the
-    /// agent, zeros otherwise.
+    /// Cell navigability types `[B · C]` row-major.
+    pub nav: Vec<u32>,
+    /// Node2Cell's weights `[B, C, N]`: column `i` is `D_i` for a visited node within `U_b` of
+    /// the agent, zeros otherwise (padding included).
     pub node_to_cell: Tensor,
-    /// Instruction `[1, L, h]` and its additive mask `[1, 1, 1, L]`.
+    /// Instructions `[B, L, h]` and their additive mask `[B, 1, 1, L]`.
     pub text: Tensor,
     pub text_mask: Option<Tensor>,
-    /// TCMT's and GCMT's cross-attention keys and values of `text` ([`Mgaf::text_keys`]),
-    /// else projected in this pass.
+    /// TCMT's and GCMT's cross-attention keys and values of `text` ([`Mgaf::text_keys`],
+    /// [`TextKeys::batch`]), else projected in this pass.
     pub text_keys: Option<&'a TextKeys>,
-    /// The room channel's node features `[1, N, semantic::FEATURES]` (`model.semantic_rooms`),
+    /// The room channel's node features `[B, N, semantic::FEATURES]` (`model.semantic_rooms`),
     /// added by NE.
     pub semantic: Option<Tensor>,
 }
@@ -63,15 +73,70 @@ pub struct TextKeys {
     gcmt: Vec<Keys>,
 }
 
-/// What it gives back.
+impl TextKeys {
+    /// Several instructions' keys (each of batch 1) as one batch, each padded with zero rows to
+    /// `len` tokens (the batch's mask keeps them out); one instruction's keys unpadded are
+    /// themselves.
+    pub fn batch(items: &[&TextKeys], len: usize) -> Result<TextKeys> {
+        let Some(first) = items.first() else {
+            candle_core::bail!("text keys: an empty batch");
+        };
+        let stack = |pick: fn(&TextKeys) -> &[Keys]| -> Result<Vec<Keys>> {
+            (0..pick(first).len())
+                .map(|layer| {
+                    let per_item = items
+                        .iter()
+                        .map(|k| {
+                            pick(k).get(layer).ok_or_else(|| {
+                                candle_core::Error::Msg(format!(
+                                    "text keys: {} layers in one item, fewer in another",
+                                    pick(first).len()
+                                ))
+                            })
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    Keys::batch(&per_item, len)
+                })
+                .collect()
+        };
+        Ok(TextKeys {
+            tcmt: stack(|k| &k.tcmt)?,
+            gcmt: stack(|k| &k.gcmt)?,
+        })
+    }
+}
+
+/// What it gives back for one item.
 #[derive(Debug, Clone)]
 pub struct MgafOutputs {
-    /// `G̃^f`, `[1, N, h]`.
+    /// `G̃^f`, `[1, N, h]` (the item's own nodes).
     pub graph: Tensor,
     /// `M̃^f`, `[1, C, h]`.
     pub grid: Tensor,
     /// The `n'` Cell2Node gave the current visited node (first pass), `[h]`.
     pub current_cell_feature: Option<Tensor>,
+}
+
+/// What it gives back for the batch.
+#[derive(Debug, Clone)]
+pub struct MgafBatchOutputs {
+    /// `G̃^f`, `[B, N, h]` (padding rows included).
+    pub graph: Tensor,
+    /// `M̃^f`, `[B, C, h]`.
+    pub grid: Tensor,
+    /// Each item's current visited node's `n'` (first pass), `[h]`.
+    pub current_cell_features: Vec<Option<Tensor>>,
+}
+
+impl MgafBatchOutputs {
+    /// Item `b`'s outputs, its graph cut to its own `nodes` rows.
+    pub fn item(&self, b: usize, nodes: usize) -> Result<MgafOutputs> {
+        Ok(MgafOutputs {
+            graph: self.graph.narrow(0, b, 1)?.narrow(1, 0, nodes)?,
+            grid: self.grid.narrow(0, b, 1)?,
+            current_cell_feature: self.current_cell_features.get(b).cloned().flatten(),
+        })
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -125,29 +190,45 @@ impl Mgaf {
         &self.gcmt
     }
 
-    pub fn forward(&self, x: &MgafInputs) -> Result<MgafOutputs> {
+    pub fn forward(&self, x: &MgafInputs) -> Result<MgafBatchOutputs> {
+        let (b, n, _) = x.nodes.dims3()?;
+        if x.sources.len() != b || x.nonempty.len() != b {
+            candle_core::bail!(
+                "mgaf: {b} items of nodes but {} of cell sources and {} of non-empty flags",
+                x.sources.len(),
+                x.nonempty.len()
+            );
+        }
         let mut g = x.nodes.clone();
         let mut m = x.cells.clone();
-        let mut current = None;
+        let mut current = vec![];
         for pass in 0..self.passes {
-            // 1. Cell2Node
-            let (g_prime, cur) = self
-                .cell2node
-                .forward(&m.squeeze(0)?, x.nonempty, x.sources)?;
-            if pass == 0 {
-                current = cur;
+            // 1. Cell2Node, item by item, each padded to the batch's nodes
+            let mut rows = Vec::with_capacity(b);
+            for (i, (sources, nonempty)) in x.sources.iter().zip(&x.nonempty).enumerate() {
+                let (g_prime, cur) = self.cell2node.forward(&m.get(i)?, nonempty, sources)?;
+                if pass == 0 {
+                    current.push(cur);
+                }
+                let pad = n.checked_sub(sources.len()).ok_or_else(|| {
+                    candle_core::Error::Msg(format!(
+                        "mgaf: item {i} has {} nodes, more than the batch's {n}",
+                        sources.len()
+                    ))
+                })?;
+                rows.push(g_prime.pad_with_zeros(0, 0, pad)?.unsqueeze(0)?);
             }
+            let g_prime = Tensor::cat(&rows, 0)?;
             // 2. GF (without MGAF the nodes keep their own features)
             let gf = if self.fuse {
-                self.gf
-                    .forward(&Tensor::cat(&[&g_prime.unsqueeze(0)?, &g], 2)?)?
+                self.gf.forward(&Tensor::cat(&[&g_prime, &g], 2)?)?
             } else {
                 g.clone()
             };
             // 3. TCMT
             let gf = if pass == 0 {
                 self.ne
-                    .forward(&gf, x.steps, &x.positions, x.semantic.as_ref())?
+                    .forward(&gf, &x.steps, &x.positions, x.semantic.as_ref())?
             } else {
                 gf
             };
@@ -156,12 +237,12 @@ impl Mgaf {
                 &x.text,
                 x.text_mask.as_ref(),
                 &x.distances,
-                None,
+                x.node_mask.as_ref(),
                 x.text_keys.map(|k| k.tcmt.as_slice()),
             )?;
             // 4. GCMT
             let me = if pass == 0 {
-                self.ce.forward(&m, &x.cell_positions, x.nav)?
+                self.ce.forward(&m, &x.cell_positions, &x.nav)?
             } else {
                 m.clone()
             };
@@ -173,17 +254,17 @@ impl Mgaf {
             )?;
             // 5. Node2Cell + MF
             m = if self.fuse {
-                let projected = x.node_to_cell.matmul(&g_tilde.squeeze(0)?)?.unsqueeze(0)?;
+                let projected = x.node_to_cell.matmul(&g_tilde)?;
                 self.mf.forward(&Tensor::cat(&[&projected, &m_tilde], 2)?)?
             } else {
                 m_tilde
             };
             g = g_tilde;
         }
-        Ok(MgafOutputs {
+        Ok(MgafBatchOutputs {
             graph: g,
             grid: m,
-            current_cell_feature: current,
+            current_cell_features: current,
         })
     }
 }

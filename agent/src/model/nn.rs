@@ -402,6 +402,29 @@ pub struct Keys {
     kv: Tensor,
 }
 
+impl Keys {
+    /// Several key sequences (each of batch 1) as one batch, each padded with zero rows to
+    /// `len` keys (the caller's key mask keeps them out); one unpadded sequence is itself.
+    pub fn batch(items: &[&Keys], len: usize) -> Result<Keys> {
+        let rows = items
+            .iter()
+            .map(|k| {
+                let (b, nk, _) = k.kv.dims3()?;
+                if b != 1 || nk > len {
+                    candle_core::bail!("keys: a batch item of {b} × {nk} keys, padded to {len}");
+                }
+                k.kv.pad_with_zeros(1, 0, len - nk)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        if rows.is_empty() {
+            candle_core::bail!("keys: an empty batch");
+        }
+        Ok(Keys {
+            kv: Tensor::cat(&rows, 0)?,
+        })
+    }
+}
+
 /// Attention + output dense + dropout + residual LayerNorm (`attention.self` /
 /// `attention.output`, BERT's `BertSelfOutput`).
 #[derive(Debug, Clone)]

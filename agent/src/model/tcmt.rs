@@ -40,8 +40,8 @@ impl NodeEmbedding {
         })
     }
 
-    /// `x: [b, N, h]`, `steps: [N]` (clamped to the table), `pos: [b, N, 7]`, `semantic`:
-    /// the room channel's `[b, N, FEATURES]` (added when the model has the channel).
+    /// `x: [b, N, h]`, `steps: [b · N]` row-major (clamped to the table), `pos: [b, N, 7]`,
+    /// `semantic`: the room channel's `[b, N, FEATURES]` (added when the model has the channel).
     pub fn forward(
         &self,
         x: &Tensor,
@@ -53,12 +53,14 @@ impl NodeEmbedding {
             .iter()
             .map(|&s| s.min(self.max_step as u32 - 1))
             .collect();
-        let n = ids.len();
+        let (b, n, _) = x.dims3()?;
+        if ids.len() != b * n {
+            candle_core::bail!("node embedding: {} step ids for {b} × {n} nodes", ids.len());
+        }
         let s = self
             .step
-            .forward(&Tensor::from_vec(ids, n, x.device())?)?
-            .unsqueeze(0)?;
-        let mut e = (x.broadcast_add(&s)? + self.pos.forward(pos)?)?;
+            .forward(&Tensor::from_vec(ids, (b, n), x.device())?)?;
+        let mut e = ((x + s)? + self.pos.forward(pos)?)?;
         if let (Some(l), Some(z)) = (&self.semantic, semantic) {
             e = (e + l.forward(z)?)?;
         }
