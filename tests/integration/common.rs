@@ -187,6 +187,12 @@ pub fn walk(dir: &Path) -> Vec<PathBuf> {
 /// bias, a bias under a softmax), rounding noise that Adam scales to steps of the learning rate's
 /// size whatever the order of its sums.
 pub fn same_up_to_sum_order(one: &Path, two: &Path) {
+    same_up_to(one, two, 1e-6, 1e-4);
+}
+
+/// [`same_up_to_sum_order`] with its bounds given: the weights within `weight_tol` (absolute),
+/// the first moments within `moment_tol` of their largest.
+pub fn same_up_to(one: &Path, two: &Path, weight_tol: f32, moment_tol: f32) {
     let (a, b) = (weights(one), weights(two));
     let get = |t: &[(String, Vec<f32>)], n: &str| t.iter().find(|x| x.0 == n).map(|x| x.1.clone());
     let amax = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
@@ -217,9 +223,9 @@ pub fn same_up_to_sum_order(one: &Path, two: &Path) {
         checked >= 100 && noise * 4 <= checked,
         "{checked} variables checked, {noise} at rounding"
     );
-    assert!(worst_w <= 1e-6, "weights differ by {worst_w}");
+    assert!(worst_w <= weight_tol, "weights differ by {worst_w}");
     assert!(
-        worst_m <= 1e-4,
+        worst_m <= moment_tol,
         "first moments differ by {worst_m} of their largest"
     );
 }

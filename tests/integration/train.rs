@@ -11,7 +11,7 @@ use stbooster::eval::record::Summary;
 use stbooster::train::state::{read_log, read_meta, CHECKPOINT, LOG};
 
 use crate::common::{
-    repo, same_up_to_sum_order, small_data, tiny_config, walk, weights, DATA_PARALLEL,
+    repo, same_up_to, same_up_to_sum_order, small_data, tiny_config, walk, weights, DATA_PARALLEL,
 };
 
 fn stbooster() -> Command {
@@ -919,6 +919,72 @@ fn pretraining_steps_on_batches_of_rollouts_with_gahp_from_the_hsap_pass() {
     assert!(log
         .iter()
         .all(|r| r["task"] == "hsap" && r.get("batch").is_none()));
+}
+
+/// Issue 17 item 6: `train.pretrain.batch_passes` runs each HSAP or GAHP rollout's passes as one
+/// batch. With the transformer dropout off (its masks are drawn in another order) the runs are
+/// the step-by-step ones to rounding: the same episodes and tasks, the same losses and teacher
+/// agreement and gradient norms over four optimiser steps, the same weights and first moments
+/// after them; feature dropout draws as before.
+#[test]
+fn batched_rollout_passes_train_as_the_step_by_step_ones() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(
+        d.path(),
+        "feat_dropout = 0.2\n[train.pretrain]\niterations = 4\nbatch = 2\nwarmup = 1\nlr = 1e-3\ngahp_with_hsap = 1.0\nmlm = 0.0\nhsap = 1.0\ngahp = 1.0\n",
+    );
+    let train = |batched: bool, dropout: f64| {
+        let out = d.path().join(format!("pt-{batched}-{dropout}"));
+        let set = format!("train.pretrain.batch_passes={batched}");
+        let p = format!("model.dropout={dropout}");
+        ok(&run(
+            "pretrain",
+            &cfg,
+            &["--out", out.to_str().unwrap(), "--set", &p, "--set", &set],
+        ));
+        (read_log(&out.join(LOG)).unwrap(), out.join(CHECKPOINT))
+    };
+    let (log_a, ck_a) = train(false, 0.0);
+    let (log_b, ck_b) = train(true, 0.0);
+    assert_eq!(log_a.len(), 4);
+    assert_eq!(log_a.len(), log_b.len());
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1.0);
+    let mut gahp_seen = false;
+    for (a, b) in log_a.iter().zip(&log_b) {
+        for key in ["split", "episode", "task", "n_hsap", "n_gahp", "hsap_acc"] {
+            assert_eq!(a.get(key), b.get(key), "{key}: {a} vs {b}");
+        }
+        for key in [
+            "loss",
+            "loss_hsap",
+            "loss_gahp",
+            "gahp_with_hsap",
+            "grad_norm",
+        ] {
+            match (
+                a.get(key).and_then(|v| v.as_f64()),
+                b.get(key).and_then(|v| v.as_f64()),
+            ) {
+                (Some(x), Some(y)) => {
+                    assert!(close(x, y), "{key}: {x} vs {y}");
+                    gahp_seen |= key == "gahp_with_hsap";
+                }
+                (x, y) => assert_eq!(x, y, "{key}"),
+            }
+        }
+    }
+    assert!(gahp_seen, "GAHP from the HSAP pass was logged: {log_a:?}");
+    // the weights and Adam's first moments, but for the noise of gradients zero in exact
+    // arithmetic (an attention key's bias under the softmax); the batch's products round
+    // otherwise than one pass's, more than another order of the same sums does
+    same_up_to(&ck_a, &ck_b, 1e-5, 1e-3);
+    // the switch is read: with the dropout on, its masks fall in another order
+    let (on_a, _) = train(false, 0.1);
+    let (on_b, _) = train(true, 0.1);
+    let losses = |log: &[serde_json::Value]| -> Vec<f64> {
+        log.iter().filter_map(|r| r["loss"].as_f64()).collect()
+    };
+    assert_ne!(losses(&on_a), losses(&on_b), "batch_passes changed nothing");
 }
 
 /// The room channel end to end: a pretraining run fits the view head on the rollouts' labelled

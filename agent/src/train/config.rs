@@ -262,6 +262,15 @@ pub struct PretrainConfig {
     /// runs made before it keep their draws); left out of a config's JSON when off.
     #[serde(skip_serializing_if = "is_false")]
     pub rollout_streams: bool,
+    /// An HSAP or GAHP rollout's passes as one batch ([`crate::model::booster::StBooster::pass_batch`]):
+    /// teacher forcing fixes the maps of every step before any pass, so the rollout's decisions
+    /// run as one `B`-row forward and backward (issue 17 item 6; a configs/cpu.toml iteration
+    /// 1.4–1.6× faster on 2 cores, docs/PERFORMANCE.md). The same losses up to the products'
+    /// rounding, but the transformer dropout draws its masks in another order, so a run made
+    /// without it continues exactly only without it: off by default (on in configs/cpu.toml),
+    /// left out of a config's JSON when off.
+    #[serde(skip_serializing_if = "is_false")]
+    pub batch_passes: bool,
     pub seed: u64,
 }
 
@@ -296,6 +305,7 @@ impl Default for PretrainConfig {
             batch: 1,
             gahp_with_hsap: 0.0,
             rollout_streams: false,
+            batch_passes: false,
             seed: 0,
         }
     }

@@ -23,12 +23,12 @@ use super::losses;
 use super::mlm::{mask_instruction, masked_word_loss, mlm_loss};
 use super::node_aux::{self, AuxRecord, NodeAux, NodeAuxRun};
 use super::optim::LrSchedule;
-use super::rollout::{FeatureCache, Rollout};
+use super::rollout::{FeatureCache, Rollout, RolloutStep};
 use super::state::{
     poison_for_test, select_vars, GradBatch, Result, RunSpec, Session, TrainError, Trainer,
 };
 use crate::model::agent::Agent;
-use crate::model::booster::{DecideOptions, EncodedText, PassOutput};
+use crate::model::booster::{DecideOptions, EncodedText, PassItem, PassOutput};
 use crate::model::MlmContext;
 
 /// The pretraining tasks.
@@ -148,6 +148,60 @@ pub struct RolloutLoss {
     pub gahp: Option<f64>,
 }
 
+/// A rollout's per-decision terms: HSAP's (or GAHP's) and GAHP's from the HSAP pass, and the
+/// teacher agreement.
+#[derive(Default)]
+struct Scores {
+    terms: Vec<candle_core::Tensor>,
+    correct: usize,
+    gahp_terms: Vec<candle_core::Tensor>,
+}
+
+impl Scores {
+    /// Decision `s`'s terms from its pass `out` at `pose`; the node tasks of `aux` label the
+    /// graph `topo` the pass saw.
+    #[allow(clippy::too_many_arguments)] // the pass, where it was taken, and the run's settings
+    fn add(
+        &mut self,
+        agent: &Agent,
+        tcfg: &TrainConfig,
+        task: Task,
+        out: &PassOutput,
+        pose: &stbooster_sim::Pose,
+        s: &RolloutStep,
+        aux: Option<&mut NodeAuxRun>,
+        topo: &crate::model::topo_map::TopoMap,
+    ) -> Result<()> {
+        match task {
+            Task::Hsap => {
+                if let Some((l, ok)) = losses::hsap(out, s.teacher, tcfg.expert_loss)? {
+                    self.terms.push(l);
+                    self.correct += ok as usize;
+                }
+                if let Some(a) = aux {
+                    a.add(out, topo)?;
+                }
+                if tcfg.pretrain.gahp_with_hsap > 0.0 {
+                    self.gahp_terms.push(losses::gahp(
+                        &agent.model_cfg,
+                        out,
+                        pose,
+                        s.next_reference,
+                    )?);
+                }
+            }
+            Task::Gahp => {
+                self.terms
+                    .push(losses::gahp(&agent.model_cfg, out, pose, s.next_reference)?)
+            }
+            Task::Mlm | Task::Contrast => {
+                unreachable!("MLM reads the last pass; instruction contrast runs in contrast_loss")
+            }
+        }
+        Ok(())
+    }
+}
+
 /// HSAP or GAHP over one cached rollout (teacher forcing: the map grows as the teacher moved);
 /// with `aux`, HSAP adds its tasks' terms at every decision.
 #[allow(clippy::too_many_arguments)]
@@ -163,9 +217,7 @@ pub fn rollout_loss(
 ) -> Result<RolloutLoss> {
     let net = &agent.net;
     let mut mem = net.memory();
-    let mut terms = vec![];
-    let (gahp_w, mut gahp_terms) = (tcfg.pretrain.gahp_with_hsap, vec![]);
-    let mut correct = 0;
+    let mut scores = Scores::default();
     let mut last = None;
     // the episode ends at the last reference waypoint
     let goal = r.steps.last().map(|s| s.next_reference);
@@ -174,6 +226,11 @@ pub fn rollout_loss(
         .zip(goal)
         .map(|(a, g)| NodeAuxRun::new(a, g, &r.instruction));
     let mut env = EnvDrop::new(tcfg.env_dropout)?;
+    // `train.pretrain.batch_passes`: every step's observation first, then their views as one
+    // batch, the maps step by step, and their passes as one batch; each step keeps its pose
+    // and, for the node tasks' labels, the graph its pass saw
+    let batched = tcfg.pretrain.batch_passes && task != Task::Mlm;
+    let mut observed = vec![];
     for (k, s) in r.steps.iter().enumerate() {
         let clean = net.with_room_probs(cache.get(&r.scene_id, s.pose(), &agent.device)?)?;
         if let Some(a) = aux.as_mut() {
@@ -181,54 +238,79 @@ pub fn rollout_loss(
         }
         let obs = feature_dropout(&clean, tcfg.feat_dropout, rng)?;
         let obs = env.apply(obs, rng)?;
+        if batched {
+            observed.push(obs);
+            continue;
+        }
         if task == Task::Mlm && k + 1 < r.steps.len() {
             // MLM reads the last step's maps only: the earlier steps just build them
             net.remember(&mut mem, &obs, &s.candidates)?;
-            if let Some(g) = s.teacher {
-                mem.topo.remove_ghost(g);
+        } else {
+            let (_, out) = net.decide_with(
+                &mut mem,
+                text,
+                &obs,
+                DecideOptions {
+                    given: Some(&s.candidates),
+                    ..Default::default()
+                },
+            )?;
+            if task == Task::Mlm {
+                last = Some(out);
+            } else {
+                scores.add(
+                    agent,
+                    tcfg,
+                    task,
+                    &out,
+                    &obs.pose,
+                    s,
+                    aux.as_mut(),
+                    &mem.topo,
+                )?;
             }
-            continue;
-        }
-        let (_, out) = net.decide_with(
-            &mut mem,
-            text,
-            &obs,
-            DecideOptions {
-                given: Some(&s.candidates),
-                ..Default::default()
-            },
-        )?;
-        match task {
-            Task::Hsap => {
-                if let Some((l, ok)) = losses::hsap(&out, s.teacher, tcfg.expert_loss)? {
-                    terms.push(l);
-                    correct += ok as usize;
-                }
-                if let Some(a) = aux.as_mut() {
-                    a.add(&out, &mem.topo)?;
-                }
-                if gahp_w > 0.0 {
-                    gahp_terms.push(losses::gahp(
-                        &agent.model_cfg,
-                        &out,
-                        &obs.pose,
-                        s.next_reference,
-                    )?);
-                }
-            }
-            Task::Gahp => terms.push(losses::gahp(
-                &agent.model_cfg,
-                &out,
-                &obs.pose,
-                s.next_reference,
-            )?),
-            Task::Mlm => last = Some(out),
-            Task::Contrast => unreachable!("instruction contrast runs in contrast_loss"),
         }
         if let Some(g) = s.teacher {
             mem.topo.remove_ghost(g);
         }
     }
+    if batched && !observed.is_empty() {
+        // the views of every step at once, then the maps step by step
+        let views = net.views_batch(&observed)?;
+        let mut prepared = Vec::with_capacity(observed.len());
+        for (t, (obs, s)) in observed.iter().zip(&r.steps).enumerate() {
+            let inp = net.step_inputs(&mut mem, obs, &views.get(t)?, &s.candidates)?;
+            prepared.push((inp, obs.pose, aux.as_ref().map(|_| mem.topo.clone())));
+            if let Some(g) = s.teacher {
+                mem.topo.remove_ghost(g);
+            }
+        }
+        let encoded = net.episode_text(&mut mem, text)?;
+        let (inputs, seen): (Vec<_>, Vec<_>) = prepared
+            .into_iter()
+            .map(|(inp, pose, topo)| (inp, (pose, topo)))
+            .unzip();
+        let outs = net.pass_batch(
+            inputs
+                .into_iter()
+                .map(|inp| PassItem {
+                    inp,
+                    text,
+                    encoded: &encoded,
+                })
+                .collect(),
+        )?;
+        for ((out, (pose, topo)), s) in outs.iter().zip(&seen).zip(&r.steps) {
+            let topo = topo.as_ref().unwrap_or(&mem.topo);
+            scores.add(agent, tcfg, task, out, pose, s, aux.as_mut(), topo)?;
+        }
+    }
+    let Scores {
+        terms,
+        correct,
+        gahp_terms,
+    } = scores;
+    let gahp_w = tcfg.pretrain.gahp_with_hsap;
     let mut loss = losses::mean(&terms)?;
     let mut gahp = None;
     if let Some(g) = losses::mean(&gahp_terms)? {
