@@ -26,7 +26,7 @@ mod param_grads;
 pub use attention::attention;
 pub use embedding::embedding;
 pub use param_grads::backward;
-pub(crate) use param_grads::to_side;
+pub(crate) use param_grads::{product_to_side, to_side};
 
 /// Elements per rayon task for the elementwise kernels (below two of these: one thread).
 const CHUNK: usize = 16 * 1024;
@@ -725,7 +725,7 @@ fn linear_grads(
         None
     };
     let dw = if w.track_op() {
-        to_side(w, g.t()?.matmul(&x.detach().reshape((m, k))?)?)?
+        product_to_side(w, g.clone(), x.detach().reshape((m, k))?)?
     } else {
         None
     };

@@ -15,9 +15,18 @@
 //! outside these kernels gave it one. Called directly, candle's `Tensor::backward` works as
 //! before: with no side store active, [`to_side`] hands every gradient back to candle.
 //!
+//! A linear map's weight gradient `gᵀ·x` is not computed at each use: the side store keeps each
+//! use's `g` (`[m, n]`) and `x` (`[m, k]`) and computes, at the end, one product over all the
+//! uses' rows stacked ([`product_to_side`]). A weight used once gets the product it got before,
+//! bit for bit; one used at every decision of a rollout (the passes of an episode) gets one
+//! `[n, k]` product instead of one per use plus a sum over the weight's size per use, the same
+//! value up to the order of the sums over the rows. The uses' `g` and `x` stay alive until the
+//! end of the backward (about the size of the forward's activations).
+//!
 //! The values are those of candle's summation, but for the sign of a zero (candle's `0 + g`
-//! turns a `-0` into `+0`) and, for a variable that these kernels and other ops both use, the
-//! order of the two sums.
+//! turns a `-0` into `+0`), for a variable that these kernels and other ops both use, the
+//! order of the two sums, and for a weight used more than once, the order of the sums over its
+//! uses' rows.
 
 use std::cell::RefCell;
 use std::collections::hash_map::{Entry, HashMap};
@@ -25,8 +34,40 @@ use std::collections::hash_map::{Entry, HashMap};
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, TensorId};
 
-/// Each variable's gradient so far, with the variable.
-type Side = HashMap<TensorId, (Tensor, Tensor)>;
+/// A variable's gradient so far: the variable, the sum of the gradients given whole, and the
+/// `(g, x)` of each use as a linear map's weight, whose product `gᵀ·x` is still to come.
+struct Pending {
+    var: Tensor,
+    sum: Option<Tensor>,
+    products: Vec<(Tensor, Tensor)>,
+}
+
+impl Pending {
+    /// The gradient: the uses' products as one product over their rows stacked, then the
+    /// gradients given whole.
+    fn finish(self) -> Result<(Tensor, Option<Tensor>)> {
+        let product = match self.products.len() {
+            0 => None,
+            1 => {
+                let (g, x) = &self.products[0];
+                Some(g.t()?.matmul(x)?)
+            }
+            _ => {
+                let (gs, xs): (Vec<&Tensor>, Vec<&Tensor>) =
+                    self.products.iter().map(|(g, x)| (g, x)).unzip();
+                Some(Tensor::cat(&gs, 0)?.t()?.matmul(&Tensor::cat(&xs, 0)?)?)
+            }
+        };
+        let grad = match (product, self.sum) {
+            (Some(p), Some(s)) => Some((p + s)?),
+            (p, s) => p.or(s),
+        };
+        Ok((self.var, grad))
+    }
+}
+
+/// Each variable's gradient so far.
+type Side = HashMap<TensorId, Pending>;
 
 thread_local! {
     static SIDE: RefCell<Option<Side>> = const { RefCell::new(None) };
@@ -49,7 +90,10 @@ pub fn backward(loss: &Tensor) -> Result<GradStore> {
     let _restore = Restore(before);
     let mut grads = loss.backward()?;
     let side = SIDE.with(|s| s.borrow_mut().take()).unwrap_or_default();
-    for (var, grad) in side.into_values() {
+    for pending in side.into_values() {
+        let (var, Some(grad)) = pending.finish()? else {
+            continue;
+        };
         let sum = match grads.get(&var) {
             Some(theirs) => (theirs + &grad)?,
             None => grad,
@@ -71,17 +115,46 @@ pub(crate) fn to_side(input: &Tensor, grad: Tensor) -> Result<Option<Tensor>> {
         let Some(side) = side.as_mut() else {
             return Ok(Some(grad));
         };
-        match side.entry(input.id()) {
-            Entry::Occupied(mut e) => {
-                let sum = (&e.get().1 + &grad)?;
-                e.get_mut().1 = sum;
-            }
-            Entry::Vacant(e) => {
-                e.insert((input.clone(), grad));
-            }
-        }
+        let pending = pending(side, input);
+        pending.sum = Some(match pending.sum.take() {
+            Some(s) => (s + grad)?,
+            None => grad,
+        });
         Ok(None)
     })
+}
+
+/// The gradient `gᵀ·x` of the weight `w` of a linear map `y = x·wᵀ` (`g`: `[m, n]`, the
+/// gradient of `y`; `x`: `[m, k]`), as the op's backward should return it to candle: `None`
+/// where it went to the active side store, its product deferred to the end of the backward and
+/// stacked with the weight's other uses (the module's doc), else `Some(gᵀ·x)`.
+pub(crate) fn product_to_side(w: &Tensor, g: Tensor, x: Tensor) -> Result<Option<Tensor>> {
+    if w.is_variable() {
+        let kept = SIDE.with(|s| {
+            let mut side = s.borrow_mut();
+            let Some(side) = side.as_mut() else {
+                return false;
+            };
+            pending(side, w).products.push((g.clone(), x.clone()));
+            true
+        });
+        if kept {
+            return Ok(None);
+        }
+    }
+    Ok(Some(g.t()?.matmul(&x)?))
+}
+
+/// `var`'s entry in `side`, empty at first.
+fn pending<'a>(side: &'a mut Side, var: &Tensor) -> &'a mut Pending {
+    match side.entry(var.id()) {
+        Entry::Occupied(e) => e.into_mut(),
+        Entry::Vacant(e) => e.insert(Pending {
+            var: var.clone(),
+            sum: None,
+            products: vec![],
+        }),
+    }
 }
 
 #[cfg(test)]
@@ -130,6 +203,37 @@ mod tests {
             max_abs_diff(again.get(&w).unwrap(), theirs.get(&w).unwrap()),
             0.0
         );
+    }
+
+    /// A weight used at several decisions (three uses of 3, 7 and 1 rows) gets one product over
+    /// the uses' rows stacked: candle's sum of the three products up to rounding; a weight used
+    /// once gets the product it got before, bit for bit.
+    #[test]
+    fn a_weight_used_several_times_gets_one_product_of_its_uses_rows() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::randn(0f32, 0.3, (6, 5), &dev).unwrap()).unwrap();
+        let once = Var::from_tensor(&Tensor::randn(0f32, 0.3, (4, 6), &dev).unwrap()).unwrap();
+        let mut l = Tensor::zeros((), candle_core::DType::F32, &dev).unwrap();
+        for (i, rows) in [3usize, 7, 1].into_iter().enumerate() {
+            let x = Tensor::randn(0f32, 1.0, (rows, 5), &dev).unwrap();
+            let y = linear(&x, &w, None).unwrap();
+            let y = if i == 1 {
+                linear(&y, &once, None).unwrap()
+            } else {
+                y
+            };
+            l = (l + (y.sqr().unwrap().sum_all().unwrap() * (i + 1) as f64).unwrap()).unwrap();
+        }
+        let theirs = l.backward().unwrap();
+        let ours = backward(&l).unwrap();
+        let d = max_abs_diff(ours.get(&w).unwrap(), theirs.get(&w).unwrap());
+        assert!(d <= 1e-5, "the stacked product: {d}");
+        assert_eq!(
+            max_abs_diff(ours.get(&once).unwrap(), theirs.get(&once).unwrap()),
+            0.0,
+            "one use, the same product"
+        );
+        SIDE.with(|s| assert!(s.borrow().is_none()));
     }
 
     /// An op whose backward candle refuses (it has none).
