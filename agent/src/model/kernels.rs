@@ -119,6 +119,7 @@ macro_rules! dispatched {
         }
     };
 }
+pub(crate) use dispatched;
 
 /// A reduction over eight interleaved lanes (element `i` into lane `i mod 8`, then the lanes
 /// in order): a fixed order the compiler can keep in one vector register, unlike a serial fold.

@@ -97,9 +97,18 @@ impl AdamW {
     /// One update with learning rate `lr`; variables without a gradient are left alone.
     ///
     /// On the CPU in `f32` each variable is updated in one pass over its weights, gradient and
-    /// moments ([`fused_update`]), with the same `f32` operations in the same order as the
-    /// tensor-op form ([`AdamW::step_ops`], kept for other devices), so both give the same bits.
+    /// moments, in place ([`fused_update`]), with the same `f32` operations in the same order as
+    /// the tensor-op form ([`AdamW::step_ops`], kept for other devices), so both give the same
+    /// bits. The moments are updated in place: a clone of one of `m`'s or `v`'s tensors shares
+    /// its storage and moves with it ([`AdamW::state_tensors`] gives copies).
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step_scaled(grads, lr, None)
+    }
+
+    /// [`AdamW::step`] on every gradient times `scale` (`None`: 1), rounded as candle's `g *
+    /// scale` rounds it, so that clipping ([`clip_scale`]) folds into the update's pass with the
+    /// bits of [`clip_grad_norm`] then [`AdamW::step`], without writing the scaled gradients.
+    pub fn step_scaled(&mut self, grads: &GradStore, lr: f64, scale: Option<f64>) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
@@ -127,11 +136,20 @@ impl AdamW {
                 eps: self.cfg.eps as f32,
                 decay: (1.0 - lr * wd) as f32,
                 lr: lr as f32,
+                scale: scale.map(|s| s as f32),
             };
-            let (m, v) = match fused_update(var, g, m, v, &k)? {
-                Some(mv) => mv,
-                None => step_ops(var, g, m, v, (b1, b2), (c1, c2), self.cfg.eps, lr, *wd)?,
+            if fused_update(var, g, m, v, &k)? {
+                continue;
+            }
+            let scaled;
+            let g = match scale {
+                Some(s) => {
+                    scaled = (g * s)?;
+                    &scaled
+                }
+                None => g,
             };
+            let (m, v) = step_ops(var, g, m, v, (b1, b2), (c1, c2), self.cfg.eps, lr, *wd)?;
             self.m.insert(name.clone(), m);
             self.v.insert(name.clone(), v);
         }
@@ -194,62 +212,136 @@ struct Coefficients {
     eps: f32,
     decay: f32,
     lr: f32,
+    /// The clipping's factor on the gradient (`g · s + 0`, as candle's `g * s`), if any.
+    scale: Option<f32>,
 }
 
-/// The contiguous `f32` data of a CPU tensor, or `None`.
-fn cpu_f32(t: &Tensor) -> Option<Vec<f32>> {
+/// Whether `t` is contiguous `f32` on the CPU (what [`fused_update`] works on in place).
+fn cpu_f32(t: &Tensor) -> bool {
     let (s, l) = t.storage_and_layout();
-    match (&*s, l.contiguous_offsets()) {
-        (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(d)), Some((a, b))) => {
-            Some(d[a..b].to_vec())
-        }
-        _ => None,
-    }
+    matches!(
+        &*s,
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(_))
+    ) && l.is_contiguous()
 }
 
-/// One variable's update in one pass (`None`: not contiguous `f32` on the CPU, for
-/// [`step_ops`]). Each element goes through the tensor-op form's operations in its order:
+/// Where `t`'s storage lives: two tensors with the same address share their storage.
+fn storage_of(t: &Tensor) -> *const candle_core::Storage {
+    let (s, _) = t.storage_and_layout();
+    &*s as *const candle_core::Storage
+}
+
+/// Runs `f` on the contiguous `f32` data of a CPU tensor in place (candle's in-place op: no
+/// copy, the storage's write lock held while `f` runs); `None` where `t` is not that.
+fn with_f32_mut<R>(t: &Tensor, f: impl FnOnce(&mut [f32]) -> R) -> Result<Option<R>> {
+    struct InPlace<F, R> {
+        f: std::cell::RefCell<Option<F>>,
+        out: std::cell::RefCell<Option<R>>,
+    }
+    impl<F: FnOnce(&mut [f32]) -> R, R> candle_core::InplaceOp1 for InPlace<F, R> {
+        fn name(&self) -> &'static str {
+            "adamw-in-place"
+        }
+        fn cpu_fwd(
+            &self,
+            storage: &mut candle_core::CpuStorage,
+            layout: &candle_core::Layout,
+        ) -> Result<()> {
+            if let (candle_core::CpuStorage::F32(d), Some((a, b))) =
+                (storage, layout.contiguous_offsets())
+            {
+                if let Some(f) = self.f.borrow_mut().take() {
+                    *self.out.borrow_mut() = Some(f(&mut d[a..b]));
+                }
+            }
+            Ok(())
+        }
+    }
+    if !cpu_f32(t) {
+        return Ok(None);
+    }
+    let op = InPlace {
+        f: std::cell::RefCell::new(Some(f)),
+        out: std::cell::RefCell::new(None),
+    };
+    t.inplace_op1(&op)?;
+    Ok(op.out.into_inner())
+}
+
+/// One variable's update in one pass over its weights, gradient and moments, in place (`false`:
+/// not four distinct contiguous `f32` CPU tensors of one size, for [`step_ops`]). Each element
+/// goes through the tensor-op form's operations in its order: `g·s` when clipping scales it,
 /// `m' = m·β₁ + g·(1−β₁)`, `v' = v·β₂ + g²·(1−β₂)`, `w' = w·(1−lr·wd) − lr · (m'/c₁) / (√(v'/c₂) + ε)`,
 /// every scalar product followed by candle's `+ 0`.
-fn fused_update(
-    var: &Var,
-    g: &Tensor,
-    m: &Tensor,
-    v: &Tensor,
-    k: &Coefficients,
-) -> Result<Option<(Tensor, Tensor)>> {
-    let shape = var.as_tensor().shape().clone();
-    let (Some(mut w), Some(g), Some(mut m), Some(mut v)) =
-        (cpu_f32(var.as_tensor()), cpu_f32(g), cpu_f32(m), cpu_f32(v))
-    else {
-        return Ok(None);
-    };
-    if g.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
-        return Ok(None);
+fn fused_update(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -> Result<bool> {
+    let w = var.as_tensor();
+    let n = w.elem_count();
+    let all = [w, g, m, v];
+    if all.iter().any(|t| t.elem_count() != n || !cpu_f32(t)) {
+        return Ok(false);
     }
-    // in pieces over rayon's threads: each element's update is independent of the split
+    // a write lock taken twice on one storage would never be granted
+    let at: Vec<_> = all.iter().map(|t| storage_of(t)).collect();
+    if (0..4).any(|i| (i + 1..4).any(|j| at[i] == at[j])) {
+        return Ok(false);
+    }
+    let (gs, gl) = g.storage_and_layout();
+    let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(gd)), Some((ga, gb))) =
+        (&*gs, gl.contiguous_offsets())
+    else {
+        return Ok(false);
+    };
+    let g = &gd[ga..gb];
+    let done = with_f32_mut(w, |w| {
+        with_f32_mut(m, |m| with_f32_mut(v, |v| update(w, m, v, g, k)))
+    })?;
+    match done {
+        Some(Ok(Some(Ok(Some(()))))) => Ok(true),
+        _ => candle_core::bail!("AdamW: the in-place update of a {n}-element variable did not run"),
+    }
+}
+
+/// [`fused_update`]'s pass, in pieces over rayon's threads (each element's update is independent
+/// of the split, and the vector form rounds each operation as the scalar one: the same bits).
+fn update(w: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], k: &Coefficients) {
     const PIECE: usize = 1 << 15;
     w.par_chunks_mut(PIECE)
         .zip(m.par_chunks_mut(PIECE))
         .zip(v.par_chunks_mut(PIECE))
         .zip(g.par_chunks(PIECE))
-        .for_each(|(((w, m), v), g)| {
-            for i in 0..w.len() {
-                let gi = g[i];
-                let mi = (m[i] * k.b1 + 0.0) + (gi * k.one_minus_b1 + 0.0);
-                let vi = (v[i] * k.b2 + 0.0) + ((gi * gi) * k.one_minus_b2 + 0.0);
-                let u = (mi * k.inv_c1 + 0.0) / ((vi * k.inv_c2 + 0.0).sqrt() * 1.0 + k.eps);
-                w[i] = (w[i] * k.decay + 0.0) - (u * k.lr + 0.0);
-                m[i] = mi;
-                v[i] = vi;
-            }
-        });
-    let dev = var.as_tensor().device();
-    var.set(&Tensor::from_vec(w, &shape, dev)?)?;
-    Ok(Some((
-        Tensor::from_vec(m, &shape, dev)?,
-        Tensor::from_vec(v, &shape, dev)?,
-    )))
+        .for_each(|(((w, m), v), g)| update_piece(w, m, v, g, k));
+}
+
+crate::model::kernels::dispatched! {
+    /// One piece of [`update`], the clipping's factor on the gradient or none.
+    fn update_piece(w: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], k: &Coefficients) {
+        match k.scale {
+            Some(s) => update_with(w, m, v, g, k, |x| x * s + 0.0),
+            None => update_with(w, m, v, g, k, |x| x),
+        }
+    }
+}
+
+/// The update of each element, `grad` mapping a stored gradient to the one it reads (zipped
+/// slices: no bounds checks, so the loop vectorises).
+#[inline(always)]
+fn update_with(
+    w: &mut [f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    g: &[f32],
+    k: &Coefficients,
+    grad: impl Fn(f32) -> f32,
+) {
+    for (((w, m), v), &g) in w.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+        let gi = grad(g);
+        let mi = (*m * k.b1 + 0.0) + (gi * k.one_minus_b1 + 0.0);
+        let vi = (*v * k.b2 + 0.0) + ((gi * gi) * k.one_minus_b2 + 0.0);
+        let u = (mi * k.inv_c1 + 0.0) / ((vi * k.inv_c2 + 0.0).sqrt() * 1.0 + k.eps);
+        *w = (*w * k.decay + 0.0) - (u * k.lr + 0.0);
+        *m = mi;
+        *v = vi;
+    }
 }
 
 impl AdamW {
@@ -263,15 +355,16 @@ impl AdamW {
 
     /// The optimiser state as named tensors (`m.NAME`, `v.NAME`) plus the step count, for a
     /// checkpoint (`step` goes into the metadata).
-    pub fn state_tensors(&self) -> BTreeMap<String, Tensor> {
+    /// They are copies: the next step updates the moments in place.
+    pub fn state_tensors(&self) -> Result<BTreeMap<String, Tensor>> {
         let mut out = BTreeMap::new();
         for (k, t) in &self.m {
-            out.insert(format!("m.{k}"), t.clone());
+            out.insert(format!("m.{k}"), t.copy()?);
         }
         for (k, t) in &self.v {
-            out.insert(format!("v.{k}"), t.clone());
+            out.insert(format!("v.{k}"), t.copy()?);
         }
-        out
+        Ok(out)
     }
 
     /// Restores the state written by [`AdamW::state_tensors`]; every moment must be present with
@@ -290,7 +383,8 @@ impl AdamW {
                         var.dims()
                     );
                 }
-                map.insert(name.clone(), t.detach());
+                // a copy: the steps update it in place, and `state` stays the caller's
+                map.insert(name.clone(), t.copy()?);
             }
         }
         self.step = step;
@@ -317,8 +411,7 @@ pub fn grad_norm(grads: &GradStore, vars: &[(String, Var)]) -> Result<f64> {
 /// the norm before clipping.
 pub fn clip_grad_norm(grads: &mut GradStore, vars: &[(String, Var)], max_norm: f64) -> Result<f64> {
     let norm = grad_norm(grads, vars)?;
-    if norm > max_norm && norm.is_finite() {
-        let scale = max_norm / (norm + 1e-6);
+    if let Some(scale) = clip_scale(norm, max_norm) {
         for (_, var) in vars {
             if let Some(g) = grads.get(var.as_tensor()) {
                 let scaled = (g * scale)?;
@@ -327,6 +420,12 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[(String, Var)], max_norm: f
         }
     }
     Ok(norm)
+}
+
+/// The factor [`clip_grad_norm`] scales the gradients by when their norm is `norm` (`None`:
+/// they stay as they are), for [`AdamW::step_scaled`].
+pub fn clip_scale(norm: f64, max_norm: f64) -> Option<f64> {
+    (norm > max_norm && norm.is_finite()).then(|| max_norm / (norm + 1e-6))
 }
 
 /// Linear warm-up to `peak` over `warmup` iterations, then linear decay to `floor · peak` at
@@ -374,6 +473,8 @@ mod tests {
             .unwrap()
     }
 
+    /// With and without clipping folded in (`step_scaled` against `clip_grad_norm` then the
+    /// tensor ops), on variables small and large (two pieces of the pass, vector remainders).
     #[test]
     fn the_fused_step_gives_the_tensor_ops_bits() {
         let dev = Device::Cpu;
@@ -392,6 +493,10 @@ mod tests {
                     "a.bias".to_string(),
                     Var::from_vec(vals(6, 0.3), 6, &dev).unwrap(),
                 ),
+                (
+                    "c.weight".to_string(),
+                    Var::from_vec(vals(7 * 5715, 0.5), (7, 5715), &dev).unwrap(),
+                ),
             ]
         };
         let (va, vb) = (make(), make());
@@ -401,13 +506,29 @@ mod tests {
             let loss = |vars: &[(String, Var)]| {
                 let w = vars[0].1.as_tensor();
                 let b = vars[1].1.as_tensor();
+                let c = vars[2].1.as_tensor();
                 let k = (step + 1) as f64;
                 ((w.sqr().unwrap() * k).unwrap().sum_all().unwrap()
-                    + b.exp().unwrap().sum_all().unwrap())
+                    + b.exp().unwrap().sum_all().unwrap()
+                    + c.sin().unwrap().sum_all().unwrap())
                 .unwrap()
             };
-            fused.step(&loss(&va).backward().unwrap(), lr).unwrap();
-            ops.step_ops(&loss(&vb).backward().unwrap(), lr).unwrap();
+            // the fused pass ran, in place: the moments are the same tensors after the step
+            let at: Vec<_> = fused.m.values().map(storage_of).collect();
+            let ga = loss(&va).backward().unwrap();
+            let mut gb = loss(&vb).backward().unwrap();
+            if step == 0 {
+                fused.step(&ga, lr).unwrap();
+            } else {
+                // clipped to a norm under the gradients' (about 100)
+                let norm = grad_norm(&ga, &va).unwrap();
+                let scale = clip_scale(norm, 3.0);
+                assert!(scale.is_some(), "norm {norm}");
+                fused.step_scaled(&ga, lr, scale).unwrap();
+                assert_eq!(clip_grad_norm(&mut gb, &vb, 3.0).unwrap(), norm);
+            }
+            ops.step_ops(&gb, lr).unwrap();
+            assert_eq!(at, fused.m.values().map(storage_of).collect::<Vec<_>>());
             for ((_, a), (_, b)) in va.iter().zip(&vb) {
                 let a: Vec<f32> = a.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
                 let b: Vec<f32> = b.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
@@ -426,6 +547,29 @@ mod tests {
                 assert_eq!(a, b, "second moment of {name} after step {step}");
             }
         }
+    }
+
+    /// The steps update the moments in place; the state a checkpoint takes does not move.
+    #[test]
+    fn the_saved_state_is_a_copy_that_later_steps_leave_alone() {
+        let dev = Device::Cpu;
+        let x = Var::from_vec(vec![1.0f32, -2.0, 0.5], (1, 3), &dev).unwrap();
+        let mut opt = AdamW::new(vec![("x".into(), x.clone())], AdamWConfig::default()).unwrap();
+        opt.step(&sum_sq_grad(&x), 0.1).unwrap();
+        let saved = opt.state_tensors().unwrap();
+        let before: Vec<f32> = saved["m.x"].flatten_all().unwrap().to_vec1().unwrap();
+        opt.step(&sum_sq_grad(&x), 0.1).unwrap();
+        let after: Vec<f32> = saved["m.x"].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(before, after);
+        let now: Vec<f32> = opt.m["x"].flatten_all().unwrap().to_vec1().unwrap();
+        assert_ne!(now, before, "the moment moved with the second step");
+        // a restored optimiser holds its own copy: stepping it leaves `saved` alone
+        let y = Var::from_vec(vec![1.0f32, -2.0, 0.5], (1, 3), &dev).unwrap();
+        let mut back = AdamW::new(vec![("x".into(), y.clone())], AdamWConfig::default()).unwrap();
+        back.restore(&saved, 1).unwrap();
+        back.step(&sum_sq_grad(&y), 0.1).unwrap();
+        let still: Vec<f32> = saved["m.x"].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(before, still);
     }
 
     #[test]
@@ -524,7 +668,7 @@ mod tests {
                 AdamW::new(vec![("x".into(), x.clone())], AdamWConfig::default()).unwrap();
             for i in 0..20 {
                 if Some(i) == restart_at {
-                    let (state, step) = (opt.state_tensors(), opt.step);
+                    let (state, step) = (opt.state_tensors().unwrap(), opt.step);
                     let saved = x.as_tensor().copy().unwrap();
                     let y = Var::from_tensor(&saved).unwrap();
                     opt =
@@ -554,7 +698,7 @@ mod tests {
             x.as_tensor().to_vec1::<f32>().unwrap(),
             y.as_tensor().to_vec1::<f32>().unwrap()
         );
-        let mut bad = opt.state_tensors();
+        let mut bad = opt.state_tensors().unwrap();
         bad.remove("v.x");
         let e = opt.restore(&bad, 3).unwrap_err().to_string();
         assert!(e.contains("v.x"), "{e}");

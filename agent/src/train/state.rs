@@ -18,7 +18,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use super::optim::{clip_scale, grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::model::checkpoint::{self, CheckpointError};
 use crate::model::kernels;
 
@@ -560,13 +560,13 @@ impl Trainer {
 
     /// Clipping and one AdamW step on a batch's summed gradients.
     pub fn apply(&mut self, b: GradBatch, batch: &str) -> Result<StepStats> {
-        let Some(mut grads) = b.grads else {
+        let Some(grads) = b.grads else {
             return Err(TrainError::Invalid(format!(
                 "iteration {}: {batch}: no loss to step on",
                 self.iteration
             )));
         };
-        let norm = clip_grad_norm(&mut grads, &self.vars, self.clip)?;
+        let norm = grad_norm(&grads, &self.vars)?;
         if !norm.is_finite() {
             return Err(TrainError::NonFinite {
                 iteration: self.iteration,
@@ -577,7 +577,9 @@ impl Trainer {
         }
         let lr = self.schedule.at(self.iteration);
         let t = Instant::now();
-        self.opt.step(&grads, lr)?;
+        // the clipping folded into the update's pass: the bits of clip_grad_norm, then step
+        self.opt
+            .step_scaled(&grads, lr, clip_scale(norm, self.clip))?;
         self.iteration += 1;
         self.update_ema()?;
         Ok(StepStats {
@@ -622,7 +624,7 @@ impl Trainer {
         };
         let mut extra: Vec<(String, Tensor)> = self
             .opt
-            .state_tensors()
+            .state_tensors()?
             .into_iter()
             .map(|(k, t)| (format!("optim.{k}"), t))
             .collect();
