@@ -36,7 +36,12 @@ The depth features come from the observation, made once before the step with the
 so the step runs the depth encoder's backward but not its forward (`retain_graph=True`), as
 candle does. No dropout (bench-model's passes hold no training guard). Attention is the same
 explicit ops as candle's (`--sdpa`: PyTorch's fused kernel instead); LayerNorm and GELU are
-PyTorch's own. The "trainable parameters" row counts the replica's variables as the VarMap
+PyTorch's own. The pretraining iteration's rows (`pretrain_iteration`) are the issue's "one cached
+rollout": 7 teacher-forced decisions on cached features (no depth encoder, the text encoder
+frozen), their views and passes as one batch of 7 (every item on `state`'s graph, so no
+padding), one backward, `clip_grad_norm_` and `torch.optim.AdamW` with PyTorch's defaults
+over pretraining's variables (ST-Booster without its waypoint predictor).
+The "trainable parameters" row counts the replica's variables as the VarMap
 holds them (plus the MLM and node heads bench-model counts but never runs): equal to
 bench-model's when the replica's widths are the model's. On a machine whose cores are busy,
 OpenMP's spinning threads make the 2-thread times several times slower (bench_vs_torch.py).
@@ -70,6 +75,14 @@ STEP = "one low-level action through the bridge (controller step)"
 TRAIN = (
     "training step forward + backward (text encoder, one pass, HSAP + GAHP + waypoint)"
 )
+PRE = (
+    "pretraining iteration: one cached rollout of 7 decisions (views and passes batched,"
+    " HSAP + GAHP), backward, clipping + AdamW"
+)
+PRE_BACKWARD = "of which: the iteration's backward"
+PRE_OPTIM = "of which: the iteration's clipping + AdamW"
+PRE_PARAMS = "pretraining's trainable parameters"
+PRE_DECISIONS = 7  # bench.rs PRETRAIN_DECISIONS, the number in PRE
 PARAMS = "trainable parameters"
 
 VIEWS = 12  # sim/src: stbooster_sim::VIEWS, the panorama's views (30° apart)
@@ -168,8 +181,18 @@ def load_config(path):
         ),  # agent.rs TextEncoderConfig: all when absent
         "max_tokens": need(text, "max_tokens", "encoders.text"),
     }
+    # agent/src/train/config.rs TrainConfig / PretrainConfig defaults (`#[serde(default)]`)
+    tr = c.get("train", {})
+    pre = tr.get("pretrain", {})
+    t = {
+        "clip_norm": tr.get("clip_norm", 5.0),
+        "weight_decay": tr.get("weight_decay", 0.01),
+        "lr": pre.get("lr", 1e-4),
+        "gahp_with_hsap": pre.get("gahp_with_hsap", 0.0),
+    }
     return {
         "model": m,
+        "train": t,
         "waypoint": wp,
         "grid": grid,
         "gah_sub": gah_sub,
@@ -644,6 +667,15 @@ def build(torch, cfg, bert, n_ghosts, sdpa):
             cells = self.grid_in(raw_cells).unsqueeze(0)
             return nodes, cells
 
+        def pass_inputs_batch(self, st, views, raw_cells):
+            """pass_inputs for each of `views` `[B, 12, h]` (a rollout's steps, StBooster::
+            step_inputs), stacked: nodes `[B, n, h]`, cells `[B, C, h]`."""
+            items = [self.pass_inputs(st, v, raw_cells) for v in views]
+            return (
+                torch.cat([n for n, _ in items], 0),
+                torch.cat([c for _, c in items], 0),
+            )
+
         def cell2node(self, cells, st):
             """cell2node.rs: G' per source (stop zeros, current node the mean of the non-empty
             cells, a ghost its cell or `not_on_grid`)."""
@@ -682,19 +714,18 @@ def build(torch, cfg, bert, n_ghosts, sdpa):
             )
 
         def forward_encoded(self, st, encoded, nodes, cells):
-            """booster.rs pass_encoded: MGAF, the policy's heads and HFFN on encoded text."""
+            """booster.rs pass_encoded (B = 1) and pass_batch (B items on the same graph, so no
+            padding): MGAF, the policy's heads and HFFN on encoded text, `nodes` `[B, n, h]`,
+            `cells` `[B, C, h]`; the text `[1, L, h]` is every item's (its keys and values once,
+            as InstructionEncoding keeps them). Cell2Node runs item by item, as in candle."""
             t, tmask = encoded
             g, mm = nodes, cells
             bias = ((st["distances"] / 30.0) * self.dist_w + self.dist_b).unsqueeze(
                 1
             )  # tcmt.rs
             for p in range(max(m["mgaf_passes"], 1)):
-                g_prime, _current = self.cell2node(mm.squeeze(0), st)
-                gf = (
-                    self.gf(torch.cat([g_prime.unsqueeze(0), g], 2))
-                    if m["mgaf_fuse"]
-                    else g
-                )
+                g_prime = torch.stack([self.cell2node(x, st)[0] for x in mm], 0)
+                gf = self.gf(torch.cat([g_prime, g], 2)) if m["mgaf_fuse"] else g
                 if p == 0:
                     gf = (
                         gf
@@ -718,44 +749,45 @@ def build(torch, cfg, bert, n_ghosts, sdpa):
                 for layer in self.gcmt:
                     m_tilde = layer(m_tilde, t, tmask)
                 if m["mgaf_fuse"]:
-                    projected = (st["node_to_cell"] @ g_tilde.squeeze(0)).unsqueeze(0)
+                    projected = st["node_to_cell"] @ g_tilde
                     mm = self.mf(torch.cat([projected, m_tilde], 2))
                 else:
                     mm = m_tilde
                 g = g_tilde
-            # policy.rs Policy::forward
+            # policy.rs Policy::forward, on every item: fused `[B, n]`, γ `[B, 1]`
+            b = g.shape[0]
             keep, maskv = st["keep"], st["maskv"]
-            a_g = self.graph_expert(g)[0, :, 0] * keep + maskv
-            a_m = self.grid_expert(mm)[0, :, 0]
+            a_g = self.graph_expert(g)[:, :, 0] * keep + maskv
+            a_m = self.grid_expert(mm)[:, :, 0]
             if m["expert"] == "hybrid":
                 gamma = torch.sigmoid(
-                    self.gate(torch.cat([g[0, 0], mm[0, st["centre"]]]).unsqueeze(0))[0]
+                    self.gate(torch.cat([g[:, 0], mm[:, st["centre"]]], -1))
                 )
             else:
-                gamma = torch.full((1,), 1.0 if m["expert"] == "graph" else 0.0)
+                gamma = torch.full((b, 1), 1.0 if m["expert"] == "graph" else 0.0)
             if st["visited_cells"].numel():
-                bw = a_m.index_select(0, st["visited_cells"]).sum(0, keepdim=True)
+                bw = a_m.index_select(1, st["visited_cells"]).sum(1, keepdim=True)
             else:
-                bw = torch.zeros(1)
+                bw = torch.zeros(b, 1)
             local = []
             for i, kind in enumerate(st["kinds"]):
                 c = st["cell_of_node"][i]
                 if c is not None:
-                    local.append(a_m[c : c + 1])
+                    local.append(a_m[:, c : c + 1])
                 elif kind == "ghost":
                     local.append(bw)
                 else:
-                    local.append(torch.zeros(1))
-            local = torch.cat(local, 0)
+                    local.append(torch.zeros(b, 1))
+            local = torch.cat(local, 1)
             fused = a_g * gamma + local * (1.0 - gamma)
             fused = fused * keep + maskv
             # gah.rs Hffn::forward: [b, U·V, m·n] → [b, U·m, V·n]
             u, v = grid["rows"], grid["cols"]
             gah = (
                 self.hffn(mm)
-                .reshape(1, u, v, sub, sub)
+                .reshape(b, u, v, sub, sub)
                 .permute(0, 1, 3, 2, 4)
-                .reshape(1, u * sub, v * sub)
+                .reshape(b, u * sub, v * sub)
             )
             return fused, gamma, gah
 
@@ -808,6 +840,78 @@ def build(torch, cfg, bert, n_ghosts, sdpa):
 
 
 # ---------------------------------------------------------------------------------------------
+
+
+def pretrain_iteration(
+    torch,
+    iters,
+    cfg,
+    net,
+    text_enc,
+    ids,
+    mask01,
+    rgb_global,
+    depth_feat,
+    raw_cells,
+    st,
+    gah_t,
+):
+    """bench.rs bench_pretrain_iteration: one rollout of PRE_DECISIONS teacher-forced
+    decisions on cached features as train::pretrain::rollout_loss runs it with
+    `train.pretrain.batch_passes` (configs/cpu.toml): the instruction through the frozen text
+    encoder (no graph: train/pretrain.rs encode_text), the views of every step as one batch,
+    their passes as one batch (every step on `state`'s graph), HSAP on the last token and
+    GAHP × `train.pretrain.gahp_with_hsap`, the backward, `clip_grad_norm_` to
+    `train.clip_norm` and one `torch.optim.AdamW` step (PyTorch's defaults for the
+    implementation; β 0.9 / 0.98, eps 1e-8, and weight decay on the weight matrices but not on
+    biases, LayerNorm or the embedding tables: train/optim.rs `decays`) over pretraining's
+    variables (train/pretrain.rs policy_vars: ST-Booster without the waypoint predictor; the
+    MLM and node heads, which no pass reaches, get no gradient and are counted by the caller).
+    Returns the mean ms of the whole, the backward and the optimiser, and the parameters."""
+    t_cfg, k = cfg["train"], PRE_DECISIONS
+    named = [(n, p) for n, p in net.named_parameters() if not n.startswith("waypoint.")]
+    params = [p for _, p in named]
+    no_decay = ("step.weight", "ce_nav.weight")  # optim.rs EMBEDDING_TABLES
+    decay = [p for n, p in named if p.dim() >= 2 and n not in no_decay]
+    rest = [p for n, p in named if not (p.dim() >= 2 and n not in no_decay)]
+    opt = torch.optim.AdamW(
+        [
+            {"params": decay, "weight_decay": t_cfg["weight_decay"]},
+            {"params": rest, "weight_decay": 0.0},
+        ],
+        lr=t_cfg["lr"],
+        betas=(0.9, 0.98),
+        eps=1e-8,
+    )
+    rgb_k = rgb_global.unsqueeze(0).expand(k, -1, -1)
+    depth_k = depth_feat.unsqueeze(0).expand(k, -1, -1)
+    target = st["n"] - 1
+    w = t_cfg["gahp_with_hsap"]
+    total = back = optim = 0.0
+    for i in range(iters + 1):  # one warm-up, as bench.rs
+        t0 = time.perf_counter()
+        for p in params:
+            p.grad = None
+        with torch.no_grad():
+            text = text_enc(ids, torch.zeros_like(ids), mask01)
+        views = net.pano(rgb_k, depth_k)
+        nodes, cells = net.pass_inputs_batch(st, views, raw_cells)
+        encoded = net.encode_text(text, mask01)
+        fused, _gamma, gah = net.forward_encoded(st, encoded, nodes, cells)
+        hsap = -torch.log_softmax(fused, -1)[:, target].mean()
+        gahp = ((gah - gah_t) ** 2).mean((1, 2)).mean()
+        loss = hsap + gahp * w
+        t1 = time.perf_counter()
+        loss.backward()
+        t2 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(params, t_cfg["clip_norm"])
+        opt.step()
+        t3 = time.perf_counter()
+        if i > 0:
+            total, back, optim = total + t3 - t0, back + t2 - t1, optim + t3 - t2
+    n = max(iters, 1)
+    counted = sum(p.numel() for p in params)
+    return total * 1e3 / n, back * 1e3 / n, optim * 1e3 / n, counted
 
 
 def time_ms(iters, f):
@@ -917,7 +1021,7 @@ def main():
             nodes, cells = net.pass_inputs(st, views, raw_cells)
             out = net.forward_encoded(st, encoded, nodes, cells)
         fused, gamma, _gah = out
-        return torch.softmax(fused, -1)[0].item(), gamma[0].item()
+        return torch.softmax(fused[0], -1)[0].item(), gamma[0, 0].item()
 
     with torch.inference_mode():
         rows[BOTH] = time_ms(o.iters, lambda: decide(True))
@@ -954,11 +1058,26 @@ def main():
         net.room_probs(rgb_global)
         nodes, cells = net.pass_inputs(st, views, raw_cells)
         fused, _gamma, gah = net(st, t, mask01, nodes, cells)
-        hsap = -torch.log_softmax(fused, -1)[target]
+        hsap = -torch.log_softmax(fused[0], -1)[target]
         loss = hsap + ((gah - gah_t) ** 2).mean() + ((logits - wp_t) ** 2).mean()
         loss.backward(retain_graph=True)
 
     rows[TRAIN] = time_ms(o.iters, train_step)
+    pre = pretrain_iteration(
+        torch,
+        o.iters,
+        cfg,
+        net,
+        text_enc,
+        ids,
+        mask01,
+        rgb_global,
+        depth_feat.detach(),
+        raw_cells,
+        st,
+        gah_t,
+    )
+    rows[PRE], rows[PRE_BACKWARD], rows[PRE_OPTIM], pre_params = pre
 
     # agent.rs: the VarMap holds the text encoder, the depth encoder, ST-Booster and the heads
     # beside it: MLM (heads.rs: dense h×h, LayerNorm, a bias per word; its language layers only
@@ -976,11 +1095,15 @@ def main():
         f" {st['n']} graph tokens, {cfg['grid']['rows'] * cfg['grid']['cols']} cells)"
     )
     print("| measurement | ms |\n| --- | --- |")
-    for label in (TEXT, RGB, DEPTH, BOTH, ONE, FULL, MAPS, RENDER, STEP, TRAIN):
+    labels = (TEXT, RGB, DEPTH, BOTH, ONE, FULL, MAPS, RENDER, STEP, TRAIN)
+    for label in labels + (PRE, PRE_BACKWARD, PRE_OPTIM):
         v = rows[label]
         print(
             f"| {label} | {ABSENT if v is None else f'{v:.3f}' if label == STEP else f'{v:.1f}'} |"
         )
+    heads = th * th + th + 2 * th + bert["vocab"]
+    heads += (m["hidden"] + 1) * (int(m["goal_room"]) + int(m["landmark"]))
+    print(f"| {PRE_PARAMS} | {(pre_params + heads) / 1e6:.1f} M |")
     print(f"| {PARAMS} | {params / 1e6:.1f} M |")
 
 

@@ -33,6 +33,8 @@ from pathlib import Path
 TORCH_SCRIPT = Path(__file__).resolve().parent / "bench_torch.py"
 MAPS = "of which: maps update (topological + grid, all-pairs paths, cells)"
 PARAMS = "trainable parameters"
+PRE_PARAMS = "pretraining's trainable parameters"
+COUNTS = (PARAMS, PRE_PARAMS)
 
 
 def parse(out, what):
@@ -128,7 +130,7 @@ def main():
     print("| --- |" + " ---: |" * len(heads))
     rc = rcs[0]
     for name in rc[0]:
-        if name == PARAMS or not all(name in r for rc_ in rcs for r in rc_ + rt):
+        if name in COUNTS or not all(name in r for rc_ in rcs for r in rc_ + rt):
             continue
         p = [r[name] for r in rt]
         medians, ratios = [], []
@@ -139,12 +141,13 @@ def main():
             ratios.append(f"{statistics.median(q):.2f}" if q else "—")
         cells = medians + [f"{statistics.median(p):.1f}"] + ratios
         print(f"| {name} | {' | '.join(cells)} |")
-    if all(PARAMS in r for r in rc[:1] + rt[:1]):
-        print(
-            f"\n{PARAMS}: candle {rc[0][PARAMS]:.1f} {units.get(PARAMS, '')}, "
-            f"PyTorch replica {rt[0][PARAMS]:.1f} {units.get(PARAMS, '')} (equal when the "
-            "replica's widths are the model's)"
-        )
+    for count in COUNTS:
+        if all(count in r for r in rc[:1] + rt[:1]):
+            print(
+                f"\n{count}: candle {rc[0][count]:.1f} {units.get(count, '')}, "
+                f"PyTorch replica {rt[0][count]:.1f} {units.get(count, '')} (equal when the "
+                "replica's widths are the model's)"
+            )
     if all(MAPS in r for r in rc):
         print(
             f"\ncandle's decision rows include its maps update ({statistics.median(r[MAPS] for r in rc):.1f} ms"

@@ -24,6 +24,10 @@ LABELS = [
     bench_torch.RENDER,
     bench_torch.STEP,
     bench_torch.TRAIN,
+    bench_torch.PRE,
+    bench_torch.PRE_BACKWARD,
+    bench_torch.PRE_OPTIM,
+    bench_torch.PRE_PARAMS,
     bench_torch.PARAMS,
 ]
 
@@ -32,6 +36,12 @@ def test_every_row_label_is_one_bench_model_prints():
     rust = (REPO / "agent/src/cli/bench.rs").read_text()
     for label in LABELS:
         assert f"| {label} |" in rust, label
+
+
+def test_the_pretraining_rollout_has_the_decisions_its_label_names():
+    rust = (REPO / "agent/src/cli/bench.rs").read_text()
+    assert f"const PRETRAIN_DECISIONS: usize = {bench_torch.PRE_DECISIONS};" in rust
+    assert f"rollout of {bench_torch.PRE_DECISIONS} decisions" in bench_torch.PRE
 
 
 @pytest.mark.parametrize("name", ["cpu.toml", "tiny.toml"])

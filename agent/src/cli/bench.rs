@@ -458,6 +458,16 @@ pub fn bench_model(
         // as training runs it (train::state)
         Ok(stbooster::model::kernels::backward(&loss)?)
     })?;
+    let pre = bench_pretrain_iteration(
+        &agent,
+        cfg,
+        &mem,
+        &obs,
+        &ep.instruction.instruction_text,
+        &cands0,
+        &gah_t,
+        iters,
+    )?;
     let params: usize = agent.vars.all_vars().iter().map(|v| v.elem_count()).sum();
     println!(
         "\n### {name}: hidden {}, TCMT {} / GCMT {} layers, RGB {h}², depth {dh}²{}",
@@ -486,11 +496,142 @@ pub fn bench_model(
     println!("| render the panorama (bridge, EGL) | {render_ms:.1} |");
     println!("| one low-level action through the bridge (controller step) | {step_ms:.3} |");
     println!("| training step forward + backward (text encoder, one pass, HSAP + GAHP + waypoint) | {train_ms:.1} |");
+    println!(
+        "| pretraining iteration: one cached rollout of 7 decisions (views and passes batched, HSAP + GAHP), backward, clipping + AdamW | {:.1} |",
+        pre.total_ms
+    );
+    println!(
+        "| of which: the iteration's backward | {:.1} |",
+        pre.backward_ms
+    );
+    println!(
+        "| of which: the iteration's clipping + AdamW | {:.1} |",
+        pre.optim_ms
+    );
+    println!(
+        "| pretraining's trainable parameters | {:.1} M |",
+        pre.params as f64 / 1e6
+    );
     println!("| trainable parameters | {:.1} M |", params as f64 / 1e6);
     if !batches.is_empty() {
         bench_batches(&agent, &mem, &obs, &text, &cands0, batches, iters)?;
     }
     Ok(())
+}
+
+/// The decisions of the pretraining iteration's rollout: the issue's table's "one cached
+/// rollout, ≈ 6.9 decisions" (the mean of configs/cpu.toml's teacher rollouts); the row's
+/// label says 7, and scripts/bench_torch.py's replica reads it from there.
+const PRETRAIN_DECISIONS: usize = 7;
+
+/// What one pretraining iteration took, each part the mean of the timed iterations.
+struct PretrainTimes {
+    total_ms: f64,
+    backward_ms: f64,
+    optim_ms: f64,
+    /// The variables AdamW steps.
+    params: usize,
+}
+
+/// One pretraining iteration as `stbooster pretrain --config configs/cpu.toml` runs a rollout
+/// (train::pretrain::rollout_loss with `train.pretrain.batch_passes`, one rollout a step): the
+/// instruction through the frozen text encoder, the cached features of
+/// [`PRETRAIN_DECISIONS`] teacher-forced decisions (here the bench's observation at one pose,
+/// its features cut from the depth encoder's graph as the cache's are) with their views as one
+/// batch, the maps step by step, the passes as one batch, HSAP on the last token and GAHP
+/// (`train.pretrain.gahp_with_hsap`), the backward, then clipping (`train.clip_norm`) and one
+/// AdamW step over pretraining's variables ([`policy_vars`]). The auxiliary node heads are left
+/// out (small heads on the same passes). It steps the agent's weights: run it last.
+#[allow(clippy::too_many_arguments)]
+fn bench_pretrain_iteration(
+    agent: &Agent,
+    cfg: &Config,
+    mem: &stbooster::model::booster::Memory,
+    obs: &stbooster::model::booster::Observation,
+    instruction: &str,
+    cands: &[stbooster::model::waypoint::Candidate],
+    gah_t: &Tensor,
+    iters: usize,
+) -> Result<PretrainTimes> {
+    use stbooster::model::booster::{Observation, PassItem};
+    use stbooster::train::optim::{clip_scale, grad_norm, AdamW, AdamWConfig};
+    use stbooster::train::pretrain::{encode_text, policy_vars};
+    let net = &agent.net;
+    let cached = Observation {
+        rgb_global: obs.rgb_global.detach(),
+        depth: obs.depth.detach(),
+        ..obs.clone()
+    };
+    let cached = net.with_room_probs(cached)?;
+    let observed = vec![cached; PRETRAIN_DECISIONS];
+    let vars = policy_vars(agent, false);
+    let params = vars.iter().map(|(_, v)| v.elem_count()).sum();
+    let mut opt = AdamW::new(
+        vars.clone(),
+        AdamWConfig {
+            weight_decay: cfg.train.weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    let lr = cfg.train.pretrain.lr;
+    let gahp_w = cfg.train.pretrain.gahp_with_hsap;
+    let (mut total, mut backward, mut optim) = (0.0, 0.0, 0.0);
+    // one warm-up iteration, then `iters` timed ones
+    for i in 0..=iters {
+        let t0 = Instant::now();
+        let text = encode_text(agent, instruction, false)?;
+        let mut m = mem.clone();
+        let views = net.views_batch(&observed)?;
+        let mut inputs = Vec::with_capacity(observed.len());
+        for (t, o) in observed.iter().enumerate() {
+            inputs.push(net.step_inputs(&mut m, o, &views.get(t)?, cands)?);
+        }
+        let encoded = net.episode_text(&mut m, &text)?;
+        let outs = net.pass_batch(
+            inputs
+                .into_iter()
+                .map(|inp| PassItem {
+                    inp,
+                    text: &text,
+                    encoded: &encoded,
+                })
+                .collect(),
+        )?;
+        let (mut hsap, mut gahp) = (vec![], vec![]);
+        for out in &outs {
+            hsap.push(
+                log_softmax(&out.logits.fused, D::Minus1)?
+                    .get(out.tokens.len() - 1)?
+                    .neg()?,
+            );
+            gahp.push(gah_loss(&out.gah, gah_t)?);
+        }
+        let k = outs.len() as f64;
+        let loss = ((Tensor::stack(&hsap, 0)?.sum_all()? / k)?
+            + ((Tensor::stack(&gahp, 0)?.sum_all()? / k)? * gahp_w)?)?;
+        let t1 = Instant::now();
+        let grads = stbooster::model::kernels::backward(&loss)?;
+        let t2 = Instant::now();
+        let norm = grad_norm(&grads, &vars)?;
+        anyhow::ensure!(
+            norm.is_finite(),
+            "pretraining iteration: gradient norm {norm}"
+        );
+        opt.step_scaled(&grads, lr, clip_scale(norm, cfg.train.clip_norm))?;
+        let t3 = Instant::now();
+        if i > 0 {
+            total += (t3 - t0).as_secs_f64();
+            backward += (t2 - t1).as_secs_f64();
+            optim += (t3 - t2).as_secs_f64();
+        }
+    }
+    let n = iters.max(1) as f64;
+    Ok(PretrainTimes {
+        total_ms: total * 1e3 / n,
+        backward_ms: backward * 1e3 / n,
+        optim_ms: optim * 1e3 / n,
+        params,
+    })
 }
 
 /// One ST-Booster pass (the maps after three decisions, the predictor's candidates) batched `B`
