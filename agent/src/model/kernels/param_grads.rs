@@ -33,6 +33,7 @@ use std::collections::hash_map::{Entry, HashMap};
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, TensorId};
+use rayon::prelude::*;
 
 /// A variable's gradient so far: the variable, the sum of the gradients given whole, and the
 /// `(g, x)` of each use as a linear map's weight, whose product `gᵀ·x` is still to come.
@@ -43,6 +44,15 @@ struct Pending {
 }
 
 impl Pending {
+    /// The multiply-adds of the deferred product.
+    fn flops(&self) -> usize {
+        let rows: usize = self.products.iter().map(|(g, _)| g.dims()[0]).sum();
+        match self.products.first() {
+            Some((g, x)) => rows * g.dims()[1] * x.dims()[1],
+            None => 0,
+        }
+    }
+
     /// The gradient: the uses' products as one product over their rows stacked, then the
     /// gradients given whole.
     fn finish(self) -> Result<(Tensor, Option<Tensor>)> {
@@ -90,8 +100,14 @@ pub fn backward(loss: &Tensor) -> Result<GradStore> {
     let _restore = Restore(before);
     let mut grads = loss.backward()?;
     let side = SIDE.with(|s| s.borrow_mut().take()).unwrap_or_default();
-    for pending in side.into_values() {
-        let (var, Some(grad)) = pending.finish()? else {
+    // the products are independent: run over rayon's threads, the largest first (a product's
+    // bits do not depend on the threads that compute it); each variable's entry is its own
+    let mut pendings: Vec<Pending> = side.into_values().collect();
+    pendings.sort_by_key(|p| std::cmp::Reverse(p.flops()));
+    let finished: Vec<Result<(Tensor, Option<Tensor>)>> =
+        pendings.into_par_iter().map(Pending::finish).collect();
+    for f in finished {
+        let (var, Some(grad)) = f? else {
             continue;
         };
         let sum = match grads.get(&var) {
