@@ -8,8 +8,10 @@
 //! many again in the backward. Here one rayon task per (batch, head) runs the two products on
 //! strided views, the scale, the bias and the softmax ([`super::softmax_row`]) in its own
 //! buffers; the same operations in the same order as the op-built form, so the same values up
-//! to the products' rounding. The backward recomputes each head's probabilities from Q and K
-//! (as flash attention does) rather than keeping `[b, heads, nq, nk]` of them per layer.
+//! to the products' rounding. When a backward can follow (an input is tracked), the forward keeps
+//! each head's probabilities, `[b, heads, nq, nk]` a layer, and the backward reads them; it
+//! recomputes them from Q and K (as flash attention does) only where none were kept, with the
+//! same bits.
 //!
 //! Keys and values come as one tensor `kv: [b, nk, 2 · heads · d]` (keys, then values), so that
 //! the op has at most three inputs with the bias: candle's custom ops take three. Attention
@@ -251,6 +253,11 @@ struct AttentionOp {
     scale: f32,
     /// Attention dropout's mask `[b, heads, nq, nk]` (0 or `1 / (1 − p)`), a constant.
     drop: Option<Tensor>,
+    /// Whether a backward can follow (an input is tracked): the forward then keeps each head's
+    /// probabilities (before the mask) in `saved`, and the backward reads them rather than
+    /// recomputing them from Q and K (the same values: the same operations).
+    keep: bool,
+    saved: std::sync::Mutex<Option<Vec<Vec<f32>>>>,
 }
 
 /// The `f32` values of a contiguous CPU tensor (read under its storage's lock).
@@ -264,6 +271,13 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
 }
 
 impl AttentionOp {
+    /// The probabilities the forward kept.
+    fn saved_lock(&self) -> Result<std::sync::MutexGuard<'_, Option<Vec<Vec<f32>>>>> {
+        self.saved.lock().map_err(|_| {
+            candle_core::Error::Msg("attention: a kernel panicked holding its probabilities".into())
+        })
+    }
+
     /// The output `[b, nq, hd]` from the inputs' values.
     fn forward(
         &self,
@@ -274,11 +288,13 @@ impl AttentionOp {
         drop: Option<&[f32]>,
     ) -> Result<Vec<f32>> {
         let (hd, d) = (s.hd(), s.d);
-        let per_head: Vec<Vec<f32>> = (0..s.b * s.heads)
+        let per_head: Vec<(Vec<f32>, Option<Vec<f32>>)> = (0..s.b * s.heads)
             .into_par_iter()
             .map(|t| {
                 let (bi, h) = (t / s.heads, t % s.heads);
                 let mut p = probabilities(s, self.scale, q, kv, bias, bi, h)?;
+                // with a mask the probabilities before it are kept; without, `p` itself below
+                let masked_from = (self.keep && drop.is_some()).then(|| p.clone());
                 if let Some(m) = drop {
                     let o = t * s.nq * s.nk;
                     for (v, &mv) in p.iter_mut().zip(&m[o..o + s.nq * s.nk]) {
@@ -299,10 +315,25 @@ impl AttentionOp {
                 ) {
                     candle_core::bail!("attention: values shorter than their shape");
                 }
-                Ok(out)
+                let kept = match (self.keep, masked_from) {
+                    (true, None) => Some(p),
+                    (_, k) => k,
+                };
+                Ok((out, kept))
             })
             .collect::<Result<_>>()?;
         let mut y = vec![0f32; s.b * s.nq * hd];
+        let mut kept = Vec::with_capacity(if self.keep { per_head.len() } else { 0 });
+        let per_head: Vec<Vec<f32>> = per_head
+            .into_iter()
+            .map(|(out, p)| {
+                kept.extend(p);
+                out
+            })
+            .collect();
+        if self.keep {
+            *self.saved_lock()? = Some(kept);
+        }
         for (t, out) in per_head.iter().enumerate() {
             let (bi, h) = (t / s.heads, t % s.heads);
             for (i, row) in out.chunks_exact(d).enumerate() {
@@ -324,15 +355,26 @@ impl AttentionOp {
     ) -> Result<Grads> {
         let (hd, d, nq, nk) = (s.hd(), s.d, s.nq, s.nk);
         type Head = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+        let guard = self.saved_lock()?;
+        let saved = guard
+            .as_deref()
+            .filter(|ps| ps.len() == s.b * s.heads && ps.iter().all(|p| p.len() == nq * nk));
         let per_head: Vec<Head> = (0..s.b * s.heads)
             .into_par_iter()
             .map(|t| {
                 let (bi, h) = (t / s.heads, t % s.heads);
-                let p = probabilities(s, self.scale, q, kv, bias, bi, h)?;
+                let p: std::borrow::Cow<[f32]> = match saved {
+                    Some(ps) => std::borrow::Cow::Borrowed(&ps[t]),
+                    None => {
+                        std::borrow::Cow::Owned(probabilities(s, self.scale, q, kv, bias, bi, h)?)
+                    }
+                };
                 let mask = drop.map(|m| &m[t * nq * nk..(t + 1) * nq * nk]);
-                let pd: Vec<f32> = match mask {
-                    Some(m) => p.iter().zip(m).map(|(&a, &b)| a * b).collect(),
-                    None => p.clone(),
+                let pd: std::borrow::Cow<[f32]> = match mask {
+                    Some(m) => {
+                        std::borrow::Cow::Owned(p.iter().zip(m).map(|(&a, &b)| a * b).collect())
+                    }
+                    None => std::borrow::Cow::Borrowed(&p),
                 };
                 let dyv = View::rows(bi * nq * hd + h * d, hd);
                 let kview = View::rows(bi * nk * 2 * hd + h * d, 2 * hd);
@@ -600,7 +642,14 @@ pub fn attention(
         Some(m) => Some(m.contiguous()?),
         None => None,
     };
-    let op = AttentionOp { heads, scale, drop };
+    let keep = q.track_op() || kv.track_op() || bias.is_some_and(|b| b.track_op());
+    let op = AttentionOp {
+        heads,
+        scale,
+        drop,
+        keep,
+        saved: std::sync::Mutex::new(None),
+    };
     let (q, kv) = (q.contiguous()?, kv.contiguous()?);
     Ok(Some(match bias {
         Some(b) => {
@@ -774,6 +823,62 @@ mod tests {
                 ),
             }
         }
+    }
+
+    /// The backward from the probabilities the forward kept gives the bits of the backward that
+    /// recomputes them from Q and K, with a bias and a dropout mask.
+    #[test]
+    fn the_kept_probabilities_give_the_recomputed_backwards_bits() {
+        let s = Dims {
+            b: 2,
+            heads: 3,
+            d: 4,
+            nq: 5,
+            nk: 7,
+        };
+        let hd = s.hd();
+        let q = values(s.b * s.nq * hd, 1);
+        let kv = values(s.b * s.nk * 2 * hd, 2);
+        let dy = values(s.b * s.nq * hd, 5);
+        let b = values(s.b * s.nk, 3);
+        let bd = BiasDims::of(&[s.b, 1, 1, s.nk], &s).unwrap();
+        let m: Vec<f32> = values(s.b * s.heads * s.nq * s.nk, 4)
+            .iter()
+            .map(|&v| if v < -0.6 { 0.0 } else { 1.25 })
+            .collect();
+        let op = |keep| AttentionOp {
+            heads: s.heads,
+            scale: 0.5,
+            drop: None,
+            keep,
+            saved: std::sync::Mutex::new(None),
+        };
+        let (kept, fresh) = (op(true), op(false));
+        let y = kept.forward(&s, &q, &kv, Some((&b, bd)), Some(&m)).unwrap();
+        assert_eq!(
+            y,
+            fresh
+                .forward(&s, &q, &kv, Some((&b, bd)), Some(&m))
+                .unwrap()
+        );
+        let saved = kept.saved.lock().unwrap().as_ref().map(|p| p.len());
+        assert_eq!(saved, Some(s.b * s.heads), "the forward kept every head's");
+        assert!(fresh.saved.lock().unwrap().is_none());
+        let inputs = (&q[..], &kv[..], &dy[..]);
+        let a = kept
+            .backward(&s, inputs, Some((&b, bd)), Some(&m), true)
+            .unwrap();
+        let r = fresh
+            .backward(&s, inputs, Some((&b, bd)), Some(&m), true)
+            .unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a.0), bits(&r.0), "dq");
+        assert_eq!(bits(&a.1), bits(&r.1), "dkv");
+        assert_eq!(
+            bits(a.2.as_deref().unwrap()),
+            bits(r.2.as_deref().unwrap()),
+            "dbias"
+        );
     }
 
     #[test]
