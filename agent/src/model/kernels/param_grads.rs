@@ -46,9 +46,15 @@ struct Pending {
 impl Pending {
     /// The multiply-adds of the deferred product.
     fn flops(&self) -> usize {
-        let rows: usize = self.products.iter().map(|(g, _)| g.dims()[0]).sum();
+        // an order for the scheduling only: a shape that is not a matrix counts as none
+        let cols = |t: &Tensor| t.dims2().map_or(0, |(_, c)| c);
+        let rows: usize = self
+            .products
+            .iter()
+            .map(|(g, _)| g.dims2().map_or(0, |(r, _)| r))
+            .sum();
         match self.products.first() {
-            Some((g, x)) => rows * g.dims()[1] * x.dims()[1],
+            Some((g, x)) => rows * cols(g) * cols(x),
             None => 0,
         }
     }
