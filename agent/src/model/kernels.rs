@@ -676,6 +676,108 @@ fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
     dst
 }
 
+/// `a · b` for two matrices (any strides), without a gradient: what candle's `a.matmul(&b)` gives
+/// (the same call into `gemm`: its strides, `alpha`, `beta`, no read of the destination, so the
+/// same bits), for the products of a backward. candle's matmul zero-fills its output first,
+/// which `gemm` then overwrites whole, and asks `candle_core::utils::get_num_threads` for its
+/// threads, which reads `RAYON_NUM_THREADS` and, where it is unset, parses `/proc/cpuinfo`
+/// (`num_cpus::get_physical`, about 55 µs on this project's VM) at every call; here the output
+/// is written once and the count is rayon's. The values do not depend on the count (`gemm`
+/// splits the output, not the sums). Other dtypes and devices go to candle's matmul.
+pub(crate) fn product(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fused(a) && fused(b) && a.rank() == 2 && b.rank() == 2 {
+        a.apply_op2_no_bwd(b, &ProductOp)
+    } else {
+        a.matmul(b)
+    }
+}
+
+/// [`product`]'s op.
+struct ProductOp;
+
+/// One operand of [`ProductOp`]: its data from the layout's start, row and column strides.
+fn operand<'a>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    rows: usize,
+    cols: usize,
+) -> Result<(&'a [f32], isize, isize)> {
+    let CpuStorage::F32(data) = s else {
+        candle_core::bail!("product: f32 only, got {:?}", s.dtype())
+    };
+    let (rs, cs) = match l.stride() {
+        &[rs, cs] => (rs, cs),
+        st => candle_core::bail!("product: a matrix, got strides {st:?}"),
+    };
+    let data = data.get(l.start_offset()..).unwrap_or(&[]);
+    // the last element a `gemm` over these strides reads
+    let last = (rows.saturating_sub(1)) * rs + cols.saturating_sub(1) * cs;
+    if rows > 0 && cols > 0 && last >= data.len() {
+        candle_core::bail!("product: a {rows} × {cols} view past its storage");
+    }
+    Ok((data, rs as isize, cs as isize))
+}
+
+impl CustomOp2 for ProductOp {
+    fn name(&self) -> &'static str {
+        "product"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sa: &CpuStorage,
+        la: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let ((m, k), (kb, n)) = (la.shape().dims2()?, lb.shape().dims2()?);
+        if k != kb {
+            candle_core::bail!("product: {:?} times {:?}", la.dims(), lb.dims());
+        }
+        let (a, a_rs, a_cs) = operand(sa, la, m, k)?;
+        let (b, b_rs, b_cs) = operand(sb, lb, k, n)?;
+        let mut dst = Vec::with_capacity(m * n);
+        if m > 0 && n > 0 && k > 0 {
+            let threads = rayon::current_num_threads();
+            let parallelism = if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            };
+            // SAFETY: dst's allocation holds m·n values, written with row stride n, each once
+            // (`read_dst` false: gemm reads none of them), before `set_len`; `operand` checked
+            // that the last element each strided view reads lies inside its slice.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    a.as_ptr(),
+                    a_cs,
+                    a_rs,
+                    b.as_ptr(),
+                    b_cs,
+                    b_rs,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                );
+                dst.set_len(m * n);
+            }
+        } else {
+            dst.resize(m * n, 0.0);
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((m, n))))
+    }
+}
+
 /// A linear map over the last dimension of `x` (`[…, in]`, contiguous) with `w: [out, in]` and,
 /// with `bias`, `b: [out]`: `y = x · wᵀ (+ b)`, the values candle's `x.matmul(&w.t())` and
 /// `broadcast_add(b)` give (the same call into `gemm`, the same adds). The backward gives
@@ -721,7 +823,7 @@ fn linear_grads(
     let m = x.elem_count() / k.max(1);
     let g = grad.detach().contiguous()?.reshape((m, n))?;
     let dx = if x.track_op() {
-        Some(g.matmul(&w.detach())?.reshape(x.shape())?)
+        Some(product(&g, &w.detach())?.reshape(x.shape())?)
     } else {
         None
     };
@@ -1057,6 +1159,54 @@ mod tests {
 
     fn grid() -> Vec<f32> {
         (-4000..=4000).map(|i| i as f32 * 0.0025).collect()
+    }
+
+    /// The backward's products give candle's matmul bits on plain, transposed and offset views,
+    /// over shapes on both sides of gemm's thresholds, and refuse a shape mismatch.
+    #[test]
+    fn the_product_gives_candles_matmul_bits() {
+        let dev = Device::Cpu;
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        for (m, k, n) in [
+            (1, 1, 1),
+            (3, 5, 7),
+            (7, 384, 384),
+            (121, 384, 96),
+            (300, 70, 200),
+        ] {
+            let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, (k, n), &dev).unwrap();
+            let at = Tensor::randn(0f32, 1.0, (k, m), &dev).unwrap();
+            let wide = Tensor::randn(0f32, 1.0, (k, n + 3), &dev).unwrap();
+            let cases = [
+                (a.clone(), b.clone()),
+                (at.t().unwrap(), b.clone()),
+                (a.clone(), b.t().unwrap().contiguous().unwrap().t().unwrap()),
+                (a.clone(), wide.narrow(1, 2, n).unwrap()),
+            ];
+            for (i, (x, y)) in cases.iter().enumerate() {
+                let want = x.matmul(y).unwrap();
+                let got = product(x, y).unwrap();
+                assert_eq!(got.dims(), want.dims());
+                assert_eq!(bits(&got), bits(&want), "{m}×{k}×{n}, case {i}");
+            }
+        }
+        let empty = product(
+            &Tensor::zeros((4, 0), DType::F32, &dev).unwrap(),
+            &Tensor::zeros((0, 3), DType::F32, &dev).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(bits(&empty), vec![0; 12]);
+        let a = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
+        assert!(product(&a, &a).is_err());
     }
 
     #[test]

@@ -66,12 +66,15 @@ impl Pending {
             0 => None,
             1 => {
                 let (g, x) = &self.products[0];
-                Some(g.t()?.matmul(x)?)
+                Some(super::product(&g.t()?, x)?)
             }
             _ => {
                 let (gs, xs): (Vec<&Tensor>, Vec<&Tensor>) =
                     self.products.iter().map(|(g, x)| (g, x)).unzip();
-                Some(Tensor::cat(&gs, 0)?.t()?.matmul(&Tensor::cat(&xs, 0)?)?)
+                Some(super::product(
+                    &Tensor::cat(&gs, 0)?.t()?,
+                    &Tensor::cat(&xs, 0)?,
+                )?)
             }
         };
         let grad = match (product, self.sum) {
@@ -164,7 +167,7 @@ pub(crate) fn product_to_side(w: &Tensor, g: Tensor, x: Tensor) -> Result<Option
             return Ok(None);
         }
     }
-    Ok(Some(g.t()?.matmul(&x)?))
+    Ok(Some(super::product(&g.t()?, &x)?))
 }
 
 /// `var`'s entry in `side`, empty at first.
