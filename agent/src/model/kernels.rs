@@ -685,15 +685,23 @@ fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
 /// is written once and the count is rayon's. The values do not depend on the count (`gemm`
 /// splits the output, not the sums). Other dtypes and devices go to candle's matmul.
 pub(crate) fn product(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    product_on(a, b, false)
+}
+
+/// [`product`] on the calling thread alone (`one_thread`: no rayon task, whichever thread
+/// calls), else over rayon's threads; the same bits either way.
+pub(crate) fn product_on(a: &Tensor, b: &Tensor, one_thread: bool) -> Result<Tensor> {
     if fused(a) && fused(b) && a.rank() == 2 && b.rank() == 2 {
-        a.apply_op2_no_bwd(b, &ProductOp)
+        a.apply_op2_no_bwd(b, &ProductOp { one_thread })
     } else {
         a.matmul(b)
     }
 }
 
 /// [`product`]'s op.
-struct ProductOp;
+struct ProductOp {
+    one_thread: bool,
+}
 
 /// One operand of [`ProductOp`]: its data from the layout's start, row and column strides.
 fn operand<'a>(
@@ -739,7 +747,7 @@ impl CustomOp2 for ProductOp {
         let mut dst = Vec::with_capacity(m * n);
         if m > 0 && n > 0 && k > 0 {
             let threads = rayon::current_num_threads();
-            let parallelism = if threads > 1 {
+            let parallelism = if threads > 1 && !self.one_thread {
                 gemm::Parallelism::Rayon(threads)
             } else {
                 gemm::Parallelism::None

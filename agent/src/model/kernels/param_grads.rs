@@ -23,6 +23,10 @@
 //! value up to the order of the sums over the rows. The uses' `g` and `x` stay alive until the
 //! end of the backward (about the size of the forward's activations).
 //!
+//! A weight's first use also hands its product to a spare thread at the lowest priority, which
+//! computes it while the backward leaves a core idle; at the end a finished one is taken as it
+//! is ([`Ahead`]: the same product, so the same bits).
+//!
 //! The values are those of candle's summation, but for the sign of a zero (candle's `0 + g`
 //! turns a `-0` into `+0`), for a variable that these kernels and other ops both use, the
 //! order of the two sums, and for a weight used more than once, the order of the sums over its
@@ -30,6 +34,8 @@
 
 use std::cell::RefCell;
 use std::collections::hash_map::{Entry, HashMap};
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, TensorId};
@@ -41,6 +47,17 @@ struct Pending {
     var: Tensor,
     sum: Option<Tensor>,
     products: Vec<(Tensor, Tensor)>,
+    /// The first use's product, handed to the spare thread ([`Ahead`]).
+    ahead: Option<Arc<Ahead>>,
+}
+
+impl Drop for Pending {
+    fn drop(&mut self) {
+        // a backward that failed, or a product no longer wanted: the spare thread skips it
+        if let Some(a) = &self.ahead {
+            a.drop_if_queued();
+        }
+    }
 }
 
 impl Pending {
@@ -61,12 +78,16 @@ impl Pending {
 
     /// The gradient: the uses' products as one product over their rows stacked, then the
     /// gradients given whole.
-    fn finish(self) -> Result<(Tensor, Option<Tensor>)> {
+    fn finish(mut self) -> Result<(Tensor, Option<Tensor>)> {
+        let ahead = self.ahead.take();
         let product = match self.products.len() {
             0 => None,
             1 => {
                 let (g, x) = &self.products[0];
-                Some(super::product(&g.t()?, x)?)
+                match ahead.and_then(|a| a.take_result()) {
+                    Some(done) => Some(done?),
+                    None => Some(super::product(&g.t()?, x)?),
+                }
             }
             _ => {
                 let (gs, xs): (Vec<&Tensor>, Vec<&Tensor>) =
@@ -77,12 +98,137 @@ impl Pending {
                 )?)
             }
         };
-        let grad = match (product, self.sum) {
+        let grad = match (product, self.sum.take()) {
             (Some(p), Some(s)) => Some((p + s)?),
             (p, s) => p.or(s),
         };
-        Ok((self.var, grad))
+        Ok((self.var.clone(), grad))
     }
+}
+
+/// A weight's product `gᵀ·x` started ahead, on the spare thread, at the weight's first use in
+/// a backward: most weights have one use (the pretraining pass is batched), so by the end of
+/// candle's backward their products are often done. The spare thread is one thread at the
+/// lowest priority (`nice` 19), so it takes only the time the backward leaves a core idle
+/// (candle's own ops run on the calling thread; between them the rayon workers sleep). At
+/// the end the products it has finished are used, and the others computed as before (one it
+/// is still computing is not waited for); a weight with a second use drops its product (it
+/// gets the stacked one). The same product on one thread: the same bits.
+struct Ahead {
+    state: Mutex<AheadState>,
+}
+
+enum AheadState {
+    Queued(Tensor, Tensor),
+    Running,
+    Done(Result<Tensor>),
+    Dropped,
+}
+
+impl Ahead {
+    fn lock(&self) -> MutexGuard<'_, AheadState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn drop_if_queued(&self) {
+        let mut st = self.lock();
+        if matches!(*st, AheadState::Queued(..)) {
+            *st = AheadState::Dropped;
+        }
+    }
+
+    /// The product if the spare thread has finished it; `None` otherwise, and then it is
+    /// computed with the others (one not started will not start now; one still running is not
+    /// waited for: at the lowest priority it would finish only after the other products, while
+    /// they take both cores).
+    fn take_result(&self) -> Option<Result<Tensor>> {
+        let mut st = self.lock();
+        match std::mem::replace(&mut *st, AheadState::Dropped) {
+            AheadState::Done(r) => Some(r),
+            AheadState::Running => {
+                *st = AheadState::Running;
+                None
+            }
+            AheadState::Queued(..) | AheadState::Dropped => None,
+        }
+    }
+
+    /// The spare thread's side: computes the product unless it was taken back or dropped.
+    fn run(&self) {
+        let (g, x) = {
+            let mut st = self.lock();
+            match std::mem::replace(&mut *st, AheadState::Running) {
+                AheadState::Queued(g, x) => (g, x),
+                other => {
+                    *st = other;
+                    return;
+                }
+            }
+        };
+        let r = g.t().and_then(|gt| super::product_on(&gt, &x, true));
+        *self.lock() = AheadState::Done(r);
+    }
+}
+
+/// The spare thread's queue of products.
+struct Spare {
+    queue: Mutex<VecDeque<Arc<Ahead>>>,
+    ready: Condvar,
+}
+
+/// The spare thread, started at the first product handed to it; `None` where there is no
+/// second core to use (one rayon thread) or the thread could not start.
+fn spare() -> Option<&'static Spare> {
+    static SPARE: OnceLock<Option<Spare>> = OnceLock::new();
+    SPARE
+        .get_or_init(|| {
+            if rayon::current_num_threads() < 2 {
+                return None;
+            }
+            std::thread::Builder::new()
+                .name("weight-products".into())
+                .spawn(|| {
+                    // Linux: `PRIO_PROCESS` with `who` 0 sets the calling thread's nice value
+                    // SAFETY: a plain system call on this thread, no memory passed
+                    unsafe {
+                        libc::setpriority(libc::PRIO_PROCESS, 0, 19);
+                    }
+                    let Some(spare) = spare() else { return };
+                    loop {
+                        let next = {
+                            let mut q = spare.queue.lock().unwrap_or_else(|e| e.into_inner());
+                            loop {
+                                if let Some(a) = q.pop_front() {
+                                    break a;
+                                }
+                                q = spare.ready.wait(q).unwrap_or_else(|e| e.into_inner());
+                            }
+                        };
+                        next.run();
+                    }
+                })
+                .ok()
+                .map(|_| Spare {
+                    queue: Mutex::new(VecDeque::new()),
+                    ready: Condvar::new(),
+                })
+        })
+        .as_ref()
+}
+
+/// Hands `gᵀ·x` to the spare thread, if there is one.
+fn start_ahead(g: &Tensor, x: &Tensor) -> Option<Arc<Ahead>> {
+    let spare = spare()?;
+    let a = Arc::new(Ahead {
+        state: Mutex::new(AheadState::Queued(g.clone(), x.clone())),
+    });
+    spare
+        .queue
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .push_back(a.clone());
+    spare.ready.notify_one();
+    Some(a)
 }
 
 /// Each variable's gradient so far.
@@ -160,7 +306,17 @@ pub(crate) fn product_to_side(w: &Tensor, g: Tensor, x: Tensor) -> Result<Option
             let Some(side) = side.as_mut() else {
                 return false;
             };
-            pending(side, w).products.push((g.clone(), x.clone()));
+            let p = pending(side, w);
+            p.products.push((g.clone(), x.clone()));
+            match p.products.len() {
+                1 => p.ahead = start_ahead(&g, &x),
+                2 => {
+                    if let Some(a) = p.ahead.take() {
+                        a.drop_if_queued();
+                    }
+                }
+                _ => {}
+            }
             true
         });
         if kept {
@@ -178,6 +334,7 @@ fn pending<'a>(side: &'a mut Side, var: &Tensor) -> &'a mut Pending {
             var: var.clone(),
             sum: None,
             products: vec![],
+            ahead: None,
         }),
     }
 }
@@ -259,6 +416,38 @@ mod tests {
             "one use, the same product"
         );
         SIDE.with(|s| assert!(s.borrow().is_none()));
+    }
+
+    /// A product started ahead gives the deferred product's bits when it is done, and none
+    /// (so the product is computed at the end) when it was taken back before it started or
+    /// is still running; a dropped one is never computed.
+    #[test]
+    fn a_product_started_ahead_is_used_only_once_done() {
+        let dev = Device::Cpu;
+        let g = Tensor::randn(0f32, 1.0, (847, 96), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (847, 40), &dev).unwrap();
+        let want = super::super::product(&g.t().unwrap(), &x).unwrap();
+        let ahead = |state| Ahead {
+            state: Mutex::new(state),
+        };
+        let done = ahead(AheadState::Queued(g.clone(), x.clone()));
+        done.run();
+        let got = done.take_result().unwrap().unwrap();
+        assert_eq!(max_abs_diff(&got, &want), 0.0);
+        let taken = ahead(AheadState::Queued(g.clone(), x.clone()));
+        assert!(taken.take_result().is_none());
+        taken.run();
+        assert!(
+            matches!(*taken.lock(), AheadState::Dropped),
+            "not computed once taken"
+        );
+        let running = ahead(AheadState::Running);
+        assert!(running.take_result().is_none());
+        assert!(matches!(*running.lock(), AheadState::Running));
+        let dropped = ahead(AheadState::Queued(g, x));
+        dropped.drop_if_queued();
+        dropped.run();
+        assert!(matches!(*dropped.lock(), AheadState::Dropped));
     }
 
     /// An op whose backward candle refuses (it has none).
