@@ -52,6 +52,13 @@ pub struct BenchModelArgs {
     /// `--batches 1,2,4,8`: forward alone, and forward + backward of HSAP on every item.
     #[arg(long, value_delimiter = ',')]
     batches: Vec<usize>,
+    /// Also run the pretraining iteration 2N + 2 more times, the spare thread of the weight
+    /// products (kernels::param_grads) on in even iterations and off in odd ones, and print
+    /// the median of the N (on ÷ off) ratios of neighbouring iterations after a warm-up pair,
+    /// with how often "on" was faster: an A/B inside one process, for a change of a few
+    /// percent on a machine whose speed drifts more than that between runs.
+    #[arg(long, default_value_t = 0)]
+    pairs: usize,
 }
 
 fn ms(t: Instant, n: usize) -> f64 {
@@ -186,6 +193,7 @@ pub fn bench_models(a: BenchModelArgs) -> Result<ExitCode> {
             a.untrained,
             a.iters,
             &a.batches,
+            a.pairs,
         )?;
     }
     if !a.no_kernel_table {
@@ -328,6 +336,7 @@ pub fn bench_model(
     untrained: bool,
     iters: usize,
     batches: &[usize],
+    pairs: usize,
 ) -> Result<()> {
     let dev = Device::Cpu;
     let agent = if untrained {
@@ -458,16 +467,20 @@ pub fn bench_model(
         // as training runs it (train::state)
         Ok(stbooster::model::kernels::backward(&loss)?)
     })?;
-    let pre = bench_pretrain_iteration(
-        &agent,
-        cfg,
-        &mem,
-        &obs,
-        &ep.instruction.instruction_text,
-        &cands0,
-        &gah_t,
-        iters,
-    )?;
+    let pretrain = |iters: usize, alternate: bool| {
+        bench_pretrain_iteration(
+            &agent,
+            cfg,
+            &mem,
+            &obs,
+            &ep.instruction.instruction_text,
+            &cands0,
+            &gah_t,
+            iters,
+            alternate,
+        )
+    };
+    let pre = pretrain(iters, false)?;
     let params: usize = agent.vars.all_vars().iter().map(|v| v.elem_count()).sum();
     println!(
         "\n### {name}: hidden {}, TCMT {} / GCMT {} layers, RGB {h}², depth {dh}²{}",
@@ -516,6 +529,21 @@ pub fn bench_model(
     if !batches.is_empty() {
         bench_batches(&agent, &mem, &obs, &text, &cands0, batches, iters)?;
     }
+    if pairs > 0 {
+        let alt = pretrain(2 * pairs + 2, true)?;
+        stbooster::model::kernels::set_spare_products(true);
+        println!(
+            "\n| the spare weight-product thread, on ÷ off, neighbouring iterations ({pairs} pairs) | median ratio | on faster in |"
+        );
+        println!("| --- | ---: | ---: |");
+        for (label, part) in [("backward", 0usize), ("whole iteration", 1)] {
+            // `each[2j]` ran with the thread, `each[2j + 1]` without; pair 0 is the warm-up
+            let t: Vec<f64> = alt.each.iter().map(|e| [e.0, e.1][part]).collect();
+            let mut r: Vec<f64> = (1..=pairs).map(|j| t[2 * j] / t[2 * j + 1]).collect();
+            let wins = r.iter().filter(|&&x| x < 1.0).count();
+            println!("| {label} | {:.3} | {wins} of {pairs} |", median(&mut r));
+        }
+    }
     Ok(())
 }
 
@@ -529,6 +557,8 @@ struct PretrainTimes {
     total_ms: f64,
     backward_ms: f64,
     optim_ms: f64,
+    /// Each timed iteration's backward and whole time, ms.
+    each: Vec<(f64, f64)>,
     /// The variables AdamW steps.
     params: usize,
 }
@@ -552,6 +582,7 @@ fn bench_pretrain_iteration(
     cands: &[stbooster::model::waypoint::Candidate],
     gah_t: &Tensor,
     iters: usize,
+    alternate: bool,
 ) -> Result<PretrainTimes> {
     use stbooster::model::booster::{Observation, PassItem};
     use stbooster::train::optim::{clip_scale, grad_norm, AdamW, AdamWConfig};
@@ -576,8 +607,13 @@ fn bench_pretrain_iteration(
     let lr = cfg.train.pretrain.lr;
     let gahp_w = cfg.train.pretrain.gahp_with_hsap;
     let (mut total, mut backward, mut optim) = (0.0, 0.0, 0.0);
+    let mut each = Vec::with_capacity(iters);
     // one warm-up iteration, then `iters` timed ones
     for i in 0..=iters {
+        if alternate {
+            // timed iteration 1 on, 2 off, 3 on, …
+            stbooster::model::kernels::set_spare_products(i % 2 == 1);
+        }
         let t0 = Instant::now();
         let text = encode_text(agent, instruction, false)?;
         let mut m = mem.clone();
@@ -620,6 +656,7 @@ fn bench_pretrain_iteration(
         opt.step_scaled(&grads, lr, clip_scale(norm, cfg.train.clip_norm))?;
         let t3 = Instant::now();
         if i > 0 {
+            each.push(((t2 - t1).as_secs_f64() * 1e3, (t3 - t0).as_secs_f64() * 1e3));
             total += (t3 - t0).as_secs_f64();
             backward += (t2 - t1).as_secs_f64();
             optim += (t3 - t2).as_secs_f64();
@@ -630,6 +667,7 @@ fn bench_pretrain_iteration(
         total_ms: total * 1e3 / n,
         backward_ms: backward * 1e3 / n,
         optim_ms: optim * 1e3 / n,
+        each,
         params,
     })
 }

@@ -25,7 +25,7 @@ mod embedding;
 mod param_grads;
 pub use attention::attention;
 pub use embedding::embedding;
-pub use param_grads::backward;
+pub use param_grads::{backward, set_spare_products};
 pub(crate) use param_grads::{product_to_side, to_side};
 
 /// Elements per rayon task for the elementwise kernels (below two of these: one thread).

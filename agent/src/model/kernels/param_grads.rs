@@ -35,6 +35,7 @@
 use std::cell::RefCell;
 use std::collections::hash_map::{Entry, HashMap};
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 
 use candle_core::backprop::GradStore;
@@ -216,8 +217,20 @@ fn spare() -> Option<&'static Spare> {
         .as_ref()
 }
 
-/// Hands `gᵀ·x` to the spare thread, if there is one.
+/// Whether the weight products start ahead ([`set_spare_products`]).
+static SPARE_ON: AtomicBool = AtomicBool::new(true);
+
+/// Starts the weight products ahead on the spare thread (the default) or not: the same
+/// gradients either way, for an A/B of the thread within one process (`bench-model --pairs`).
+pub fn set_spare_products(on: bool) {
+    SPARE_ON.store(on, Ordering::Relaxed);
+}
+
+/// Hands `gᵀ·x` to the spare thread, if there is one and it is on.
 fn start_ahead(g: &Tensor, x: &Tensor) -> Option<Arc<Ahead>> {
+    if !SPARE_ON.load(Ordering::Relaxed) {
+        return None;
+    }
     let spare = spare()?;
     let a = Arc::new(Ahead {
         state: Mutex::new(AheadState::Queued(g.clone(), x.clone())),
