@@ -159,6 +159,33 @@ fn no_elementwise_pool() {
     }
 }
 
+/// The stack of the pool's threads, which run the command: candle's backward walks the graph
+/// recursively, and a long rollout's graph is deep, so as much as the main thread's 8 MiB
+/// default and more (address space; pages are touched only when used).
+const POOL_STACK: usize = 64 << 20;
+
+/// Runs `f` on a thread of its own rayon pool (`RAYON_NUM_THREADS` threads, by default one
+/// per core, as rayon's global pool), so that every parallel region of the model (a matrix
+/// product split over the threads, the kernels' `par_iter`s) starts from a thread of the pool.
+/// From the main thread, outside the pool, each such region injects its work and the caller
+/// sleeps until a worker has finished it: two thread wake-ups per region, on the critical path,
+/// thousands of times per pretraining iteration. From a thread of the pool the caller runs its
+/// own half and finds the other already stolen or runs it too. Measured in one process against
+/// the same calls from outside the pool (docs/PERFORMANCE.md, session 30): the text encoder
+/// 0.941 of its time, the pretraining iteration's backward 0.938; the same values (a product's
+/// or a kernel's bits do not depend on the threads). Where the pool cannot start, `f` runs
+/// here.
+fn on_a_pool_thread<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    match rayon::ThreadPoolBuilder::new()
+        .stack_size(POOL_STACK)
+        .thread_name(|i| format!("stbooster-{i}"))
+        .build()
+    {
+        Ok(pool) => pool.install(f),
+        Err(_) => f(),
+    }
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
     one_blas_thread();
@@ -170,7 +197,7 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_target(false)
         .init();
-    match run(cli) {
+    match on_a_pool_thread(move || run(cli)) {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {}", cli::error_chain(&e));

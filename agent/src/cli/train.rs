@@ -435,7 +435,8 @@ fn thread_ranks(
         return body(a, &Local);
     }
     // candle's matrix products split over RAYON_NUM_THREADS threads: one, as each rank is one
-    // (set before any other thread of this process reads the environment)
+    // (set before any other thread of this process reads the environment: the command's pool
+    // threads exist by now, main.rs `on_a_pool_thread`, but they only wait for work)
     std::env::set_var("RAYON_NUM_THREADS", "1");
     // and numpy's OpenBLAS no pool of its own, whatever the user set: a pool started from a
     // rank's thread raced its exit (main.rs, `one_blas_thread`)

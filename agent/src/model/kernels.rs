@@ -746,8 +746,14 @@ impl CustomOp2 for ProductOp {
         let (b, b_rs, b_cs) = operand(sb, lb, k, n)?;
         let mut dst = Vec::with_capacity(m * n);
         if m > 0 && n > 0 && k > 0 {
-            let threads = rayon::current_num_threads();
-            let parallelism = if threads > 1 && !self.one_thread {
+            // (not asked on one thread: from a thread outside any pool, rayon would start its
+            // global pool to answer)
+            let threads = if self.one_thread {
+                1
+            } else {
+                rayon::current_num_threads()
+            };
+            let parallelism = if threads > 1 {
                 gemm::Parallelism::Rayon(threads)
             } else {
                 gemm::Parallelism::None
