@@ -530,7 +530,11 @@ pub fn bench_model(
         bench_batches(&agent, &mem, &obs, &text, &cands0, batches, iters)?;
     }
     if pairs > 0 {
-        let alt = pretrain(2 * pairs + 2, true)?;
+        let runs = pairs
+            .checked_mul(2)
+            .and_then(|r| r.checked_add(2))
+            .with_context(|| format!("--pairs {pairs}: too many iterations"))?;
+        let alt = pretrain(runs, true)?;
         stbooster::model::kernels::set_spare_products(true);
         println!(
             "\n| the spare weight-product thread, on ÷ off, neighbouring iterations ({pairs} pairs) | median ratio | on faster in |"

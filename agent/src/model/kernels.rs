@@ -627,63 +627,117 @@ pub fn layer_norm_ops(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Te
     xn.broadcast_mul(w)?.broadcast_add(b)
 }
 
-/// `x · wᵀ` for `x` of `m` rows of `k` and `w: [n, k]` (both contiguous): the call into `gemm`
-/// that candle's `x.matmul(&w.t())` makes, so the same bits.
-fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
-    // not zero-filled: with `read_dst` false, gemm writes every element without reading it
-    // (its `alpha` is set to zero and the micro-kernels store `beta · acc`), so a memset of
-    // each output (3.6% of a training step's samples) bought nothing
+/// A matrix of `rows × cols` inside a slice: its elements at `row · rs + col · cs`.
+#[derive(Clone, Copy)]
+struct Strided<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl Strided<'_> {
+    /// Whether every element of a `rows × cols` view lies inside the slice.
+    fn fits(&self, rows: usize, cols: usize) -> bool {
+        if rows == 0 || cols == 0 {
+            return true;
+        }
+        (rows - 1)
+            .checked_mul(self.rs)
+            .zip((cols - 1).checked_mul(self.cs))
+            .and_then(|(a, b)| a.checked_add(b))
+            .is_some_and(|last| last < self.data.len())
+    }
+}
+
+/// `a · b` (`m × k` times `k × n`) into a fresh row-major `m × n`, through `gemm` as candle's
+/// matmul calls it (no read of the destination, `alpha` 0, `beta` 1), so candle's bits; over
+/// rayon's threads unless `one_thread` (the bits do not depend on the threads: `gemm` splits
+/// the output, not the sums). The output is not zero-filled: with `read_dst` false gemm writes
+/// every element without reading it (its micro-kernels store `beta · acc`), so a memset of
+/// each output (3.6% of a training step's samples) bought nothing.
+fn gemm_product(
+    (m, n, k): (usize, usize, usize),
+    a: Strided,
+    b: Strided,
+    one_thread: bool,
+) -> Result<Vec<f32>> {
+    if !a.fits(m, k) || !b.fits(k, n) {
+        candle_core::bail!("product: a {m} × {k} by {k} × {n} product over views past their data");
+    }
     let mut dst = Vec::with_capacity(m * n);
-    let threads = rayon::current_num_threads();
+    if m == 0 || n == 0 || k == 0 {
+        dst.resize(m * n, 0.0);
+        return Ok(dst);
+    }
+    // (not asked on one thread: from a thread outside any pool, rayon would start its global
+    // pool to answer)
+    let threads = if one_thread {
+        1
+    } else {
+        rayon::current_num_threads()
+    };
     let parallelism = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };
-    if m > 0 && n > 0 && k > 0 && x.len() >= m * k && w.len() >= n * k {
-        // SAFETY: dst's allocation holds m·n values, written with row stride n, each once,
-        // before `set_len` makes them the vector's (gemm reads none of them: `read_dst` is
-        // false); x holds m rows of k (row stride k); w holds n rows of k, read as the k×n
-        // matrix wᵀ (row stride 1, column stride k). Every index stays inside the three
-        // allocations (checked just above).
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                x.as_ptr(),
-                1,
-                k as isize,
-                w.as_ptr(),
-                k as isize,
-                1,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                parallelism,
-            );
-            dst.set_len(m * n);
-        }
-    } else {
-        dst.resize(m * n, 0.0);
+    // SAFETY: dst's allocation holds m·n values, written with row stride n, each once, before
+    // `set_len` makes them the vector's (gemm reads none of them: `read_dst` is false); every
+    // element gemm reads of `a` and `b` lies inside its slice (`fits`, checked above).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+        dst.set_len(m * n);
     }
-    dst
+    Ok(dst)
+}
+
+/// `x · wᵀ` for `x` of `m` rows of `k` and `w: [n, k]` (both contiguous): the call into `gemm`
+/// that candle's `x.matmul(&w.t())` makes, so the same bits.
+fn product_xwt(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Result<Vec<f32>> {
+    // w's n rows of k read as the k × n matrix wᵀ: row stride 1, column stride k
+    gemm_product(
+        (m, n, k),
+        Strided {
+            data: x,
+            rs: k,
+            cs: 1,
+        },
+        Strided {
+            data: w,
+            rs: 1,
+            cs: k,
+        },
+        false,
+    )
 }
 
 /// `a · b` for two matrices (any strides), without a gradient: what candle's `a.matmul(&b)` gives
-/// (the same call into `gemm`: its strides, `alpha`, `beta`, no read of the destination, so the
-/// same bits), for the products of a backward. candle's matmul zero-fills its output first,
-/// which `gemm` then overwrites whole, and asks `candle_core::utils::get_num_threads` for its
-/// threads, which reads `RAYON_NUM_THREADS` and, where it is unset, parses `/proc/cpuinfo`
-/// (`num_cpus::get_physical`, about 55 µs on this project's VM) at every call; here the output
-/// is written once and the count is rayon's. The values do not depend on the count (`gemm`
-/// splits the output, not the sums). Other dtypes and devices go to candle's matmul.
+/// (the same call into `gemm`, so the same bits, [`gemm_product`]), for the products of a
+/// backward. candle's matmul zero-fills its output first, and asks
+/// `candle_core::utils::get_num_threads` for its threads, which reads `RAYON_NUM_THREADS` and,
+/// where it is unset, parses `/proc/cpuinfo` (`num_cpus::get_physical`; reading the file alone
+/// took 54 µs here, `python3 -c` timing 200 reads) at every call; here the output is written
+/// once and the count is rayon's. Other dtypes and devices go to candle's matmul.
 pub(crate) fn product(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     product_on(a, b, false)
 }
@@ -703,13 +757,8 @@ struct ProductOp {
     one_thread: bool,
 }
 
-/// One operand of [`ProductOp`]: its data from the layout's start, row and column strides.
-fn operand<'a>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    rows: usize,
-    cols: usize,
-) -> Result<(&'a [f32], isize, isize)> {
+/// One operand of [`ProductOp`]: its data from the layout's start, with its strides.
+fn operand<'a>(s: &'a CpuStorage, l: &Layout) -> Result<Strided<'a>> {
     let CpuStorage::F32(data) = s else {
         candle_core::bail!("product: f32 only, got {:?}", s.dtype())
     };
@@ -717,13 +766,11 @@ fn operand<'a>(
         &[rs, cs] => (rs, cs),
         st => candle_core::bail!("product: a matrix, got strides {st:?}"),
     };
-    let data = data.get(l.start_offset()..).unwrap_or(&[]);
-    // the last element a `gemm` over these strides reads
-    let last = (rows.saturating_sub(1)) * rs + cols.saturating_sub(1) * cs;
-    if rows > 0 && cols > 0 && last >= data.len() {
-        candle_core::bail!("product: a {rows} × {cols} view past its storage");
-    }
-    Ok((data, rs as isize, cs as isize))
+    Ok(Strided {
+        data: data.get(l.start_offset()..).unwrap_or(&[]),
+        rs,
+        cs,
+    })
 }
 
 impl CustomOp2 for ProductOp {
@@ -742,52 +789,12 @@ impl CustomOp2 for ProductOp {
         if k != kb {
             candle_core::bail!("product: {:?} times {:?}", la.dims(), lb.dims());
         }
-        let (a, a_rs, a_cs) = operand(sa, la, m, k)?;
-        let (b, b_rs, b_cs) = operand(sb, lb, k, n)?;
-        let mut dst = Vec::with_capacity(m * n);
-        if m > 0 && n > 0 && k > 0 {
-            // (not asked on one thread: from a thread outside any pool, rayon would start its
-            // global pool to answer)
-            let threads = if self.one_thread {
-                1
-            } else {
-                rayon::current_num_threads()
-            };
-            let parallelism = if threads > 1 {
-                gemm::Parallelism::Rayon(threads)
-            } else {
-                gemm::Parallelism::None
-            };
-            // SAFETY: dst's allocation holds m·n values, written with row stride n, each once
-            // (`read_dst` false: gemm reads none of them), before `set_len`; `operand` checked
-            // that the last element each strided view reads lies inside its slice.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    k,
-                    dst.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    a.as_ptr(),
-                    a_cs,
-                    a_rs,
-                    b.as_ptr(),
-                    b_cs,
-                    b_rs,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-                dst.set_len(m * n);
-            }
-        } else {
-            dst.resize(m * n, 0.0);
-        }
+        let dst = gemm_product(
+            (m, n, k),
+            operand(sa, la)?,
+            operand(sb, lb)?,
+            self.one_thread,
+        )?;
         Ok((CpuStorage::F32(dst), Shape::from((m, n))))
     }
 }
@@ -864,7 +871,7 @@ impl CustomOp2 for LinearOp {
         let x = f32_data(sx, lx, self.name())?;
         let w = f32_data(sw, lw, self.name())?;
         let (m, n, k) = linear_sizes(x, lx, lw)?;
-        let y = product_xwt(x, w, m, n, k);
+        let y = product_xwt(x, w, m, n, k)?;
         Ok((CpuStorage::F32(y), linear_shape(lx, n)))
     }
 
@@ -946,7 +953,7 @@ impl CustomOp3 for LinearBiasOp {
         if b.len() != n {
             candle_core::bail!("linear: bias {:?} for {n} outputs", lb.dims());
         }
-        let mut y = product_xwt(x, w, m, n, k);
+        let mut y = product_xwt(x, w, m, n, k)?;
         let act = self.act;
         let add = |rows: &mut [f32]| {
             for row in rows.chunks_mut(n) {
